@@ -1,0 +1,20 @@
+"""Multi-source pretraining on the three embedded sensor profiles (the main job's default).
+
+    python -m largead_jax.main --config configs/multisource.py --workdir DIR
+    python -m largead_jax.main --config configs/multisource.py:smoke --workdir DIR
+"""
+from largead_jax.config_defaults import base_config, synthetic_source
+
+
+def get_config(arg=None):
+    smoke = arg == "smoke"
+    if arg not in (None, "", "smoke"):
+        raise ValueError(f"unknown config variant {arg!r} (use ':smoke' or nothing)")
+    c = base_config()
+    scenes, val, frames = (1, 1, 4) if smoke else (6, 2, 8)
+    c.data.sources = dict(
+        nuscenes_like=synthetic_source("nuscenes_like", scenes, val, frames, share=1 / 3),
+        kitti_like=synthetic_source("kitti_like", scenes, val, frames, share=1 / 3),
+        waymo_like=synthetic_source("waymo_like", scenes, val, frames, share=1 / 3),
+    )
+    return c

@@ -1,0 +1,198 @@
+"""The prepared-dataset cache: frames and superpixel maps on disk, written atomically.
+
+Layout under a dataset folder:
+    <source>/<split>/frames/<sequence>_<index:06d>.npz      one Frame (numpy archive)
+    <source>/<split>/superpixels/<kind>/<item>_<camera>.png  uint16 PNG, value = id + 1 (0 = none)
+    <source>/<split>/superpixels/<kind>/<item>.classes.npy   class per id, when the kind has one
+    <source>/<split>/done/<item>.json                        sha256 of each file of the item
+    <source>/<split>/stats.json                              per-source feature statistics
+`<source>` is the source name with ':' replaced by '__'. An item is finished when its `done`
+record exists: it is written last, after every file it lists was renamed into place, so a
+killed run leaves at most orphan temporaries that nothing reads. Readers check the sha256s, so
+a truncated or corrupted file fails with an error that names it.
+"""
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import os
+import tempfile
+import zipfile
+from collections.abc import Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .frame import Camera, Frame
+
+FORMAT_VERSION = 1
+
+
+class CacheError(RuntimeError):
+    """A cache file is missing, truncated or corrupted."""
+
+
+def source_dir(root, source: str, split: str) -> Path:
+    return Path(root) / source.replace(":", "__") / split
+
+
+def item_name(frame: Frame) -> str:
+    return f"{frame.sequence}_{frame.index:06d}"
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> str:
+    """Write via a temporary file in the same folder + rename; returns the sha256."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return hashlib.sha256(data).hexdigest()
+
+
+def _read_verified(path: Path, sha: str | None) -> bytes:
+    try:
+        data = Path(path).read_bytes()
+    except FileNotFoundError:
+        raise CacheError(f"{path}: missing cache file") from None
+    if sha is not None and hashlib.sha256(data).hexdigest() != sha:
+        raise CacheError(f"{path}: checksum mismatch (truncated or corrupted cache file; delete it and re-run prepare)")
+    return data
+
+
+# ----------------------------------------------------------------------------------- frames
+def frame_to_bytes(frame: Frame) -> bytes:
+    arrays = dict(points=frame.points, features=frame.features, pose=frame.pose,
+                  timestamp=np.float64(frame.timestamp), source=np.str_(frame.source),
+                  sequence=np.str_(frame.sequence), index=np.int64(frame.index),
+                  feature_names=np.array(frame.feature_names, dtype=np.str_),
+                  camera_names=np.array([c.name for c in frame.cameras], dtype=np.str_),
+                  version=np.int64(FORMAT_VERSION))
+    for field in ("labels", "instances"):
+        if getattr(frame, field) is not None:
+            arrays[field] = getattr(frame, field)
+    for k, cam in enumerate(frame.cameras):
+        arrays[f"cam{k}_image"] = cam.image
+        arrays[f"cam{k}_K"] = cam.K
+        arrays[f"cam{k}_T"] = cam.T_cam_lidar
+        for field in ("semantic", "instance", "part"):
+            if getattr(cam, field) is not None:
+                arrays[f"cam{k}_{field}"] = getattr(cam, field)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, **arrays)
+    return buf.getvalue()
+
+
+def frame_from_bytes(data: bytes, path="<bytes>") -> Frame:
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            a = {k: z[k] for k in z.files}
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        raise CacheError(f"{path}: not a readable frame archive ({e})") from None
+    try:
+        if int(a["version"]) != FORMAT_VERSION:
+            raise CacheError(f"{path}: cache format {int(a['version'])}, this code reads {FORMAT_VERSION}")
+        cams = []
+        for k, name in enumerate(a["camera_names"]):
+            cams.append(Camera(str(name), a[f"cam{k}_image"], a[f"cam{k}_K"], a[f"cam{k}_T"],
+                               semantic=a.get(f"cam{k}_semantic"), instance=a.get(f"cam{k}_instance"),
+                               part=a.get(f"cam{k}_part")))
+        return Frame(points=a["points"], features=a["features"], cameras=cams, pose=a["pose"],
+                     timestamp=float(a["timestamp"]), source=str(a["source"]), labels=a.get("labels"),
+                     instances=a.get("instances"), sequence=str(a["sequence"]), index=int(a["index"]),
+                     feature_names=tuple(str(n) for n in a["feature_names"]))
+    except KeyError as e:
+        raise CacheError(f"{path}: frame archive lacks field {e}") from None
+
+
+# ----------------------------------------------------------------------------- superpixels
+def ids_to_png(ids: np.ndarray) -> bytes:
+    ids = np.asarray(ids)
+    if ids.max(initial=-1) >= 65535:
+        raise ValueError(f"{int(ids.max()) + 1} superpixels do not fit a 16-bit map")
+    ok, enc = cv2.imencode(".png", (ids.astype(np.int64) + 1).astype(np.uint16))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return enc.tobytes()
+
+
+def ids_from_png(data: bytes, path="<bytes>") -> np.ndarray:
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if img is None or img.ndim != 2:
+        raise CacheError(f"{path}: not a decodable single-channel superpixel PNG")
+    return img.astype(np.int32) - 1
+
+
+class PreparedSource(Sequence):
+    """Frames of one source and split from a prepared dataset folder, in item order."""
+
+    def __init__(self, root, split: str = "train", source: str | None = None):
+        root = Path(root)
+        if source is None:
+            manifest = root / "manifest.json"
+            if not manifest.exists():
+                raise CacheError(f"{manifest}: missing; name the source explicitly or run prepare")
+            names = sorted(json.loads(manifest.read_text())["sources"])
+            if len(names) != 1:
+                raise ValueError(f"{root} holds several sources {names}: pass source=")
+            source = names[0]
+        self.root, self.split, self.source = root, split, source
+        self.dir = source_dir(root, source, split)
+        done = self.dir / "done"
+        if not done.is_dir():
+            raise CacheError(f"{done}: no prepared items for {source} / {split}")
+        self.items = sorted(p.stem for p in done.glob("*.json"))
+        if not self.items:
+            raise CacheError(f"{done}: no finished items")
+
+    def __len__(self):
+        return len(self.items)
+
+    def record(self, i: int) -> dict:
+        path = self.dir / "done" / f"{self.items[i]}.json"
+        try:
+            return json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise CacheError(f"{path}: corrupted done record ({e})") from None
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return [self[j] for j in range(*i.indices(len(self)))]
+        rec = self.record(int(i))
+        path = self.dir / rec["frame"]
+        return frame_from_bytes(_read_verified(path, rec["sha256"][rec["frame"]]), path)
+
+    def superpixels(self, i: int, kind: str):
+        """(id maps per camera, classes per camera or None) of item i for superpixel `kind`."""
+        rec = self.record(int(i))
+        if kind not in rec.get("superpixels", {}):
+            raise CacheError(f"{self.dir / 'done' / self.items[i]}.json: no '{kind}' superpixels prepared "
+                             f"(have {sorted(rec.get('superpixels', {}))})")
+        entry = rec["superpixels"][kind]
+        maps = [ids_from_png(_read_verified(self.dir / f, rec["sha256"][f]), self.dir / f) for f in entry["maps"]]
+        classes = None
+        if entry.get("classes"):
+            f = entry["classes"]
+            data = _read_verified(self.dir / f, rec["sha256"][f])
+            arr = np.load(io.BytesIO(data), allow_pickle=False)
+            classes, offs = [], 0
+            for n in entry["counts"]:
+                classes.append(arr[offs:offs + n])
+                offs += n
+        return maps, classes
+
+    def stats(self) -> dict:
+        path = self.dir / "stats.json"
+        if not path.exists():
+            raise CacheError(f"{path}: missing feature statistics (run prepare)")
+        return json.loads(path.read_text())

@@ -1,0 +1,59 @@
+"""Drawing primitives shared by every picture (numpy + OpenCV, RGB uint8 arrays)."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+from skimage.segmentation import find_boundaries
+
+
+def id_colours(ids: np.ndarray, none_colour=(60, 60, 60)) -> np.ndarray:
+    """A stable pseudo-random colour per integer id (-1 -> none_colour)."""
+    ids = np.asarray(ids, np.int64)
+    h = (ids * 2654435761) & 0xFFFFFF
+    col = np.stack([(h >> 16) & 255, (h >> 8) & 255, h & 255], -1).astype(np.uint8)
+    col = np.maximum(col, 40)
+    col[ids < 0] = none_colour
+    return col
+
+
+def depth_colours(depth: np.ndarray, max_depth: float = 50.0) -> np.ndarray:
+    """Turbo colour map of depth (near = blue/green, far = red)."""
+    d = np.clip(np.asarray(depth) / max_depth, 0, 1)
+    lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)[:, 0, ::-1]
+    return lut[(d * 255).astype(np.int64)]
+
+
+def camera_overlay(image: np.ndarray, superpixel_ids: np.ndarray | None, pixels: np.ndarray,
+                   colours: np.ndarray, radius: int = 1) -> np.ndarray:
+    """Image with superpixel boundaries (white) and points drawn at (row, col) pixels."""
+    out = image.copy()
+    if superpixel_ids is not None:
+        out[find_boundaries(superpixel_ids, mode="inner")] = (255, 255, 255)
+    for (r, c), col in zip(np.asarray(pixels), np.asarray(colours)):
+        cv2.circle(out, (int(c), int(r)), radius, tuple(int(v) for v in col), -1)
+    return out
+
+
+def bev(points: np.ndarray, colours: np.ndarray, extent: float = 40.0, size: int = 800,
+        background=(20, 20, 20), dot: int = 2) -> np.ndarray:
+    """Bird's-eye view: x forward is up, y left is left; ego at the centre."""
+    img = np.full((size, size, 3), background, np.uint8)
+    pts = np.asarray(points)
+    scale = size / (2 * extent)
+    col = (size / 2 - pts[:, 1] * scale).astype(np.int64)
+    row = (size / 2 - pts[:, 0] * scale).astype(np.int64)
+    ok = (col >= 0) & (col < size) & (row >= 0) & (row < size)
+    order = np.argsort(pts[ok, 2])  # higher points drawn last
+    r, cc, colr = row[ok][order], col[ok][order], np.asarray(colours)[ok][order]
+    for dr in range(dot):
+        for dc in range(dot):
+            img[np.minimum(r + dr, size - 1), np.minimum(cc + dc, size - 1)] = colr
+    c = size // 2
+    cv2.rectangle(img, (c - 4, c - 8), (c + 4, c + 8), (255, 255, 255), 1)
+    return img
+
+
+def save_png(path, rgb: np.ndarray) -> None:
+    path = str(path)
+    if not cv2.imwrite(path, cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)):
+        raise OSError(f"{path}: could not write PNG")

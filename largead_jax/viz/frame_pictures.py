@@ -1,0 +1,60 @@
+"""Pictures of one prepared frame:
+
+    python -m largead_jax.viz.frame_pictures --dataset DIR/data --source synthetic:nuscenes_like \
+        --split train --index 0 --kind slic --out DIR/pictures
+
+writes <out>/<item>_<camera>.png (superpixel boundaries + projected points coloured by depth),
+<out>/<item>_bev_labels.png (BEV by semantic label) and <out>/<item>_bev_superpoints.png.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from ..data.cache import PreparedSource, item_name
+from ..data.projection import project_frame
+from ..data.synthetic.classes import PALETTE
+from ..superpixels.superpoints import superpoints
+from .draw import bev, camera_overlay, depth_colours, id_colours, save_png
+
+
+def frame_pictures(frame, id_maps, out_dir, classes=None, id_mode="per_image", palette=PALETTE) -> list[Path]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    item = f"{frame.source.replace(':', '__')}_{item_name(frame)}"
+    projs = project_frame(frame)
+    written = []
+    for cam, proj, ids in zip(frame.cameras, projs, id_maps):
+        img = camera_overlay(cam.image, ids, proj.pixels, depth_colours(proj.depth))
+        written.append(out_dir / f"{item}_{cam.name}.png")
+        save_png(written[-1], img)
+    if frame.labels is not None:
+        lab = palette[np.clip(frame.labels, 0, len(palette) - 1)]
+        written.append(out_dir / f"{item}_bev_labels.png")
+        save_png(written[-1], bev(frame.points, lab))
+    sp = superpoints(frame.num_points, projs, id_maps, classes, id_mode)
+    written.append(out_dir / f"{item}_bev_superpoints.png")
+    save_png(written[-1], bev(frame.points, id_colours(sp.point_ids)))
+    return written
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dataset", required=True, help="prepared dataset folder (WORKDIR/data)")
+    p.add_argument("--source", required=True)
+    p.add_argument("--split", default="train")
+    p.add_argument("--index", type=int, default=0)
+    p.add_argument("--kind", default="slic", help="superpixel kind: slic | sam | seem")
+    p.add_argument("--out", required=True)
+    a = p.parse_args(argv)
+    src = PreparedSource(a.dataset, a.split, a.source)
+    frame = src[a.index]
+    maps, classes = src.superpixels(a.index, a.kind)
+    for path in frame_pictures(frame, maps, a.out, classes):
+        print(path)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,109 @@
+import json
+
+import ml_collections as mlc
+import numpy as np
+import pytest
+
+from largead_jax.config_defaults import base_config, synthetic_source
+from largead_jax.data import cache, load_source
+from largead_jax.data.prepare import is_prepared, prepare
+from largead_jax.superpixels.simulated_vfm import simulated_vfm
+from largead_jax.superpixels.slic import slic_superpixels
+
+
+def _frames_equal(a, b):
+    np.testing.assert_array_equal(a.points, b.points)
+    np.testing.assert_array_equal(a.features, b.features)
+    np.testing.assert_array_equal(a.labels, b.labels)
+    np.testing.assert_array_equal(a.instances, b.instances)
+    np.testing.assert_array_equal(a.pose, b.pose)
+    assert (a.timestamp, a.source, a.sequence, a.index, a.feature_names) == (
+        b.timestamp, b.source, b.sequence, b.index, b.feature_names)
+    assert [c.name for c in a.cameras] == [c.name for c in b.cameras]
+    for ca, cb in zip(a.cameras, b.cameras):
+        for f in ("image", "K", "T_cam_lidar", "semantic", "instance", "part"):
+            np.testing.assert_array_equal(getattr(ca, f), getattr(cb, f))
+
+
+def _config(frames=2):
+    c = base_config()
+    c.data.sources = mlc.ConfigDict(dict(k=synthetic_source("kitti_like", 1, 1, frames)))
+    c.data.prepare_workers = 1
+    return c
+
+
+def test_frame_bytes_roundtrip_exact():
+    f = load_source("synthetic:kitti_like", num_scenes=1, frames_per_scene=1)[0]
+    _frames_equal(f, cache.frame_from_bytes(cache.frame_to_bytes(f)))
+
+
+def test_superpixel_png_roundtrip_beyond_255():
+    ids = np.arange(-1, 999).reshape(20, 50).astype(np.int32)
+    np.testing.assert_array_equal(cache.ids_from_png(cache.ids_to_png(ids)), ids)
+
+
+def test_prepare_roundtrip_resume_and_stats(tmp_path):
+    config = _config()
+    root = prepare(config, tmp_path, progress=False)
+    assert is_prepared(config, tmp_path)
+    src = load_source("prepared", root=root, split="train", source="synthetic:kitti_like")
+    raw = load_source("synthetic:kitti_like", split="train", num_scenes=1, frames_per_scene=2)
+    assert len(src) == 2
+    for i in range(2):
+        _frames_equal(src[i], raw[i])
+        maps, classes = src.superpixels(i, "slic")
+        np.testing.assert_array_equal(maps[0], slic_superpixels(raw[i].cameras[0].image))
+        maps, classes = src.superpixels(i, "seem")
+        m, c = simulated_vfm(raw[i].cameras[0], "seem")
+        np.testing.assert_array_equal(maps[0], m)
+        np.testing.assert_array_equal(classes[0], c)
+    stats = src.stats()
+    feats = np.concatenate([raw[i].features for i in range(2)])
+    np.testing.assert_allclose(stats["mean"], feats.mean(0), rtol=1e-5)
+    np.testing.assert_allclose(stats["std"], feats.std(0), rtol=1e-4)
+    # resume: finished items are not rewritten; a lost done record is redone
+    d = cache.source_dir(root, "synthetic:kitti_like", "train")
+    frame_file = d / "frames" / "train-0000_000000.npz"
+    mtime = frame_file.stat().st_mtime_ns
+    (d / "done" / "train-0000_000001.json").unlink()
+    assert not is_prepared(config, tmp_path)
+    prepare(config, tmp_path, progress=False)
+    assert frame_file.stat().st_mtime_ns == mtime
+    assert (d / "done" / "train-0000_000001.json").exists()
+
+
+def test_truncated_or_corrupted_cache_names_the_file(tmp_path):
+    root = prepare(_config(1), tmp_path, progress=False, splits=("train",))
+    src = load_source("prepared", root=root, split="train", source="synthetic:kitti_like")
+    d = cache.source_dir(root, "synthetic:kitti_like", "train")
+    frame_file = d / "frames" / "train-0000_000000.npz"
+    data = frame_file.read_bytes()
+    frame_file.write_bytes(data[: len(data) // 2])
+    with pytest.raises(cache.CacheError, match="train-0000_000000.npz"):
+        src[0]
+    # without the checksum the archive reader itself must refuse a truncated file
+    with pytest.raises(cache.CacheError, match="not a readable frame archive"):
+        cache.frame_from_bytes(data[: len(data) // 2], frame_file)
+    frame_file.write_bytes(data)
+    src[0]
+    png = d / json.loads((d / "done" / "train-0000_000000.json").read_text())["superpixels"]["sam"]["maps"][0]
+    raw = bytearray(png.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    png.write_bytes(bytes(raw))
+    with pytest.raises(cache.CacheError, match=png.name):
+        src.superpixels(0, "sam")
+    with pytest.raises(cache.CacheError, match="no 'nope' superpixels"):
+        src.superpixels(0, "nope")
+
+
+def test_atomic_write_leaves_no_partial_file(tmp_path, monkeypatch):
+    target = tmp_path / "x.bin"
+    import os
+
+    def boom(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", boom)
+    with pytest.raises(KeyboardInterrupt):
+        cache.atomic_write_bytes(target, b"123")
+    assert not target.exists() and list(tmp_path.iterdir()) == []
