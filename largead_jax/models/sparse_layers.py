@@ -1,0 +1,105 @@
+"""Flax (Linen) modules over padded sparse tensors.
+
+Linen rather than NNX: the train step is a plain pure function of (params, batch_stats), which
+is what jit with donation, NamedSharding and orbax all take directly; NNX would be split back
+into exactly that at the jit boundary anyway.
+
+A sparse level is a (capacity, C) feature array plus its voxel mask and kernel map; the batch
+dict built by sparse/batch.py carries them under the names `sub{l}_*`, `down{l}_*`, `vmask{l}`.
+"""
+from __future__ import annotations
+
+import math
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from ..sparse.ops import masked_moments, sparse_conv
+
+
+def kmap(batch, kind: str, level: int):
+    p = f"{kind}{level}_"
+    return batch[p + "in"], batch[p + "out"], batch[p + "off"]
+
+
+class SparseConv(nn.Module):
+    """A sparse conv over one kernel map: 27 offsets (3x3x3 submanifold) or 8 (k2 s2 / transposed)."""
+
+    features: int
+    kernel_volume: int = 27
+
+    @nn.compact
+    def __call__(self, x, in_idx, out_idx, offset, num_out: int):
+        cin = x.shape[-1]
+        std = math.sqrt(2.0 / (self.kernel_volume * cin))  # He init over the true fan-in
+        w = self.param("kernel", lambda k, s: std * jax.random.normal(k, s), (self.kernel_volume, cin, self.features))
+        return sparse_conv(x, w.astype(x.dtype), in_idx, out_idx, offset, num_out)
+
+
+class MaskedBatchNorm(nn.Module):
+    """Batch norm whose statistics use the valid rows only; padding rows come out zero.
+
+    `use_running_average=True` (evaluation, or the frozen statistics of linear probing) uses the
+    running statistics in the `batch_stats` collection.
+    """
+
+    momentum: float = 0.9
+    epsilon: float = 1e-5
+
+    @nn.compact
+    def __call__(self, x, mask, use_running_average: bool):
+        c = x.shape[-1]
+        scale = self.param("scale", nn.initializers.ones, (c,))
+        bias = self.param("bias", nn.initializers.zeros, (c,))
+        ra_mean = self.variable("batch_stats", "mean", lambda: jnp.zeros((c,), jnp.float32))
+        ra_var = self.variable("batch_stats", "var", lambda: jnp.ones((c,), jnp.float32))
+        if use_running_average:
+            mean, var = ra_mean.value, ra_var.value
+        else:
+            mean, var = masked_moments(x.astype(jnp.float32), mask)
+            if not self.is_initializing():
+                ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
+                ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var
+        y = (x - mean) * jax.lax.rsqrt(var + self.epsilon) * scale + bias
+        return jnp.where(mask[:, None], y, 0).astype(x.dtype)
+
+
+class ConvBNReLU(nn.Module):
+    features: int
+    kind: str = "sub"     # "sub" (3x3x3 at `level`), "down" (level -> level+1), "up" (level+1 -> level)
+    relu: bool = True
+
+    @nn.compact
+    def __call__(self, x, batch, level: int, train: bool):
+        if self.kind == "sub":
+            i, o, k = kmap(batch, "sub", level)
+            out_level, kv = level, 27
+        elif self.kind == "down":
+            i, o, k = kmap(batch, "down", level)
+            out_level, kv = level + 1, 8
+        elif self.kind == "up":  # transposed conv reuses the strided map, reversed
+            o, i, k = kmap(batch, "down", level)
+            out_level, kv = level, 8
+        else:
+            raise ValueError(self.kind)
+        mask = batch[f"vmask{out_level}"]
+        y = SparseConv(self.features, kv)(x, i, o, k, mask.shape[0])
+        y = MaskedBatchNorm()(y, mask, not train)
+        return nn.relu(y) if self.relu else y
+
+
+class BasicBlock(nn.Module):
+    """Residual block of two 3x3x3 submanifold convs (MinkowskiEngine's BasicBlock)."""
+
+    features: int
+
+    @nn.compact
+    def __call__(self, x, batch, level: int, train: bool):
+        mask = batch[f"vmask{level}"]
+        y = ConvBNReLU(self.features)(x, batch, level, train)
+        y = ConvBNReLU(self.features, relu=False)(y, batch, level, train)
+        if x.shape[-1] != self.features:  # 1x1 projection shortcut
+            x = nn.Dense(self.features, use_bias=False)(x)
+            x = MaskedBatchNorm()(x, mask, not train)
+        return nn.relu(y + x)

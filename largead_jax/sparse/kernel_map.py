@@ -1,0 +1,113 @@
+"""Kernel maps from a hash grid (host, numpy int64 keys, sort + searchsorted).
+
+A kernel map lists the (input row, output row) pairs of a convolution, grouped by kernel
+offset, in blocks of `block` pairs that share one offset. The conv (ops.py) then does, per
+block, one gather, one small matmul with that offset's weight, and one scatter-add: a grouped
+GEMM over the real pairs only (a surface-like scan has ~8 of 27 neighbours), with no loop
+over offsets in the traced program, so compile time does not grow with the kernel size.
+
+Padding pairs point at input row `n_in` (a zero row the conv appends) and output row `n_out`
+(a dump row it drops), so they read zeros and write nowhere.
+
+Maps are built once per batch on the host, inside the loader's prefetch thread: numpy has int64
+keys and `np.unique`, and the build overlaps the previous train step (see bench_sparse_conv.py
+for its cost next to the conv's).
+"""
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+
+from .voxelize import pack
+
+OFFSETS_3 = np.array(list(itertools.product((-1, 0, 1), repeat=3)), np.int64)   # 27, centre = 13
+OFFSETS_2 = np.array(list(itertools.product((0, 1), repeat=3)), np.int64)       # 8 (stride-2 cells)
+
+
+@dataclasses.dataclass
+class KernelMap:
+    in_idx: np.ndarray    # (nb, block) int32
+    out_idx: np.ndarray   # (nb, block) int32
+    offset: np.ndarray    # (nb,) int32 kernel offset of each block, -1 for all-padding blocks
+    pairs: int            # real pairs (the rest is padding)
+
+    @property
+    def num_blocks(self) -> int:
+        return int(self.offset.shape[0])
+
+    def transpose(self) -> "KernelMap":
+        """The same pairs with input and output swapped (transposed conv from a strided map)."""
+        return KernelMap(self.out_idx, self.in_idx, self.offset, self.pairs)
+
+
+class CapacityError(ValueError):
+    """A batch needs more voxels / pairs / blocks than the capacity it was given."""
+
+
+def blocks_from_pairs(in_idx, out_idx, offset, num_offsets, block, n_in, n_out, num_blocks=None) -> KernelMap:
+    """Group pairs by offset into blocks of `block`, padded; optionally pad to `num_blocks`."""
+    order = np.lexsort((out_idx, offset))  # by offset, then output row (scatter locality)
+    in_idx, out_idx, offset = in_idx[order], out_idx[order], offset[order]
+    counts = np.bincount(offset, minlength=num_offsets)
+    nb_per = -(-counts // block)
+    total = int(nb_per.sum())
+    if num_blocks is None:
+        num_blocks = total
+    if total > num_blocks:
+        raise CapacityError(f"kernel map needs {total} blocks of {block} pairs, capacity is {num_blocks}")
+    bi = np.full((num_blocks, block), n_in, np.int32)
+    bo = np.full((num_blocks, block), n_out, np.int32)
+    boff = np.full(num_blocks, -1, np.int32)  # -1: an all-padding block the conv skips
+    start_blk = np.concatenate([[0], np.cumsum(nb_per)[:-1]])
+    start_pair = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    # position of each pair inside the flat (num_blocks * block) layout
+    rank = np.arange(len(offset)) - start_pair[offset]
+    flat = start_blk[offset] * block + rank
+    bi.reshape(-1)[flat] = in_idx
+    bo.reshape(-1)[flat] = out_idx
+    boff[:total] = np.repeat(np.arange(num_offsets), nb_per)
+    return KernelMap(bi, bo, boff, int(len(offset)))
+
+
+def submanifold_pairs(coords4: np.ndarray):
+    """(in, out, offset) pairs of a 3x3x3 submanifold conv on voxels `coords4` (V, 4)."""
+    c = np.asarray(coords4, np.int64) + np.array([0, 1, 1, 1])  # keep neighbour keys >= 0
+    keys = pack(c)
+    order = np.argsort(keys, kind="stable")
+    sk = keys[order]
+    nbr = np.repeat(c[:, None, :], 27, axis=1)
+    nbr[..., 1:] += OFFSETS_3[None]
+    nk = pack(nbr.reshape(-1, 4)).reshape(len(c), 27)
+    pos = np.minimum(np.searchsorted(sk, nk), len(sk) - 1)
+    found = sk[pos] == nk
+    out_row, k = np.nonzero(found)
+    return order[pos[out_row, k]], out_row, k
+
+
+def submanifold_map(coords4, block: int, num_blocks=None, n_in=None) -> KernelMap:
+    n = len(coords4) if n_in is None else n_in
+    i, o, k = submanifold_pairs(coords4)
+    return blocks_from_pairs(i, o, k, 27, block, n, n, num_blocks)
+
+
+def downsample(coords4: np.ndarray):
+    """Stride-2 coarsening: (coarse coords (V', 4), pairs (in, out, offset in 0..7))."""
+    c = np.asarray(coords4, np.int64)
+    coarse = c.copy()
+    coarse[:, 1:] //= 2
+    uniq, inv = np.unique(pack(coarse), return_inverse=True)
+    from .voxelize import unpack
+
+    off = c[:, 1:] - 2 * coarse[:, 1:]
+    k = off[:, 0] * 4 + off[:, 1] * 2 + off[:, 2]
+    return unpack(uniq), (np.arange(len(c)), inv.reshape(-1), k)
+
+
+def strided_map(coords4, block: int, num_blocks=None, n_in=None, n_out=None):
+    """(coarse coords, KernelMap of the kernel-2 stride-2 conv from coords4 to them)."""
+    coarse, (i, o, k) = downsample(coords4)
+    m = blocks_from_pairs(i, o, k, 8, block, len(coords4) if n_in is None else n_in,
+                          len(coarse) if n_out is None else n_out, num_blocks)
+    return coarse, m

@@ -1,0 +1,109 @@
+"""Sparse convolution and masked normalisation as pure JAX functions on padded arrays.
+
+Features are (capacity, C) arrays whose rows beyond the real voxels are padding; a (capacity,)
+bool mask tells which rows are real. Kernel maps come from kernel_map.py as device arrays.
+
+Why a scan over blocks: on CPU a 300k x 64 gather -> matmul -> scatter done as three whole-array
+ops streams every intermediate through main memory and runs the matmul at a third of its cached
+rate (measured: 39 ms for 297k x 64 @ 64 x 64, 1.3 ms for 30k rows). One block per scan step
+keeps the gathered rows in cache between the gather, the matmul and the scatter-add. The
+backward pass is written by hand (custom_vjp) so that it recomputes the gathers block by block
+instead of storing them, and shares the gathered output gradient between dx and dW.
+"""
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+
+def _pad_row(a):
+    return jnp.concatenate([a, jnp.zeros((1, a.shape[1]), a.dtype)], axis=0)
+
+
+def _conv_fwd_impl(x, weight, in_idx, out_idx, offset, num_out, unroll):
+    cout = weight.shape[-1]
+    xz = _pad_row(x)
+
+    def step(acc, blk):
+        bi, bo, bk = blk
+
+        def add(acc):
+            return acc.at[bo].add(xz[bi] @ weight[bk], mode="drop")  # (B, Cout) block product
+
+        return jax.lax.cond(bk >= 0, add, lambda a: a, acc), None  # padding blocks cost nothing
+
+    acc, _ = jax.lax.scan(step, jnp.zeros((num_out + 1, cout), x.dtype), (in_idx, out_idx, offset), unroll=unroll)
+    return acc[:num_out]
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(5, 6))
+def _conv(x, weight, in_idx, out_idx, offset, num_out, unroll):
+    return _conv_fwd_impl(x, weight, in_idx, out_idx, offset, num_out, unroll)
+
+
+def _conv_fwd(x, weight, in_idx, out_idx, offset, num_out, unroll):
+    return _conv_fwd_impl(x, weight, in_idx, out_idx, offset, num_out, unroll), (x, weight, in_idx, out_idx, offset)
+
+
+def _conv_bwd(num_out, unroll, res, dy):
+    x, weight, in_idx, out_idx, offset = res
+    n_in, cin = x.shape
+    xz, dyz = _pad_row(x), _pad_row(dy)
+
+    def step(carry, blk):
+        bi, bo, bk = blk
+
+        def add(carry):
+            dx, dw = carry
+            gdy = dyz[jnp.minimum(bo, num_out)]                   # padding reads the zero row
+            return dx.at[bi].add(gdy @ weight[bk].T, mode="drop"), dw.at[bk].add(xz[bi].T @ gdy)
+
+        return jax.lax.cond(bk >= 0, add, lambda c: c, carry), None
+
+    init = (jnp.zeros((n_in + 1, cin), x.dtype), jnp.zeros_like(weight))
+    (dx, dw), _ = jax.lax.scan(step, init, (in_idx, out_idx, offset), unroll=unroll)
+    return dx[:n_in], dw, None, None, None
+
+
+_conv.defvjp(_conv_fwd, _conv_bwd)
+
+
+def sparse_conv(x: jax.Array, weight: jax.Array, in_idx: jax.Array, out_idx: jax.Array, offset: jax.Array,
+                num_out: int, unroll: int = 1) -> jax.Array:
+    """Grouped gather-matmul-scatter over a blocked kernel map.
+
+    x: (n_in, Cin); weight: (K, Cin, Cout); in_idx/out_idx: (nb, B) int32; offset: (nb,) int32.
+    Returns (num_out, Cout): out[o] = sum over pairs (i, o, k) of x[i] @ weight[k].
+    Padding pairs read the appended zero row n_in and write the dropped row num_out.
+    """
+    return _conv(x, weight, in_idx, out_idx, offset, int(num_out), int(unroll))
+
+
+def sparse_conv_reference(x, weight, in_idx, out_idx, offset, num_out):
+    """The same conv as three whole-array ops (gather, batched matmul, segment sum): the
+    straightforward formulation, kept to test and benchmark the blocked one against."""
+    g = jnp.take(_pad_row(x), in_idx, axis=0)
+    w = jnp.where((offset >= 0)[:, None, None], jnp.take(weight, jnp.maximum(offset, 0), axis=0), 0)
+    y = jnp.einsum("nbc,ncd->nbd", g, w)
+    out = jax.ops.segment_sum(y.reshape(-1, y.shape[-1]), out_idx.reshape(-1), num_segments=num_out + 1)
+    return out[:num_out]
+
+
+def masked_moments(x: jax.Array, mask: jax.Array):
+    """Mean and (biased) variance over the rows where mask is True."""
+    m = mask.astype(x.dtype)[:, None]
+    n = jnp.maximum(m.sum(), 1.0)
+    mean = (x * m).sum(0) / n
+    var = (((x - mean) * m) ** 2).sum(0) / n
+    return mean, var
+
+
+def segment_mean_rows(values: jax.Array, ids: jax.Array, num: int) -> jax.Array:
+    """Mean of `values` rows per id in [0, num); ids outside that range are ignored."""
+    ok = (ids >= 0) & (ids < num)
+    safe = jnp.where(ok, ids, num)
+    s = jax.ops.segment_sum(jnp.where(ok[:, None], values, 0), safe, num_segments=num + 1)[:num]
+    c = jax.ops.segment_sum(ok.astype(values.dtype), safe, num_segments=num + 1)[:num]
+    return s / jnp.maximum(c, 1.0)[:, None]

@@ -1,0 +1,235 @@
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from largead_jax.models.minkunet import MinkUNet
+from largead_jax.models.sparse_layers import MaskedBatchNorm
+from largead_jax.sparse.batch import CapacityError, build_batch
+from largead_jax.sparse.kernel_map import OFFSETS_2, OFFSETS_3, blocks_from_pairs, strided_map, submanifold_map
+from largead_jax.sparse.ops import sparse_conv, sparse_conv_reference
+from largead_jax.sparse.voxelize import grid_coords, pack, unique_voxels, unpack
+
+G = 8  # dense grid side
+
+
+def _random_sparse(rng, n_batch=1, occupancy=0.3):
+    coords = []
+    for b in range(n_batch):
+        occ = np.argwhere(rng.random((G, G, G)) < occupancy)
+        coords.append(np.concatenate([np.full((len(occ), 1), b), occ], 1))
+    return np.concatenate(coords).astype(np.int64)
+
+
+def _dense(coords, feats, n_batch):
+    d = np.zeros((n_batch, G, G, G, feats.shape[1]), np.float32)
+    d[coords[:, 0], coords[:, 1], coords[:, 2], coords[:, 3]] = feats
+    return jnp.asarray(d)
+
+
+def _kernel(W, offsets, base):
+    """Dense (kx, ky, kz, Cin, Cout) kernel with kernel[off + base] = W[k]."""
+    size = int(offsets.max() - offsets.min() + 1)
+    k = jnp.zeros((size,) * 3 + tuple(W.shape[1:]), jnp.float32)
+    for i, off in enumerate(offsets):
+        k = k.at[tuple(off + base)].set(W[i])
+    return k
+
+
+DN = ("NXYZC", "XYZIO", "NXYZC")
+
+
+def _sub_dense(d, W):
+    return jax.lax.conv_general_dilated(d, _kernel(W, OFFSETS_3, 1), (1, 1, 1), "SAME", dimension_numbers=DN)
+
+
+def _maps(km):
+    return jnp.asarray(km.in_idx), jnp.asarray(km.out_idx), jnp.asarray(km.offset)
+
+
+def test_keys_roundtrip_and_range():
+    c = np.array([[0, 0, 0, 0], [3, 32767, 5, 9], [4095, 1, 2, 3]])
+    np.testing.assert_array_equal(unpack(pack(c)), c)
+    with pytest.raises(ValueError, match="key range"):
+        pack(np.array([[0, 40000, 0, 0]]))
+
+
+def test_submanifold_pairs_match_brute_force():
+    rng = np.random.default_rng(0)
+    c = _random_sparse(rng, 2)
+    km = submanifold_map(c, block=16)
+    pairs = {(int(i), int(o), int(k)) for i, o, k in zip(km.in_idx.ravel(), km.out_idx.ravel(),
+                                                          np.repeat(km.offset, 16)) if i < len(c)}
+    where = {tuple(v): n for n, v in enumerate(c.tolist())}
+    expect = set()
+    for o, co in enumerate(c.tolist()):
+        for k, off in enumerate(OFFSETS_3.tolist()):
+            nb = (co[0], co[1] + off[0], co[2] + off[1], co[3] + off[2])
+            if nb in where:
+                expect.add((where[nb], o, k))
+    assert pairs == expect and km.pairs == len(expect)
+    # every block holds one offset; padding points at the zero row / dump row
+    pad = km.in_idx == len(c)
+    assert (km.out_idx[pad] == len(c)).all()
+
+
+@pytest.mark.parametrize("block", [4, 16, 64])
+def test_submanifold_conv_equals_dense_conv_values_and_grads(block):
+    rng = np.random.default_rng(1)
+    c = _random_sparse(rng, 2)
+    x = rng.normal(size=(len(c), 5)).astype(np.float32)
+    W = rng.normal(size=(27, 5, 3)).astype(np.float32)
+    R = rng.normal(size=(len(c), 3)).astype(np.float32)
+    km = submanifold_map(c, block=block)
+    i, o, k = _maps(km)
+
+    def sparse_loss(x, W):
+        return (sparse_conv(x, W, i, o, k, len(c)) * R).sum()
+
+    def dense_loss(x, W):
+        out = _sub_dense(_dense_j(c, x, 2), W)
+        return (out[c[:, 0], c[:, 1], c[:, 2], c[:, 3]] * R).sum()
+
+    out = sparse_conv(jnp.asarray(x), jnp.asarray(W), i, o, k, len(c))
+    ref = _sub_dense(_dense(c, x, 2), jnp.asarray(W))[c[:, 0], c[:, 1], c[:, 2], c[:, 3]]
+    np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(sparse_conv_reference(jnp.asarray(x), jnp.asarray(W), i, o, k, len(c)), ref,
+                               rtol=1e-4, atol=1e-4)
+    gs = jax.grad(sparse_loss, argnums=(0, 1))(jnp.asarray(x), jnp.asarray(W))
+    gd = jax.grad(dense_loss, argnums=(0, 1))(jnp.asarray(x), jnp.asarray(W))
+    for a, b in zip(gs, gd):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def _dense_j(coords, x, n_batch):
+    d = jnp.zeros((n_batch, G, G, G, x.shape[1]), x.dtype)
+    return d.at[coords[:, 0], coords[:, 1], coords[:, 2], coords[:, 3]].set(x)
+
+
+def test_strided_and_transposed_conv_equal_dense_convs():
+    rng = np.random.default_rng(2)
+    c = _random_sparse(rng, 1, 0.4)
+    x = rng.normal(size=(len(c), 4)).astype(np.float32)
+    W = rng.normal(size=(8, 4, 6)).astype(np.float32)
+    coarse, km = strided_map(c, block=8)
+    out = sparse_conv(jnp.asarray(x), jnp.asarray(W), *_maps(km), len(coarse))
+    dense = jax.lax.conv_general_dilated(_dense(c, x, 1), _kernel(W, OFFSETS_2, 0), (2, 2, 2), "VALID",
+                                         dimension_numbers=DN)
+    np.testing.assert_allclose(out, dense[coarse[:, 0], coarse[:, 1], coarse[:, 2], coarse[:, 3]], rtol=1e-4, atol=1e-4)
+    # transposed: coarse features back to the fine voxels through the same map, reversed
+    xc = rng.normal(size=(len(coarse), 6)).astype(np.float32)
+    Wt = rng.normal(size=(8, 6, 3)).astype(np.float32)
+    up = sparse_conv(jnp.asarray(xc), jnp.asarray(Wt), *_maps(km.transpose()), len(c))
+    dc = np.zeros((1, G // 2, G // 2, G // 2, 6), np.float32)
+    dc[0, coarse[:, 1], coarse[:, 2], coarse[:, 3]] = xc
+    flipped = _kernel(Wt[::-1], OFFSETS_2, 0)  # transposed conv = dilated input, flipped kernel
+    dense_up = jax.lax.conv_general_dilated(jnp.asarray(dc), flipped, (1, 1, 1), [(1, 1)] * 3, lhs_dilation=(2, 2, 2),
+                                            dimension_numbers=DN)
+    np.testing.assert_allclose(up, dense_up[0, c[:, 1], c[:, 2], c[:, 3]], rtol=1e-4, atol=1e-4)
+
+
+def test_output_does_not_depend_on_voxel_order_and_padding_is_inert():
+    rng = np.random.default_rng(3)
+    c = _random_sparse(rng, 1)
+    n = len(c)
+    x = rng.normal(size=(n, 4)).astype(np.float32)
+    W = jnp.asarray(rng.normal(size=(27, 4, 4)).astype(np.float32))
+    base = sparse_conv(jnp.asarray(x), W, *_maps(submanifold_map(c, 8)), n)
+    perm = rng.permutation(n)
+    permuted = sparse_conv(jnp.asarray(x[perm]), W, *_maps(submanifold_map(c[perm], 8)), n)
+    np.testing.assert_allclose(permuted, base[perm], rtol=1e-5, atol=1e-5)
+    # padded capacity: garbage in padding rows changes no valid output; padding outputs stay zero
+    cap = n + 13
+    xp = np.concatenate([x, rng.normal(size=(13, 4)).astype(np.float32) * 100])
+    km = submanifold_map(c, 8, num_blocks=submanifold_map(c, 8).num_blocks + 5, n_in=cap)
+    out = sparse_conv(jnp.asarray(xp), W, *_maps(km), cap)
+    np.testing.assert_allclose(out[:n], base, rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(out[n:]).max()) == 0.0
+
+
+def test_masked_batchnorm_matches_numpy_over_valid_rows():
+    rng = np.random.default_rng(4)
+    x = rng.normal(size=(20, 3)).astype(np.float32) * 3 + 1
+    x[15:] = 1e3  # padding rows must not leak into the statistics
+    mask = np.arange(20) < 15
+    bn = MaskedBatchNorm()
+    v = bn.init(jax.random.key(0), jnp.asarray(x), jnp.asarray(mask), False)
+    y, upd = bn.apply(v, jnp.asarray(x), jnp.asarray(mask), False, mutable=["batch_stats"])
+    mu, var = x[:15].mean(0), x[:15].var(0)
+    np.testing.assert_allclose(y[:15], (x[:15] - mu) / np.sqrt(var + 1e-5), rtol=1e-4, atol=1e-4)
+    assert float(jnp.abs(y[15:]).max()) == 0.0
+    np.testing.assert_allclose(upd["batch_stats"]["mean"], 0.1 * mu, rtol=1e-5)
+    np.testing.assert_allclose(upd["batch_stats"]["var"], 0.9 + 0.1 * var, rtol=1e-5)
+
+
+def _scan(rng, n):
+    """A small surface-like scan: points on a wavy ground and a wall."""
+    xy = rng.uniform(-6, 6, size=(n, 2))
+    z = 0.2 * np.sin(xy[:, 0]) - 1.5
+    wall = rng.random(n) < 0.3
+    z = np.where(wall, rng.uniform(-1.5, 1.0, n), z)
+    xy[wall, 0] = 5.0
+    return np.concatenate([xy, z[:, None]], 1).astype(np.float32)
+
+
+def test_voxelisation_maps_points_to_their_voxel():
+    rng = np.random.default_rng(5)
+    pts = _scan(rng, 500)
+    coords = grid_coords(pts, "cartesian", 0.25)
+    vox, inv = unique_voxels(coords)
+    np.testing.assert_array_equal(vox[inv], coords)
+    assert len(np.unique(pack(np.concatenate([np.zeros((len(vox), 1), np.int64), vox], 1)))) == len(vox)
+    cyl = grid_coords(pts, "cylindrical", (0.1, 1.0, 0.1))
+    rho = np.hypot(pts[:, 0], pts[:, 1])
+    np.testing.assert_array_equal(cyl[:, 0], np.floor(rho / 0.1).astype(int) - np.floor(rho / 0.1).astype(int).min())
+
+
+def test_bucket_capacities_hold_the_batch_and_never_truncate():
+    rng = np.random.default_rng(6)
+    sb = build_batch([_scan(rng, 3000), _scan(rng, 2000)], levels=4, grid="cartesian", voxel_size=0.2)
+    assert sb.point_mask.sum() == 5000 and sb.num_points == [3000, 2000]
+    assert all(m.sum() == n for m, n in zip(sb.voxel_mask, sb.num_voxels))
+    assert all(km.pairs <= km.in_idx.size for km in sb.sub + sb.down)
+    with pytest.raises(CapacityError, match="largest bucket"):
+        build_batch([_scan(rng, 3000)], levels=4, grid="cartesian", voxel_size=0.2, buckets=(64,))
+
+
+def _run_unet(sbs, feats_list, variables=None):
+    m = MinkUNet("minkunet18", width=0.25)
+    outs = []
+    for sb, feats in zip(sbs, feats_list):
+        b = {k: jnp.asarray(v) for k, v in sb.as_dict().items()}
+        f = np.zeros((sb.capacity.points, feats.shape[1]), np.float32)
+        f[: len(feats)] = feats
+        if variables is None:
+            variables = jax.jit(lambda f, b: m.init(jax.random.key(0), f, b, train=True))(jnp.asarray(f), b)
+        apply = jax.jit(lambda v, f, b: m.apply(v, f, b, train=False))
+        outs.append(np.asarray(apply(variables, jnp.asarray(f), b))[: len(feats)])
+    return outs, variables
+
+
+def test_minkunet_batch_of_two_equals_one_by_one():
+    rng = np.random.default_rng(7)
+    a, b = _scan(rng, 1500), _scan(rng, 1200)
+    fa, fb = rng.random((1500, 2)).astype(np.float32), rng.random((1200, 2)).astype(np.float32)
+    kw = dict(levels=5, grid="cartesian", voxel_size=0.1)
+    (both,), variables = _run_unet([build_batch([a, b], **kw)], [np.concatenate([fa, fb])])
+    (oa, ob), _ = _run_unet([build_batch([a], **kw), build_batch([b], **kw)], [fa, fb], variables)
+    assert both.shape == (2700, MinkUNet("minkunet18", width=0.25).out_channels)
+    np.testing.assert_allclose(both[:1500], oa, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(both[1500:], ob, rtol=1e-4, atol=1e-5)
+
+
+def test_minkunet34_runs_and_has_the_res16unet34c_plan():
+    rng = np.random.default_rng(8)
+    sb = build_batch([_scan(rng, 800)], levels=5, grid="cartesian", voxel_size=0.2)
+    b = {k: jnp.asarray(v) for k, v in sb.as_dict().items()}
+    m = MinkUNet("minkunet34", width=1.0)
+    f = jnp.ones((sb.capacity.points, 1))
+    shapes = jax.eval_shape(lambda: m.init(jax.random.key(0), f, b, train=True))
+    blocks = [k for k in shapes["params"] if k.startswith("BasicBlock")]
+    assert len(blocks) == 2 + 3 + 4 + 6 + 2 + 2 + 2 + 2
+    out = jax.eval_shape(lambda v: m.apply(v, f, b, train=False), shapes)
+    assert out.shape == (sb.capacity.points, 96)
