@@ -233,3 +233,16 @@ def test_minkunet34_runs_and_has_the_res16unet34c_plan():
     assert len(blocks) == 2 + 3 + 4 + 6 + 2 + 2 + 2 + 2
     out = jax.eval_shape(lambda v: m.apply(v, f, b, train=False), shapes)
     assert out.shape == (sb.capacity.points, 96)
+
+
+def test_centre_offset_done_densely_equals_full_map():
+    rng = np.random.default_rng(9)
+    c = _random_sparse(rng, 1)
+    n = len(c)
+    x = jnp.asarray(rng.normal(size=(n, 4)).astype(np.float32))
+    W = jnp.asarray(rng.normal(size=(27, 4, 5)).astype(np.float32))
+    full = sparse_conv(x, W, *_maps(submanifold_map(c, 8)), n)
+    split = sparse_conv(x, W, *_maps(submanifold_map(c, 8, with_centre=False)), n, centre_mask=jnp.ones(n, bool))
+    np.testing.assert_allclose(split, full, rtol=1e-5, atol=1e-5)
+    dense = _sub_dense(_dense(c, np.asarray(x), 1), W)[c[:, 0], c[:, 1], c[:, 2], c[:, 3]]
+    np.testing.assert_allclose(split, dense, rtol=1e-4, atol=1e-4)

@@ -30,11 +30,11 @@ class SparseConv(nn.Module):
     kernel_volume: int = 27
 
     @nn.compact
-    def __call__(self, x, in_idx, out_idx, offset, num_out: int):
+    def __call__(self, x, in_idx, out_idx, offset, num_out: int, centre_mask=None):
         cin = x.shape[-1]
         std = math.sqrt(2.0 / (self.kernel_volume * cin))  # He init over the true fan-in
         w = self.param("kernel", lambda k, s: std * jax.random.normal(k, s), (self.kernel_volume, cin, self.features))
-        return sparse_conv(x, w.astype(x.dtype), in_idx, out_idx, offset, num_out)
+        return sparse_conv(x, w.astype(x.dtype), in_idx, out_idx, offset, num_out, centre_mask=centre_mask)
 
 
 class MaskedBatchNorm(nn.Module):
@@ -84,7 +84,8 @@ class ConvBNReLU(nn.Module):
         else:
             raise ValueError(self.kind)
         mask = batch[f"vmask{out_level}"]
-        y = SparseConv(self.features, kv)(x, i, o, k, mask.shape[0])
+        centre = mask if self.kind == "sub" else None  # batch maps leave the centre to a dense matmul
+        y = SparseConv(self.features, kv)(x, i, o, k, mask.shape[0], centre)
         y = MaskedBatchNorm()(y, mask, not train)
         return nn.relu(y) if self.relu else y
 

@@ -12,7 +12,7 @@ import dataclasses
 
 import numpy as np
 
-from .kernel_map import CapacityError, KernelMap, blocks_from_pairs, downsample, submanifold_pairs
+from .kernel_map import CENTRE, CapacityError, KernelMap, blocks_from_pairs, downsample, submanifold_pairs
 from .voxelize import grid_coords, unique_voxels
 
 DEFAULT_BUCKETS = (2048, 4096, 6144, 8192, 12288, 16384, 24576, 32768, 49152, 65536, 98304, 131072, 196608, 262144)
@@ -20,7 +20,7 @@ DEFAULT_BUCKETS = (2048, 4096, 6144, 8192, 12288, 16384, 24576, 32768, 49152, 65
 # the embedded scans (cylindrical 0.1 m): levels shrink 1.7-3x per stride and have 4.5-9.6 pairs
 # per voxel; these bounds leave headroom, and a batch beyond them moves up one bucket.
 LEVEL_RATIO = (1.0, 0.65, 0.35, 0.17, 0.09, 0.05)
-PAIRS_PER_VOXEL = (7, 8, 9, 10, 11, 12)
+PAIRS_PER_VOXEL = (6, 7, 8, 9, 10, 11)  # centre offset excluded (done densely)
 POINTS_PER_VOXEL = 3.0
 
 
@@ -61,7 +61,7 @@ class SparseBatch:
     capacity: Capacity
     coords: list              # per level (V_l, 4) int32 [batch, x, y, z], padded with -1
     voxel_mask: list          # per level (V_l,) bool
-    sub: list                 # per level KernelMap (3x3x3 submanifold)
+    sub: list                 # per level KernelMap (3x3x3 submanifold, centre offset excluded)
     down: list                # per transition l -> l+1 KernelMap (kernel 2, stride 2)
     point_voxel: np.ndarray   # (P,) int32 level-0 voxel of each point; padding -> V_0 (dropped)
     point_mask: np.ndarray    # (P,) bool
@@ -107,7 +107,11 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
         coarse, pairs = downsample(coords[-1])
         downs.append(pairs)
         coords.append(coarse)
-    subs = [submanifold_pairs(c) for c in coords]
+    subs = []
+    for c in coords:  # the centre offset is done densely by the conv (see submanifold_map)
+        i, o, k = submanifold_pairs(c)
+        keep = k != CENTRE
+        subs.append((i[keep], o[keep], k[keep]))
     npts = int(sum(len(p) for p in point_sets))
     nvox = [len(c) for c in coords]
     sub_counts = [np.bincount(k, minlength=27) for (_, _, k) in subs]

@@ -86,9 +86,18 @@ def submanifold_pairs(coords4: np.ndarray):
     return order[pos[out_row, k]], out_row, k
 
 
-def submanifold_map(coords4, block: int, num_blocks=None, n_in=None) -> KernelMap:
+CENTRE = 13
+
+
+def submanifold_map(coords4, block: int, num_blocks=None, n_in=None, with_centre: bool = True) -> KernelMap:
+    """with_centre=False leaves out the centre offset (every voxel with itself): the conv then
+    does that term as one dense matmul (`sparse_conv(..., centre_mask=...)`), which needs no
+    gather or scatter and saves a ninth of the pairs."""
     n = len(coords4) if n_in is None else n_in
     i, o, k = submanifold_pairs(coords4)
+    if not with_centre:
+        keep = k != CENTRE
+        i, o, k = i[keep], o[keep], k[keep]
     return blocks_from_pairs(i, o, k, 27, block, n, n, num_blocks)
 
 

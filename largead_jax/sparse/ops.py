@@ -18,6 +18,11 @@ import jax
 import jax.numpy as jnp
 
 
+# Kernel maps index rows 0..n (n = the appended zero / dump row) by construction, so the
+# gathers and scatters skip XLA's bounds handling.
+_IN_BOUNDS = "promise_in_bounds"
+
+
 def _pad_row(a):
     return jnp.concatenate([a, jnp.zeros((1, a.shape[1]), a.dtype)], axis=0)
 
@@ -30,7 +35,8 @@ def _conv_fwd_impl(x, weight, in_idx, out_idx, offset, num_out, unroll):
         bi, bo, bk = blk
 
         def add(acc):
-            return acc.at[bo].add(xz[bi] @ weight[bk], mode="drop")  # (B, Cout) block product
+            g = xz.at[bi].get(mode=_IN_BOUNDS)
+            return acc.at[bo].add(g @ weight[bk], mode=_IN_BOUNDS)  # (B, Cout) block product
 
         return jax.lax.cond(bk >= 0, add, lambda a: a, acc), None  # padding blocks cost nothing
 
@@ -57,8 +63,9 @@ def _conv_bwd(num_out, unroll, res, dy):
 
         def add(carry):
             dx, dw = carry
-            gdy = dyz[jnp.minimum(bo, num_out)]                   # padding reads the zero row
-            return dx.at[bi].add(gdy @ weight[bk].T, mode="drop"), dw.at[bk].add(xz[bi].T @ gdy)
+            gdy = dyz.at[bo].get(mode=_IN_BOUNDS)                 # padding reads the zero row
+            gx = xz.at[bi].get(mode=_IN_BOUNDS)
+            return dx.at[bi].add(gdy @ weight[bk].T, mode=_IN_BOUNDS), dw.at[bk].add(gx.T @ gdy)
 
         return jax.lax.cond(bk >= 0, add, lambda c: c, carry), None
 
@@ -71,14 +78,22 @@ _conv.defvjp(_conv_fwd, _conv_bwd)
 
 
 def sparse_conv(x: jax.Array, weight: jax.Array, in_idx: jax.Array, out_idx: jax.Array, offset: jax.Array,
-                num_out: int, unroll: int = 1) -> jax.Array:
+                num_out: int, unroll: int = 1, centre_mask: jax.Array | None = None) -> jax.Array:
     """Grouped gather-matmul-scatter over a blocked kernel map.
 
     x: (n_in, Cin); weight: (K, Cin, Cout); in_idx/out_idx: (nb, B) int32; offset: (nb,) int32.
     Returns (num_out, Cout): out[o] = sum over pairs (i, o, k) of x[i] @ weight[k].
     Padding pairs read the appended zero row n_in and write the dropped row num_out.
+    centre_mask: (n,) bool valid rows, for a submanifold map built without its centre offset
+    (kernel_map.submanifold_map(with_centre=False)): the centre term x @ weight[13] is then added
+    densely on the valid rows.
     """
-    return _conv(x, weight, in_idx, out_idx, offset, int(num_out), int(unroll))
+    out = _conv(x, weight, in_idx, out_idx, offset, int(num_out), int(unroll))
+    if centre_mask is not None:
+        if x.shape[0] != num_out or weight.shape[0] != 27:
+            raise ValueError("centre_mask is for 3x3x3 submanifold convs (same rows in and out)")
+        out = out + jnp.where(centre_mask[:, None], x @ weight[13], 0)
+    return out
 
 
 def sparse_conv_reference(x, weight, in_idx, out_idx, offset, num_out):

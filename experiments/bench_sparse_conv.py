@@ -1,0 +1,221 @@
+"""Sparse-conv speed, this project against a plain PyTorch gather-matmul-scatter, in one run.
+
+    python experiments/bench_sparse_conv.py [--reps 10] [--no-minkunet]
+
+Measures (medians over --reps, torch and JAX interleaved so machine noise hits both alike):
+- a submanifold 3x3x3 conv, 64 -> 64 channels, on a surface-like grid of ~30k voxels
+  (~9 of 27 neighbours), forward and forward+backward, JAX (blocked grouped GEMM) vs torch
+  (index_select / mm / index_add_ per offset over the same kernel map);
+- the same conv as three whole-array XLA ops (the straightforward JAX formulation);
+- a dense matmul's GFLOP/s and the conv's useful GFLOP/s (2 * pairs * Cin * Cout / time);
+- host kernel-map building time for that grid (numpy, done in the loader thread);
+- MinkUNet-34 forward+backward on a nuScenes-sized embedded scan (~30k points);
+- jit compilations over 20 scans of different sizes, against the number of buckets used.
+Last line: one JSON object. torch is optional (`pip install torch==2.13.0`); without it the torch
+fields are null.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from largead_jax.data import load_source
+from largead_jax.models.minkunet import MinkUNet
+from largead_jax.sparse.batch import build_batch
+from largead_jax.sparse.kernel_map import CENTRE, blocks_from_pairs, submanifold_pairs
+from largead_jax.sparse.ops import sparse_conv, sparse_conv_reference
+
+C = 64
+
+
+def surface_grid(n=175):
+    """A wavy height field, one voxel thick: ~30k voxels, ~9 neighbours each (a LiDAR surface)."""
+    xx, yy = np.meshgrid(np.arange(n), np.arange(n))
+    z = np.round(8 + 4 * np.sin(xx / 9.0) * np.cos(yy / 13.0)).astype(np.int64)
+    return np.stack([np.zeros(n * n, np.int64), xx.ravel(), yy.ravel(), z.ravel()], 1)
+
+
+def median_time(fn, reps):
+    fn()
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t)
+    return float(np.median(ts))
+
+
+def jax_timer(f, *args):
+    def run():
+        jax.block_until_ready(f(*args))
+    return run
+
+
+def torch_conv_fns(i, o, k, V):
+    import torch
+
+    torch.manual_seed(0)
+    maps = [(torch.from_numpy(i[k == q].copy()), torch.from_numpy(o[k == q].copy())) for q in range(27)]
+    x = torch.randn(V, C, requires_grad=True)
+    W = (torch.randn(27, C, C) * 0.05).requires_grad_()
+
+    def conv(x, W):
+        out = torch.zeros(V, C)
+        for q, (ii, oo) in enumerate(maps):
+            if len(ii):
+                out = out.index_add(0, oo, x.index_select(0, ii) @ W[q])
+        return out
+
+    def fwd():
+        with torch.no_grad():
+            conv(x, W)
+
+    def fwd_bwd():
+        x.grad = W.grad = None
+        (conv(x, W) ** 2).sum().backward()
+
+    return fwd, fwd_bwd, torch.get_num_threads()
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--reps", type=int, default=10)
+    p.add_argument("--no-minkunet", action="store_true")
+    p.add_argument("--max-block", type=int, default=2048)
+    a = p.parse_args()
+    res = {"device": str(jax.devices()[0]), "backend": jax.default_backend()}
+
+    coords = surface_grid()
+    V = len(coords)
+    t0 = time.perf_counter()
+    i, o, k = submanifold_pairs(coords)
+    nc = k != CENTRE  # the project's conv does the centre offset densely; torch does all 27
+    km = blocks_from_pairs(i[nc], o[nc], k[nc], 27, a.max_block, V, V)
+    res["host_kernel_map_ms"] = (time.perf_counter() - t0) * 1e3
+    pairs = len(i)
+    res.update(voxels=V, pairs=pairs, neighbours_per_voxel=pairs / V, block=a.max_block, blocks=km.num_blocks)
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=(V, C)).astype(np.float32))
+    W = jnp.asarray(rng.normal(size=(27, C, C)).astype(np.float32) * 0.05)
+    mi, mo, mk = (jnp.asarray(v) for v in (km.in_idx, km.out_idx, km.offset))
+    full = blocks_from_pairs(i, o, k, 27, a.max_block, V, V)
+    fi, fo, fk = (jnp.asarray(v) for v in (full.in_idx, full.out_idx, full.offset))
+    valid = jnp.ones(V, bool)
+    fwd = jax.jit(lambda x, W: sparse_conv(x, W, mi, mo, mk, V, centre_mask=valid))
+    fb = jax.jit(jax.grad(lambda x, W: (sparse_conv(x, W, mi, mo, mk, V, centre_mask=valid) ** 2).sum(),
+                          argnums=(0, 1)))
+    ref_fwd = jax.jit(lambda x, W: sparse_conv_reference(x, W, fi, fo, fk, V))
+    ref_fb = jax.jit(jax.grad(lambda x, W: (sparse_conv_reference(x, W, fi, fo, fk, V) ** 2).sum(), argnums=(0, 1)))
+    np.testing.assert_allclose(fwd(x, W), ref_fwd(x, W), rtol=1e-3, atol=1e-3)
+    A = jnp.asarray(rng.normal(size=(V, 1024)).astype(np.float32))
+    B = jnp.asarray(rng.normal(size=(1024, 1024)).astype(np.float32))
+    dense = jax.jit(lambda A, B: A @ B)
+
+    try:
+        t_fwd, t_fb, threads = torch_conv_fns(i, o, k, V)
+    except ImportError:
+        t_fwd = t_fb = None
+        threads = None
+    # interleave the peers rep by rep so that machine noise affects both alike
+    times = {n: [] for n in ("jax_fwd", "jax_fb", "xla3_fwd", "xla3_fb", "torch_fwd", "torch_fb", "dense")}
+    runs = {"jax_fwd": jax_timer(fwd, x, W), "jax_fb": jax_timer(fb, x, W), "xla3_fwd": jax_timer(ref_fwd, x, W),
+            "xla3_fb": jax_timer(ref_fb, x, W), "dense": jax_timer(dense, A, B)}
+    if t_fwd is not None:
+        runs.update(torch_fwd=t_fwd, torch_fb=t_fb)
+    for r in runs.values():
+        r()
+    for _ in range(a.reps):
+        for n, r in runs.items():
+            t = time.perf_counter()
+            r()
+            times[n].append(time.perf_counter() - t)
+    med = {n: float(np.median(v)) * 1e3 if v else None for n, v in times.items()}
+    flops = 2 * pairs * C * C
+    dense_gflops = 2 * V * 1024 * 1024 / (med["dense"] / 1e3) / 1e9
+    conv_gflops = flops / (med["jax_fwd"] / 1e3) / 1e9
+    res.update(jax_fwd_ms=med["jax_fwd"], jax_fwd_bwd_ms=med["jax_fb"], xla_whole_array_fwd_ms=med["xla3_fwd"],
+               xla_whole_array_fwd_bwd_ms=med["xla3_fb"], torch_fwd_ms=med["torch_fwd"],
+               torch_fwd_bwd_ms=med["torch_fb"], torch_threads=threads, dense_matmul_gflops=dense_gflops,
+               conv_fwd_useful_gflops=conv_gflops, roofline_fraction_fwd=conv_gflops / dense_gflops)
+    res["speedup_vs_torch_fwd"] = med["torch_fwd"] / med["jax_fwd"] if med["torch_fwd"] else None
+    res["speedup_vs_torch_fwd_bwd"] = med["torch_fb"] / med["jax_fb"] if med["torch_fb"] else None
+
+    print(f"submanifold 3x3x3 conv {C}->{C}, {V} voxels, {pairs} pairs ({pairs / V:.1f}/voxel), "
+          f"host map build {res['host_kernel_map_ms']:.0f} ms")
+    print(f"{'':<34}{'forward ms':>12}{'fwd+bwd ms':>12}")
+    print(f"{'torch gather-mm-scatter':<34}{_f(med['torch_fwd']):>12}{_f(med['torch_fb']):>12}")
+    print(f"{'jax, whole-array XLA ops':<34}{_f(med['xla3_fwd']):>12}{_f(med['xla3_fb']):>12}")
+    print(f"{'jax, blocked scan (this project)':<34}{_f(med['jax_fwd']):>12}{_f(med['jax_fb']):>12}")
+    print(f"dense matmul {dense_gflops:.1f} GFLOP/s; conv forward {conv_gflops:.1f} useful GFLOP/s "
+          f"= {100 * res['roofline_fraction_fwd']:.0f}% of it")
+
+    if not a.no_minkunet:
+        res.update(minkunet_and_compilations(a.reps, a.max_block))
+    print(json.dumps(res))
+
+
+def _f(v):
+    return "n/a" if v is None else f"{v:.1f}"
+
+
+def minkunet_and_compilations(reps, max_block):
+    out = {}
+    src = load_source("synthetic:nuscenes_like", num_scenes=4, frames_per_scene=5, cameras=False)
+    frame = src[0]
+    model = MinkUNet("minkunet34", 1.0)
+
+    def inputs(points, feats):
+        sb = build_batch([points], max_block=max_block)
+        f = np.zeros((sb.capacity.points, feats.shape[1]), np.float32)
+        f[: len(feats)] = feats
+        return sb, jnp.asarray(f), {k: jnp.asarray(v) for k, v in sb.as_dict().items()}
+
+    sb, f, b = inputs(frame.points, frame.features / np.array([255.0, 31.0], np.float32))
+    variables = jax.jit(lambda f, b: model.init(jax.random.key(0), f, b, train=True))(f, b)
+
+    def loss(params, stats, f, b):
+        y, upd = model.apply({"params": params, "batch_stats": stats}, f, b, train=True, mutable=["batch_stats"])
+        return (y ** 2).mean(), upd
+
+    step = jax.jit(jax.value_and_grad(loss, has_aux=True))
+    t = time.perf_counter()
+    compiled = step.lower(variables["params"], variables["batch_stats"], f, b).compile()
+    out["minkunet34_compile_s"] = time.perf_counter() - t
+    run = jax_timer(compiled, variables["params"], variables["batch_stats"], f, b)
+    out["minkunet34_fwd_bwd_ms"] = median_time(run, max(3, reps // 3)) * 1e3
+    out["minkunet34_points"] = frame.num_points
+    out["minkunet34_voxels"] = sb.num_voxels
+    print(f"MinkUNet-34 (full width) forward+backward on {frame.num_points} points: "
+          f"{out['minkunet34_fwd_bwd_ms']:.0f} ms (compile {out['minkunet34_compile_s']:.1f} s)")
+
+    # compilations over 20 scans of different sizes: random crops of the sequence's scans
+    small = MinkUNet("minkunet18", 0.25)
+    v_small = None
+    fwd = jax.jit(lambda v, f, b: small.apply(v, f, b, train=False))
+    rng = np.random.default_rng(0)
+    buckets = set()
+    sizes = []
+    for s in range(20):
+        fr = src[s]
+        keep = rng.random(fr.num_points) < rng.uniform(0.2, 1.0)
+        sb, f, b = inputs(fr.points[keep], fr.features[keep] / np.array([255.0, 31.0], np.float32))
+        if v_small is None:
+            v_small = jax.jit(lambda f, b: small.init(jax.random.key(0), f, b, train=True))(f, b)
+        jax.block_until_ready(fwd(v_small, f, b))
+        buckets.add(sb.capacity.bucket)
+        sizes.append(int(keep.sum()))
+    out["compilations"] = int(fwd._cache_size())
+    out["buckets"] = len(buckets)
+    out["scan_sizes"] = [min(sizes), max(sizes)]
+    print(f"20 scans of {min(sizes)}..{max(sizes)} points: {out['compilations']} compilations, "
+          f"{out['buckets']} buckets used")
+    return out
+
+
+if __name__ == "__main__":
+    main()
