@@ -1,0 +1,183 @@
+"""Read PyTorch checkpoint files (state dicts of tensors) into numpy, without torch.
+
+Both formats torch.save writes are read: the zip archive (torch >= 1.6) and the legacy
+sequence of pickles (older releases, e.g. the EfficientNet-Lite0 .pth shipped on PyPI). The
+unpickler admits only what a weights-only checkpoint may contain (tensors, ordered dicts,
+plain containers), like `torch.load(..., weights_only=True)`; anything else is refused with the
+file named. When torch is installed it is used instead, and the tests check both agree.
+"""
+from __future__ import annotations
+
+import collections
+import io
+import pickle
+import struct
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+_DTYPES = {
+    "FloatStorage": np.float32, "DoubleStorage": np.float64, "HalfStorage": np.float16,
+    "LongStorage": np.int64, "IntStorage": np.int32, "ShortStorage": np.int16, "CharStorage": np.int8,
+    "ByteStorage": np.uint8, "BoolStorage": np.bool_,
+}
+_LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
+
+
+class CheckpointError(ValueError):
+    pass
+
+
+class _StorageType:
+    def __init__(self, name):
+        if name == "BFloat16Storage":
+            import ml_dtypes
+
+            self.dtype = np.dtype(ml_dtypes.bfloat16)
+        elif name in _DTYPES:
+            self.dtype = np.dtype(_DTYPES[name])
+        else:
+            raise CheckpointError(f"unsupported storage type {name}")
+
+
+def _rebuild_tensor(storage, offset, size, stride, *unused):
+    if len(size) == 0:
+        return storage[offset].copy()
+    item = storage.itemsize
+    view = np.lib.stride_tricks.as_strided(storage[offset:], shape=tuple(size),
+                                           strides=tuple(s * item for s in stride))
+    return np.array(view)
+
+
+def _rebuild_parameter(data, requires_grad, backward_hooks, *unused):
+    return data
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, f, load_storage, path):
+        super().__init__(f)
+        self._load_storage = load_storage
+        self._path = path
+
+    def find_class(self, module, name):
+        if module == "collections" and name == "OrderedDict":
+            return collections.OrderedDict
+        if module == "torch._utils" and name == "_rebuild_tensor_v2":
+            return _rebuild_any
+        if module == "torch._utils" and name == "_rebuild_parameter":
+            return _rebuild_parameter
+        if module == "torch" and name.endswith("Storage"):
+            return _StorageType(name)
+        raise CheckpointError(f"{self._path}: refusing to unpickle {module}.{name} (not a weights-only checkpoint)")
+
+    def persistent_load(self, saved_id):
+        if not (isinstance(saved_id, tuple) and saved_id and saved_id[0] == "storage"):
+            raise CheckpointError(f"{self._path}: unexpected persistent id {saved_id!r}")
+        return self._load_storage(*saved_id[1:])
+
+
+def _load_zip(path: Path) -> dict:
+    with zipfile.ZipFile(path) as z:
+        names = z.namelist()
+        pkl = [n for n in names if n.endswith("/data.pkl") or n == "data.pkl"]
+        if not pkl:
+            raise CheckpointError(f"{path}: zip checkpoint without data.pkl")
+        prefix = pkl[0][: -len("data.pkl")]
+        cache = {}
+
+        def load_storage(stype, key, location, numel, *rest):
+            if key not in cache:
+                raw = z.read(f"{prefix}data/{key}")
+                cache[key] = np.frombuffer(raw, dtype=stype.dtype)
+            return cache[key]
+
+        return _Unpickler(io.BytesIO(z.read(pkl[0])), load_storage, path).load()
+
+
+def _load_legacy(path: Path) -> dict:
+    with open(path, "rb") as f:
+        if pickle.load(f) != _LEGACY_MAGIC:
+            raise CheckpointError(f"{path}: not a PyTorch checkpoint (bad magic number)")
+        pickle.load(f)  # protocol version
+        pickle.load(f)  # system info
+        storages = {}  # key -> (dtype, numel, views)
+
+        def load_storage(stype, key, location, numel, view_metadata):
+            if key not in storages:
+                storages[key] = {"dtype": stype.dtype, "numel": int(numel), "array": None}
+            holder = storages[key]
+            return _LazyStorage(holder)
+
+        result = _Unpickler(f, load_storage, path).load()
+        keys = pickle.load(f)
+        for key in keys:
+            (n,) = struct.unpack("<q", f.read(8))
+            h = storages[key]
+            raw = f.read(n * h["dtype"].itemsize)
+            if len(raw) != n * h["dtype"].itemsize:
+                raise CheckpointError(f"{path}: truncated (storage {key} has {len(raw)} of {n * h['dtype'].itemsize} bytes)")
+            h["array"] = np.frombuffer(raw, dtype=h["dtype"])
+    return _resolve(result)
+
+
+class _LazyStorage:
+    """Legacy files store the raw data after the pickle: tensors are built once it is read."""
+
+    def __init__(self, holder):
+        self.holder = holder
+
+
+class _Deferred:
+    def __init__(self, storage, offset, size, stride):
+        self.storage, self.offset, self.size, self.stride = storage, offset, size, stride
+
+
+def _rebuild_any(storage, offset, size, stride, *rest):
+    if isinstance(storage, _LazyStorage):
+        return _Deferred(storage, offset, tuple(size), tuple(stride))
+    return _rebuild_tensor(storage, offset, size, stride)
+
+
+def _resolve(obj):
+    if isinstance(obj, _Deferred):
+        return _rebuild_tensor(obj.storage.holder["array"], obj.offset, obj.size, obj.stride)
+    if isinstance(obj, dict):
+        return type(obj)((k, _resolve(v)) for k, v in obj.items())
+    if isinstance(obj, list):
+        return [_resolve(v) for v in obj]
+    return obj
+
+
+def load_state_dict(path, prefer_torch: bool = True) -> dict:
+    """{name: np.ndarray} from a PyTorch checkpoint file (a state dict, or a dict holding one
+    under 'state_dict' / 'model'). Uses torch.load(weights_only=True) when torch is installed."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint file not found")
+    sd = None
+    if prefer_torch:
+        try:
+            import torch
+        except ImportError:
+            torch = None
+        if torch is not None:
+            raw = torch.load(path, map_location="cpu", weights_only=True)
+            sd = {k: (v.float().numpy() if v.dtype == torch.bfloat16 else v.numpy()) if hasattr(v, "numpy") else v
+                  for k, v in _unwrap(raw).items()}
+    if sd is None:
+        try:
+            raw = _load_zip(path) if zipfile.is_zipfile(path) else _load_legacy(path)
+        except (pickle.UnpicklingError, EOFError, struct.error) as e:
+            raise CheckpointError(f"{path}: unreadable checkpoint ({e})") from None
+        sd = dict(_unwrap(raw))
+    return {k: np.asarray(v) for k, v in sd.items() if hasattr(v, "shape") or np.isscalar(v)}
+
+
+def _unwrap(raw):
+    if isinstance(raw, dict):
+        for key in ("state_dict", "model"):
+            if key in raw and isinstance(raw[key], dict):
+                return raw[key]
+        return raw
+    raise CheckpointError("checkpoint does not hold a state dict")

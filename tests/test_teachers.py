@@ -1,0 +1,70 @@
+import tempfile
+
+import cv2
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from skimage import data
+
+from largead_jax.models.efficientnet_lite import EfficientNetLite0, convert_state_dict, default_weights_path
+from largead_jax.models.torch_checkpoint import CheckpointError, load_state_dict
+
+torch = pytest.importorskip("torch")
+
+
+def test_checkpoint_reader_without_torch_matches_torch_load():
+    path = default_weights_path()  # legacy (non-zip) format
+    a, b = load_state_dict(path, prefer_torch=False), load_state_dict(path)
+    assert set(a) == set(b) and all(np.array_equal(a[k], b[k]) for k in a)
+    sd = {"w": torch.randn(3, 4).t(), "i": torch.arange(5), "h": torch.randn(2).half()}
+    with tempfile.NamedTemporaryFile(suffix=".pt") as f:
+        torch.save(sd, f.name)  # zip format, with a non-contiguous tensor
+        c = load_state_dict(f.name, prefer_torch=False)
+    for k in sd:
+        np.testing.assert_array_equal(c[k], sd[k].numpy())
+
+
+def test_checkpoint_reader_refuses_arbitrary_pickles(tmp_path):
+    import pickle
+
+    p = tmp_path / "evil.pt"
+    p.write_bytes(pickle.dumps({"x": np.ones(2)}))
+    with pytest.raises(CheckpointError, match="evil.pt"):
+        load_state_dict(p, prefer_torch=False)
+
+
+def test_efficientnet_lite0_equals_torch_with_random_weights():
+    from efficientnet_lite_pytorch import EfficientNet
+
+    torch.manual_seed(0)
+    tm = EfficientNet.from_name("efficientnet-lite0", image_size=(120, 200)).eval()
+    for mod in tm.modules():  # non-trivial batch-norm statistics
+        if isinstance(mod, torch.nn.BatchNorm2d):
+            mod.running_mean.uniform_(-0.5, 0.5)
+            mod.running_var.uniform_(0.5, 1.5)
+            mod.weight.data.uniform_(0.5, 1.5)
+            mod.bias.data.uniform_(-0.2, 0.2)
+    variables = convert_state_dict({k: v.numpy() for k, v in tm.state_dict().items()})
+    x = np.random.default_rng(0).uniform(0, 255, (2, 120, 200, 3)).astype(np.float32)
+    norm = (x - np.array([0.485, 0.456, 0.406]) * 255) / (np.array([0.229, 0.224, 0.225]) * 255)
+    with torch.no_grad():
+        ref = tm(torch.from_numpy(norm.astype(np.float32)).permute(0, 3, 1, 2)).numpy()
+        feats = tm.extract_features(torch.from_numpy(norm.astype(np.float32)).permute(0, 3, 1, 2)).numpy()
+    np.testing.assert_allclose(EfficientNetLite0().apply(variables, x, logits=True), ref, atol=1e-4)
+    np.testing.assert_allclose(EfficientNetLite0(endpoint="head").apply(variables, x),
+                               feats.transpose(0, 2, 3, 1), atol=1e-4)
+
+
+def test_efficientnet_lite0_real_weights_recognise_images():
+    variables = convert_state_dict(load_state_dict(default_weights_path(), prefer_torch=False))
+    m = EfficientNetLite0()
+    for image, cls in ((data.chelsea(), 285), (data.coffee(), 967)):  # Egyptian cat, espresso
+        x = cv2.resize(image, (224, 224), interpolation=cv2.INTER_AREA)[None]
+        assert int(jnp.argmax(m.apply(variables, x, logits=True))) == cls
+    f = m.apply(variables, np.zeros((1, 160, 288, 3), np.uint8))
+    assert f.shape == (1, 10, 18, 112)  # stage5: stride 16, 112 channels
+
+
+def test_converter_rejects_other_state_dicts():
+    with pytest.raises(ValueError, match="not EfficientNet-Lite0"):
+        convert_state_dict({"conv1.weight": np.zeros((1, 1, 1, 1))})
