@@ -17,4 +17,10 @@ def get_config(arg=None):
         kitti_like=synthetic_source("kitti_like", scenes, val, frames, share=1 / 3),
         waymo_like=synthetic_source("waymo_like", scenes, val, frames, share=1 / 3),
     )
+    if smoke:  # a few seconds of each stage
+        c.model.update(arch="minkunet18", width=0.25, buckets=(32768,))
+        c.pretrain.update(steps=6, batch_size=2, image_hw=(96, 160), cameras_per_scan=1, log_every=2,
+                          checkpoint_every=3, max_points_per_scan=20000)
+    else:
+        c.model.update(arch="minkunet34", width=0.5)
     return c

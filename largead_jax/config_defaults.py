@@ -23,4 +23,20 @@ def base_config() -> mlc.ConfigDict:
     c.data.superpixels = ("slic", "sam", "seem")
     c.data.slic = mlc.ConfigDict(dict(n_segments=150, compactness=6.0, sigma=3.0))  # SLidR's
     c.data.prepare_workers = 2
+
+    c.model = mlc.ConfigDict(dict(arch="minkunet34", width=1.0, embed_dim=64, in_features=("intensity",),
+                                  grid="cylindrical", voxel_size=(0.1, 1.0, 0.1), levels=5,
+                                  # level-0 voxel capacities a batch may take: one compile each
+                                  buckets=(16384, 32768, 65536, 131072)))
+    c.teacher = mlc.ConfigDict(dict(name="efficientnet_lite0", weights="default", endpoint="stage5"))
+    c.pretrain = mlc.ConfigDict(dict(
+        steps=200, batch_size=2, lr=1e-3, weight_decay=1e-4, warmup_frac=0.1, clip_norm=1.0,
+        temperature=0.07,                 # tau of every InfoNCE (SLidR / SuperFlow)
+        image_hw=(160, 288), cameras_per_scan=2, superpixels="sam", id_mode="per_image",
+        max_superpixels_per_image=256, mixing="mixed", misalignment_percent=0.0,
+        max_points_per_scan=0,            # > 0: random subsample per scan (counted in metrics)
+        augment=mlc.ConfigDict(dict(rotate=True, flip=True, scale=(0.95, 1.05))),
+        log_every=5, checkpoint_every=50, keep_checkpoints=2, prefetch=2))
+    # Eq. 12: each term's weight and switch (temporal / multi-source terms join with their issue)
+    c.loss = mlc.ConfigDict(dict(vfm=mlc.ConfigDict(dict(enabled=True, weight=1.0))))
     return c

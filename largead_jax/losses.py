@@ -72,7 +72,7 @@ def superpixel_loss(point_feats, point_ids, pixel_feats, pixel_ids, num_segments
 
 
 def _l2(x):
-    return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), 1e-8)
+    return x * jax.lax.rsqrt(jnp.maximum(jnp.sum(x * x, axis=-1, keepdims=True), 1e-12))  # finite grad at 0
 
 
 def _points_to_prototypes(point_feats, point_ids, protos, proto_valid, num_segments, temperature):

@@ -13,3 +13,40 @@ def nusc_frames():
 
     src = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=2, seed=3)
     return [src[0], src[1]]
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _compilation_cache(tmp_path_factory):
+    """Programs compiled by one test are reused by the next (tests build several identical steps)."""
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    yield
+
+
+def tiny_config(frames=3, steps=4):
+    """A seconds-sized pretraining config on one embedded source."""
+    import ml_collections as mlc
+
+    from largead_jax.config_defaults import base_config, synthetic_source
+
+    c = base_config()
+    c.data.sources = mlc.ConfigDict(dict(nusc=synthetic_source("nuscenes_like", 1, 1, frames)))
+    c.data.superpixels = ("sam", "seem")
+    c.data.prepare_workers = 1
+    c.model.update(arch="minkunet18", width=0.125, buckets=(16384,))
+    c.pretrain.update(steps=steps, batch_size=2, image_hw=(48, 80), cameras_per_scan=1, log_every=1,
+                      checkpoint_every=2, max_points_per_scan=3000, prefetch=1)
+    return c
+
+
+@pytest.fixture(scope="session")
+def tiny_prepared(tmp_path_factory):
+    from largead_jax.data.prepare import prepare
+
+    c = tiny_config()
+    root = tmp_path_factory.mktemp("tiny_data")
+    c.data.dataset_dir = str(root)
+    prepare(c, root, progress=False)
+    return c, root

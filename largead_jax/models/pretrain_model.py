@@ -1,0 +1,34 @@
+"""The pretraining network: MinkUNet backbone + point head, and the image head over the frozen
+teacher's features (Sec. 3.3).
+
+Point head H_wp: linear to D, L2-normalised. Image head H_wi: 1x1 conv to D, bilinear upsampling
+to the image resolution, L2-normalised.
+"""
+from __future__ import annotations
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from .minkunet import MinkUNet
+
+
+def l2_normalize(x, eps=1e-6):
+    """x / |x|, with a gradient that stays finite at x = 0 (padding rows are exactly zero)."""
+    sq = jnp.sum(x * x, axis=-1, keepdims=True)
+    return x * jax.lax.rsqrt(jnp.maximum(sq, eps * eps))
+
+
+class Pretrainer(nn.Module):
+    arch: str = "minkunet34"
+    width: float = 1.0
+    embed_dim: int = 64
+
+    @nn.compact
+    def __call__(self, point_feats, batch, teacher_feats, image_hw, train: bool):
+        f = MinkUNet(self.arch, self.width, name="backbone")(point_feats, batch, train)
+        points = l2_normalize(nn.Dense(self.embed_dim, name="point_head")(f))
+        t = nn.Dense(self.embed_dim, name="image_head")(teacher_feats)     # 1x1 conv
+        n = t.shape[0]
+        t = jax.image.resize(t, (n, image_hw[0], image_hw[1], self.embed_dim), "bilinear")
+        return points, l2_normalize(t)
