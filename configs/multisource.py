@@ -22,5 +22,6 @@ def get_config(arg=None):
         c.pretrain.update(steps=6, batch_size=2, image_hw=(96, 160), cameras_per_scan=1, log_every=2,
                           checkpoint_every=3, max_points_per_scan=20000)
     else:
-        c.model.update(arch="minkunet34", width=0.5)
+        c.model.update(arch="minkunet34", width=0.5, buckets=(32768, 65536))
+        c.pretrain.update(max_points_per_scan=30000)  # nuScenes-sized scans keep a CPU step ~1-2 s
     return c

@@ -35,8 +35,11 @@ def base_config() -> mlc.ConfigDict:
         image_hw=(160, 288), cameras_per_scan=2, superpixels="sam", id_mode="per_image",
         max_superpixels_per_image=256, mixing="mixed", misalignment_percent=0.0,
         max_points_per_scan=0,            # > 0: random subsample per scan (counted in metrics)
-        augment=mlc.ConfigDict(dict(rotate=True, flip=True, scale=(0.95, 1.05))),
+        num_shards=1, num_devices=0,      # data parallelism: shards of the batch over devices (0 = all)
+        augment=mlc.ConfigDict(dict(rotate=True, flip=True, scale=(0.95, 1.05), image_flip=True)),
         log_every=5, checkpoint_every=50, keep_checkpoints=2, prefetch=2))
+    # multi-host: one process per host; without an address jax reads SLURM / cluster variables
+    c.distributed = mlc.ConfigDict(dict(enabled=False, coordinator_address="", num_processes=1, process_id=0))
     # Eq. 12: each term's weight and switch (temporal / multi-source terms join with their issue)
     c.loss = mlc.ConfigDict(dict(vfm=mlc.ConfigDict(dict(enabled=True, weight=1.0))))
     return c

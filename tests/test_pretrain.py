@@ -26,14 +26,36 @@ def test_loader_batches_are_static_deterministic_and_pairs_stay_right(tiny_prepa
     other = ld.batch(4)
     assert {k: v.shape for k, v in a.items() if not k.startswith("_")} == \
         {k: v.shape for k, v in other.items() if not k.startswith("_")}
-    assert a["images"].shape == (2, 48, 80, 3) and a["pixel_sp"].shape == (2, 48, 80)
+    assert a["images"].shape == (1, 2, 48, 80, 3) and a["pixel_sp"].shape == (1, 2, 48, 80)  # (shards, ...)
     # point superpoint ids refer to superpixels of their own image slot
     S = ld.smax
     for slot in range(2):
-        pts = a["point_sp"][a["point_batch"] == slot]
+        pts = a["point_sp"][0][a["point_batch"][0] == slot]
         ok = pts[pts >= 0]
         assert ((ok // S) == slot).all()
-        assert set(np.unique(ok)) <= set(np.unique(a["pixel_sp"][slot]))
+        assert set(np.unique(ok)) <= set(np.unique(a["pixel_sp"][0, slot]))
+
+
+def test_image_flip_keeps_point_pixel_pairs(tiny_prepared):
+    """With flips on, every superpoint id still names a superpixel its point's pixel carries."""
+    c = _cfg(tiny_prepared, max_points_per_scan=0)  # cropping would draw other points
+    c.pretrain.augment.image_flip = True
+    ld = PretrainLoader(c, c.data.dataset_dir)
+    entry = ld.sources[0]
+    flips = 0
+    for seed in range(6):
+        rng = np.random.default_rng(seed)
+        pts, feats, point_ids, images, pix_ids, _, _ = ld._scan(entry, 0, 0, rng)
+        # recompute the unflipped assignment with the same draws: the ids must agree
+        c2 = _cfg(tiny_prepared, max_points_per_scan=0)
+        c2.pretrain.augment.image_flip = False
+        ld2 = PretrainLoader(c2, c2.data.dataset_dir)
+        _, _, ids2, _, pix2, _, _ = ld2._scan(ld2.sources[0], 0, 0, np.random.default_rng(seed))
+        np.testing.assert_array_equal(point_ids, ids2)  # same superpoints, flipped or not
+        flips += not np.array_equal(pix_ids, pix2)
+        if not np.array_equal(pix_ids, pix2):
+            np.testing.assert_array_equal(pix_ids[0], pix2[0][:, ::-1])
+    assert flips > 0
 
 
 def test_resized_intrinsics_keep_pixels_on_the_same_surface(tiny_prepared):
@@ -80,3 +102,43 @@ def test_unknown_feature_is_refused(tiny_prepared):
     c.model.in_features = ("elongation",)
     with pytest.raises(ValueError, match="elongation"):
         PretrainLoader(c, c.data.dataset_dir)
+
+
+def test_two_device_step_equals_one_device_step(tiny_prepared):
+    """The same global batch (2 shards) on a 1-device and a 2-device mesh gives the same step."""
+    from largead_jax.train.pretrain import Pretraining, device_batch
+
+    assert len(jax.devices()) >= 2, "conftest sets --xla_force_host_platform_device_count=2"
+    c = _cfg(tiny_prepared, num_shards=2)
+    batch = PretrainLoader(c, c.data.dataset_dir).batch(0)
+    outs = []
+    for devs in (jax.devices()[:1], jax.devices()[:2]):
+        run = Pretraining(c, devices=devs)
+        assert run.mesh.size == len(devs)
+        state = run.init_state(batch)
+        outs.append(jax.device_get(run.gradients(state, device_batch(batch))))
+    (g1, l1, s1), (g2, l2, s2) = outs
+    np.testing.assert_allclose(l1, l2, rtol=1e-5)
+    # gradients (what the optimizer consumes) and synchronised batch statistics agree; the
+    # parameters after AdamW would amplify float noise in gradients that are zero in theory
+    # (a conv weight feeding batch norm from a constant channel), so they are not compared
+    for x, y in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-6)
+    for x, y in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
+
+
+def test_synchronised_batchnorm_makes_shards_see_global_statistics(tiny_prepared):
+    """Two shards of one scan each give the same step as one shard holding both scans."""
+    from largead_jax.train.pretrain import Pretraining, device_batch
+
+    c1 = _cfg(tiny_prepared, num_shards=1)
+    c2 = _cfg(tiny_prepared, num_shards=2)
+    b1 = PretrainLoader(c1, c1.data.dataset_dir).batch(0)
+    b2 = PretrainLoader(c2, c2.data.dataset_dir).batch(0)
+    r1, r2 = Pretraining(c1, devices=jax.devices()[:1]), Pretraining(c2, devices=jax.devices()[:1])
+    s1, _ = r1.step_fn(r1.init_state(b1), device_batch(b1), r1.teacher_vars)
+    s2, _ = r2.step_fn(r2.init_state(b2), device_batch(b2), r2.teacher_vars)
+    # batch-norm running statistics depend only on the global batch's valid voxels
+    for x, y in zip(jax.tree_util.tree_leaves(s1["batch_stats"]), jax.tree_util.tree_leaves(s2["batch_stats"])):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)

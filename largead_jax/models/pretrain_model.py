@@ -23,10 +23,11 @@ class Pretrainer(nn.Module):
     arch: str = "minkunet34"
     width: float = 1.0
     embed_dim: int = 64
+    bn_axes: tuple = ()
 
     @nn.compact
     def __call__(self, point_feats, batch, teacher_feats, image_hw, train: bool):
-        f = MinkUNet(self.arch, self.width, name="backbone")(point_feats, batch, train)
+        f = MinkUNet(self.arch, self.width, self.bn_axes, name="backbone")(point_feats, batch, train)
         points = l2_normalize(nn.Dense(self.embed_dim, name="point_head")(f))
         t = nn.Dense(self.embed_dim, name="image_head")(teacher_feats)     # 1x1 conv
         n = t.shape[0]

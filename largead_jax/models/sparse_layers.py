@@ -46,6 +46,7 @@ class MaskedBatchNorm(nn.Module):
 
     momentum: float = 0.9
     epsilon: float = 1e-5
+    axis_names: tuple = ()  # shard axes whose rows share the statistics (synchronised BN)
 
     @nn.compact
     def __call__(self, x, mask, use_running_average: bool):
@@ -57,7 +58,7 @@ class MaskedBatchNorm(nn.Module):
         if use_running_average:
             mean, var = ra_mean.value, ra_var.value
         else:
-            mean, var = masked_moments(x.astype(jnp.float32), mask)
+            mean, var = masked_moments(x.astype(jnp.float32), mask, self.axis_names)
             if not self.is_initializing():
                 ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
                 ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var
@@ -69,6 +70,7 @@ class ConvBNReLU(nn.Module):
     features: int
     kind: str = "sub"     # "sub" (3x3x3 at `level`), "down" (level -> level+1), "up" (level+1 -> level)
     relu: bool = True
+    bn_axes: tuple = ()
 
     @nn.compact
     def __call__(self, x, batch, level: int, train: bool):
@@ -86,7 +88,7 @@ class ConvBNReLU(nn.Module):
         mask = batch[f"vmask{out_level}"]
         centre = mask if self.kind == "sub" else None  # batch maps leave the centre to a dense matmul
         y = SparseConv(self.features, kv)(x, i, o, k, mask.shape[0], centre)
-        y = MaskedBatchNorm()(y, mask, not train)
+        y = MaskedBatchNorm(axis_names=self.bn_axes)(y, mask, not train)
         return nn.relu(y) if self.relu else y
 
 
@@ -94,13 +96,14 @@ class BasicBlock(nn.Module):
     """Residual block of two 3x3x3 submanifold convs (MinkowskiEngine's BasicBlock)."""
 
     features: int
+    bn_axes: tuple = ()
 
     @nn.compact
     def __call__(self, x, batch, level: int, train: bool):
         mask = batch[f"vmask{level}"]
-        y = ConvBNReLU(self.features)(x, batch, level, train)
-        y = ConvBNReLU(self.features, relu=False)(y, batch, level, train)
+        y = ConvBNReLU(self.features, bn_axes=self.bn_axes)(x, batch, level, train)
+        y = ConvBNReLU(self.features, relu=False, bn_axes=self.bn_axes)(y, batch, level, train)
         if x.shape[-1] != self.features:  # 1x1 projection shortcut
             x = nn.Dense(self.features, use_bias=False)(x)
-            x = MaskedBatchNorm()(x, mask, not train)
+            x = MaskedBatchNorm(axis_names=self.bn_axes)(x, mask, not train)
         return nn.relu(y + x)

@@ -106,12 +106,17 @@ def sparse_conv_reference(x, weight, in_idx, out_idx, offset, num_out):
     return out[:num_out]
 
 
-def masked_moments(x: jax.Array, mask: jax.Array):
-    """Mean and (biased) variance over the rows where mask is True."""
+def masked_moments(x: jax.Array, mask: jax.Array, axis_names: tuple = ()):
+    """Mean and (biased) variance over the rows where mask is True.
+
+    axis_names: mapped axes (vmap / shard_map names) to reduce over as well, so that batch norm
+    sees the statistics of the global batch whatever its split over shards and devices.
+    """
     m = mask.astype(x.dtype)[:, None]
-    n = jnp.maximum(m.sum(), 1.0)
-    mean = (x * m).sum(0) / n
-    var = (((x - mean) * m) ** 2).sum(0) / n
+    red = (lambda v: jax.lax.psum(v, axis_names)) if axis_names else (lambda v: v)
+    n = jnp.maximum(red(m.sum()), 1.0)
+    mean = red((x * m).sum(0)) / n
+    var = red((((x - mean) * m) ** 2).sum(0)) / n
     return mean, var
 
 

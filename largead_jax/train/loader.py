@@ -92,7 +92,10 @@ class PretrainLoader:
         self.smax = int(pc.max_superpixels_per_image)
         self.cams = int(pc.cameras_per_scan)
         self.hw = tuple(pc.image_hw)
-        self.num_segments = int(pc.batch_size) * self.cams * self.smax
+        self.shards = int(pc.get("num_shards", 1))
+        if self.shards < 1 or int(pc.batch_size) % self.shards:
+            raise ValueError(f"batch_size {pc.batch_size} must split into num_shards {self.shards} equal shards")
+        self.num_segments = int(pc.batch_size) // self.shards * self.cams * self.smax  # per shard
 
     # ------------------------------------------------------------------ one scan
     def _scan(self, entry: SourceEntry, index: int, slot: int, rng):
@@ -125,8 +128,12 @@ class PretrainLoader:
                 dropped += len(np.unique(ids[over]))
                 ids = np.where(over, -1, ids)
             gids = np.where(ids >= 0, ids + base, -1)
-            images[c], pix_ids[c] = img, gids
             idx, pix, _, _ = project_points(frame.points, K, cams[ci].T_cam_lidar, self.hw)
+            if pc.augment.get("image_flip", False) and rng.random() < 0.5:
+                # mirror the image, its superpixels and the matched columns together
+                img, gids = img[:, ::-1], gids[:, ::-1]
+                pix = np.stack([pix[:, 0], W - 1 - pix[:, 1]], axis=1)
+            images[c], pix_ids[c] = img, gids
             sp = gids[pix[:, 0], pix[:, 1]]
             free = point_ids[idx] < 0
             point_ids[idx[free]] = sp[free]
@@ -143,6 +150,8 @@ class PretrainLoader:
 
     # ------------------------------------------------------------------ one batch
     def batch(self, step: int) -> dict:
+        """The global batch of `step`: config.pretrain.num_shards sub-batches stacked on axis 0
+        (one per data-parallel shard), each with the same static capacities."""
         pc = self.cfg
         rng = np.random.default_rng([self.seed, int(step), 11])
         B = int(pc.batch_size)
@@ -152,13 +161,29 @@ class PretrainLoader:
             src = [int(s) for s in rng.choice(len(self.sources), size=B, p=self.shares)]
         else:
             raise ValueError(f"unknown mixing {pc.mixing!r}: 'mixed' or 'per_batch'")
+        per = B // self.shards
         scans = []
         for b, s in enumerate(src):
             entry = self.sources[s]
-            scans.append(self._scan(entry, int(rng.integers(len(entry.data))), b, rng))
+            scans.append(self._scan(entry, int(rng.integers(len(entry.data))), b % per, rng))
+        groups = [scans[i * per:(i + 1) * per] for i in range(self.shards)]
         mc = self.model_cfg
-        sb = build_batch([s[0] for s in scans], levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size),
-                         buckets=tuple(mc.buckets))
+        buckets = tuple(mc.buckets)
+        kw = dict(levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size))
+        sbs = [build_batch([s[0] for s in g], buckets=buckets, **kw) for g in groups]
+        top = max(sb.capacity.bucket for sb in sbs)  # one capacity for every shard
+        sbs = [sb if sb.capacity.bucket == top else build_batch([s[0] for s in g], buckets=(top,), **kw)
+               for sb, g in zip(sbs, groups)]
+        parts = [self._assemble(sb, g) for sb, g in zip(sbs, groups)]
+        out = {k: np.stack([p[k] for p in parts]) for k in parts[0]}
+        out["source"] = np.array(src, np.int32).reshape(self.shards, per)
+        out["_stats"] = {"bucket": top, "points": sum(len(s[0]) for s in scans),
+                         "dropped_superpixels": sum(s[5] for s in scans), "cropped_points": sum(s[6] for s in scans),
+                         "sources": [self.sources[s].key for s in src]}
+        return out
+
+    def _assemble(self, sb, scans) -> dict:
+        mc = self.model_cfg
         P = sb.capacity.points
         n = sum(len(s[0]) for s in scans)
         feats = np.zeros((P, len(mc.in_features) + 1), np.float32)
@@ -168,11 +193,7 @@ class PretrainLoader:
         point_sp[:n] = np.concatenate([s[2] for s in scans])
         out = sb.as_dict()
         out.update(point_feats=feats, point_sp=point_sp, images=np.concatenate([s[3] for s in scans]),
-                   pixel_sp=np.concatenate([s[4] for s in scans]),
-                   source=np.array([s for s in src], np.int32))
-        out["_stats"] = {"bucket": sb.capacity.bucket, "points": n, "dropped_superpixels": sum(s[5] for s in scans),
-                         "cropped_points": sum(s[6] for s in scans),
-                         "sources": [self.sources[s].key for s in src]}
+                   pixel_sp=np.concatenate([s[4] for s in scans]))
         return out
 
     def prefetch(self, start_step: int, stop_step: int, depth: int = 2):

@@ -35,9 +35,36 @@ def make_optimizer(pc):
                        optax.adamw(sched, weight_decay=float(pc.weight_decay))), sched
 
 
-def device_batch(batch: dict) -> dict:
-    """The arrays the jit step reads (host-only entries start with '_')."""
-    return {k: v for k, v in batch.items() if not k.startswith("_")}
+def device_batch(batch: dict, mesh=None) -> dict:
+    """The arrays the jit step reads (host-only entries start with '_').
+
+    With several processes (jax.distributed), each contributes the shards of its own devices and
+    the global arrays are assembled with make_array_from_process_local_data."""
+    arrays = {k: v for k, v in batch.items() if not k.startswith("_")}
+    if mesh is None or jax.process_count() == 1:
+        return arrays
+    sharding = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec("data"))
+    n_local = sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
+    first = sorted(i for i, d in enumerate(mesh.devices.flat) if d.process_index == jax.process_index())[0]
+
+    def local(a):
+        per = a.shape[0] // mesh.size
+        return a[first * per:(first + n_local) * per]
+
+    return {k: jax.make_array_from_process_local_data(sharding, local(v), v.shape) for k, v in arrays.items()}
+
+
+def maybe_initialize_distributed(config) -> None:
+    """jax.distributed.initialize() when config.distributed.enabled (multi-host runs; the
+    launcher starts one process per host)."""
+    dc = config.get("distributed")
+    if dc is None or not dc.enabled:
+        return
+    kw = {}
+    if dc.coordinator_address:
+        kw = dict(coordinator_address=dc.coordinator_address, num_processes=int(dc.num_processes),
+                  process_id=int(dc.process_id))
+    jax.distributed.initialize(**kw)  # with no arguments it reads SLURM / cluster variables
 
 
 def loss_terms(point_emb, pixel_emb, batch, config, num_segments):
@@ -52,52 +79,95 @@ def loss_terms(point_emb, pixel_emb, batch, config, num_segments):
 
 
 class Pretraining:
-    """Model, teacher, optimizer and the jitted step for one config."""
+    """Model, teacher, optimizer and the jitted, data-parallel step for one config.
 
-    def __init__(self, config):
+    The global batch holds `num_shards` shards on its leading axis (loader.py). The step is a
+    `shard_map` over a 1-D device mesh ("data"): each device takes num_shards / devices shards
+    and vmaps over them ("shard"). Batch norm is synchronised over both axes, each shard's
+    InfoNCE uses the negatives of its own shard, and gradients are averaged over devices, so the
+    result does not depend on how many devices share the batch.
+    """
+
+    def __init__(self, config, devices=None):
         self.config = config
         mc, tc, pc = config.model, config.teacher, config.pretrain
-        self.model = Pretrainer(mc.arch, float(mc.width), int(mc.embed_dim))
+        self.model = Pretrainer(mc.arch, float(mc.width), int(mc.embed_dim), bn_axes=("shard", "data"))
         self.teacher, self.teacher_vars, _, self.teacher_stride = build_teacher(tc.name, tc.weights, tc.get("endpoint"),
                                                                               seed=int(config.seed))
         self.tx, self.schedule = make_optimizer(pc)
         self.image_hw = tuple(pc.image_hw)
-        self.num_segments = int(pc.batch_size) * int(pc.cameras_per_scan) * int(pc.max_superpixels_per_image)
+        shards = int(pc.get("num_shards", 1))
+        self.num_segments = int(pc.batch_size) // shards * int(pc.cameras_per_scan) * int(pc.max_superpixels_per_image)
+        devices = list(jax.devices() if devices is None else devices)
+        n = int(pc.get("num_devices", 0)) or len(devices)
+        n = min(n, len(devices))
+        while shards % n:  # the largest device count that divides the shards
+            n -= 1
+        self.mesh = jax.sharding.Mesh(np.array(devices[:n]), ("data",))
         self.step_fn = jax.jit(self._step, donate_argnums=0)
 
     def teacher_features(self, teacher_vars, images):
         return jax.lax.stop_gradient(self.teacher.apply(teacher_vars, images))
 
     def init_state(self, batch):
-        b = device_batch(batch)
+        b = jax.tree_util.tree_map(lambda a: a[0], device_batch(batch))  # shapes of one shard
 
         def init(b, tv):
             feats = self.teacher_features(tv, b["images"])
-            v = self.model.init(jax.random.key(int(self.config.seed)), b["point_feats"], b, feats, self.image_hw,
-                                train=True)
+            model = Pretrainer(self.model.arch, self.model.width, self.model.embed_dim)  # unsynchronised: no axes
+            v = model.init(jax.random.key(int(self.config.seed)), b["point_feats"], b, feats, self.image_hw, train=True)
             return {"params": v["params"], "batch_stats": v["batch_stats"], "opt_state": self.tx.init(v["params"]),
                     "step": jnp.zeros((), jnp.int32)}
 
         return jax.jit(init)(b, self.teacher_vars)
 
-    def _step(self, state, b, teacher_vars):
-        feats = self.teacher_features(teacher_vars, b["images"])
+    def _local_grads(self, state, lb, teacher_vars):
+        """Device-averaged gradients, loss, terms and synchronised batch statistics."""
         weights = {k: float(v.weight) for k, v in self.config.loss.items()}
 
-        def loss_fn(params):
+        def one_shard(params, b):
+            feats = self.teacher_features(teacher_vars, b["images"])
             (pe, ie), upd = self.model.apply({"params": params, "batch_stats": state["batch_stats"]}, b["point_feats"], b,
                                              feats, self.image_hw, train=True, mutable=["batch_stats"])
             terms = loss_terms(pe, ie, b, self.config, self.num_segments)
-            total = sum(weights[k] * v for k, v in terms.items())
-            return total, (terms, upd["batch_stats"])
+            return sum(weights[k] * v for k, v in terms.items()), (terms, upd["batch_stats"])
+
+        def loss_fn(params):
+            tot, (terms, stats) = jax.vmap(lambda b: one_shard(params, b), axis_name="shard")(lb)
+            return tot.mean(), (terms, stats)
 
         (total, (terms, stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+        grads = jax.lax.pmean(grads, "data")
+        stats = jax.tree_util.tree_map(lambda a: a[0], stats)  # synchronised: equal on every shard
+        return grads, total, terms, stats
+
+    def _local_step(self, state, lb, teacher_vars):
+        grads, total, terms, stats = self._local_grads(state, lb, teacher_vars)
         updates, opt_state = self.tx.update(grads, state["opt_state"], state["params"])
         new = {"params": optax.apply_updates(state["params"], updates), "batch_stats": stats, "opt_state": opt_state,
                "step": state["step"] + 1}
-        metrics = {"loss": total, "grad_norm": optax.tree.norm(grads), "lr": self.schedule(state["step"])}
-        metrics.update({f"loss_{k}": v for k, v in terms.items()})
+        metrics = {"loss": jax.lax.pmean(total, "data"), "grad_norm": optax.tree.norm(grads),
+                   "lr": self.schedule(state["step"])}
+        metrics.update({f"loss_{k}": jax.lax.pmean(v.mean(), "data") for k, v in terms.items()})
         return new, metrics
+
+    def _sharded(self, fn, out_specs):
+        P = jax.sharding.PartitionSpec
+        return jax.shard_map(fn, mesh=self.mesh, in_specs=(P(), P("data"), P()), out_specs=out_specs, check_vma=False)
+
+    def _step(self, state, gb, teacher_vars):
+        P = jax.sharding.PartitionSpec
+        return self._sharded(self._local_step, (P(), P()))(state, gb, teacher_vars)
+
+    def gradients(self, state, gb):
+        """(grads, loss) of the global batch, as the step computes them (for tests and probes)."""
+        P = jax.sharding.PartitionSpec
+
+        def local(state, lb, tv):
+            g, total, _, stats = self._local_grads(state, lb, tv)
+            return g, jax.lax.pmean(total, "data"), stats
+
+        return jax.jit(self._sharded(local, (P(), P(), P())))(state, gb, self.teacher_vars)
 
 
 def _trim_metrics(path: Path, last_step: int):
@@ -146,7 +216,7 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
                 except StopIteration:
                     break
                 wait += time.perf_counter() - t_w
-                state, m = run.step_fn(state, device_batch(batch), run.teacher_vars)
+                state, m = run.step_fn(state, device_batch(batch, run.mesh), run.teacher_vars)
                 done = step + 1
                 if done % int(pc.log_every) == 0 or done == end:
                     m = {k: float(v) for k, v in jax.device_get(m).items()}

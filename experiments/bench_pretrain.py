@@ -1,0 +1,76 @@
+"""Pretraining throughput of a config (default: configs/multisource.py), the loader's own
+throughput beside the step's, so it is plain whether the loader starves the step.
+
+    python experiments/bench_pretrain.py [--config configs/multisource.py[:smoke]] [--steps 8]
+
+Prepares the embedded data under --workdir if needed. Last line: one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from largead_jax.data.prepare import dataset_dir, prepare
+from largead_jax.train.loader import PretrainLoader
+from largead_jax.train.pretrain import Pretraining, device_batch
+
+
+def load_config(spec: str):
+    path, _, arg = spec.partition(":")
+    mod_spec = importlib.util.spec_from_file_location("bench_config", path)
+    mod = importlib.util.module_from_spec(mod_spec)
+    mod_spec.loader.exec_module(mod)
+    return mod.get_config(arg or None)
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--config", default=str(Path(__file__).parents[1] / "configs" / "multisource.py"))
+    p.add_argument("--workdir", default="/tmp/largead_bench_pretrain")
+    p.add_argument("--steps", type=int, default=8)
+    a = p.parse_args()
+    config = load_config(a.config)
+    prepare(config, a.workdir, progress=True)
+    loader = PretrainLoader(config, dataset_dir(config, a.workdir))
+    # loader alone
+    t = time.perf_counter()
+    batches = [loader.batch(s) for s in range(a.steps)]
+    loader_s = (time.perf_counter() - t) / a.steps
+    run = Pretraining(config)
+    state = run.init_state(batches[0])
+    buckets = sorted({b["_stats"]["bucket"] for b in batches})
+    # compile every bucket first, then time steady-state steps
+    t = time.perf_counter()
+    seen = set()
+    for b in batches:
+        if b["_stats"]["bucket"] not in seen:
+            state, m = run.step_fn(state, device_batch(b), run.teacher_vars)
+            jax.block_until_ready(m)
+            seen.add(b["_stats"]["bucket"])
+    compile_s = time.perf_counter() - t
+    times = []
+    for b in batches:
+        t = time.perf_counter()
+        state, m = run.step_fn(state, device_batch(b), run.teacher_vars)
+        jax.block_until_ready(m)
+        times.append(time.perf_counter() - t)
+    step_s = float(np.median(times))
+    bs = int(config.pretrain.batch_size)
+    res = {"config": a.config, "batch_size": bs, "step_s": step_s, "steps_per_s": 1 / step_s,
+           "scans_per_s": bs / step_s, "loader_batch_s": loader_s, "loader_scans_per_s": bs / loader_s,
+           "loader_keeps_up": loader_s < step_s, "compile_s_all_buckets": compile_s, "buckets": buckets,
+           "mean_points_per_batch": float(np.mean([b["_stats"]["points"] for b in batches])),
+           "device": str(jax.devices()[0])}
+    print(f"step {step_s:.2f} s ({bs / step_s:.2f} scans/s) | loader {loader_s:.2f} s per batch "
+          f"({bs / loader_s:.2f} scans/s, one thread) | compile {compile_s:.0f} s for {len(buckets)} buckets")
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()
