@@ -43,3 +43,26 @@ def base_config() -> mlc.ConfigDict:
     # Eq. 12: each term's weight and switch (temporal / multi-source terms join with their issue)
     c.loss = mlc.ConfigDict(dict(vfm=mlc.ConfigDict(dict(enabled=True, weight=1.0))))
     return c
+
+
+def embedded_config(profiles, arg=None) -> mlc.ConfigDict:
+    """Pretraining on embedded profiles with equal shares; arg "smoke" shrinks every stage to
+    seconds (a tiny MinkUNet-18, 6 steps, one small camera per scan)."""
+    smoke = arg == "smoke"
+    if arg not in (None, "", "smoke"):
+        raise ValueError(f"unknown config variant {arg!r} (use ':smoke' or nothing)")
+    c = base_config()
+    scenes, val, frames = (1, 1, 4) if smoke else (6, 2, 8)
+    c.data.sources = {p: synthetic_source(p, scenes, val, frames, share=1 / len(profiles)) for p in profiles}
+    if smoke:
+        c.model.update(arch="minkunet18", width=0.25, buckets=(32768,))
+        c.pretrain.update(steps=6, batch_size=2, image_hw=(96, 160), cameras_per_scan=1, log_every=2,
+                          checkpoint_every=3, max_points_per_scan=20000)
+    else:
+        c.model.update(arch="minkunet34", width=0.5, buckets=(32768, 65536))
+        c.pretrain.update(max_points_per_scan=30000)  # nuScenes-sized scans keep a CPU step ~1-2 s
+    return c
+
+
+def single_source_config(profile: str, arg=None) -> mlc.ConfigDict:
+    return embedded_config((profile,), arg)
