@@ -123,7 +123,8 @@ def test_two_device_step_equals_one_device_step(tiny_prepared):
     # parameters after AdamW would amplify float noise in gradients that are zero in theory
     # (a conv weight feeding batch norm from a constant channel), so they are not compared
     for x, y in zip(jax.tree_util.tree_leaves(g1), jax.tree_util.tree_leaves(g2)):
-        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-3, atol=1e-6)
+        x, y = np.asarray(x), np.asarray(y)  # summation order differs: compare at each leaf's scale
+        np.testing.assert_allclose(x, y, rtol=1e-3, atol=1e-3 * max(np.abs(y).max(), 1e-12))
     for x, y in zip(jax.tree_util.tree_leaves(s1), jax.tree_util.tree_leaves(s2)):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-6)
 

@@ -104,7 +104,13 @@ class Pretraining:
         while shards % n:  # the largest device count that divides the shards
             n -= 1
         self.mesh = jax.sharding.Mesh(np.array(devices[:n]), ("data",))
+        self.teacher_vars = self.replicate(self.teacher_vars)
         self.step_fn = jax.jit(self._step, donate_argnums=0)
+
+    def replicate(self, tree):
+        """Place a pytree on every device of the mesh, as the step returns its state: an input
+        placed otherwise would make jit trace the step a second time."""
+        return jax.device_put(tree, jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec()))
 
     def teacher_features(self, teacher_vars, images):
         return jax.lax.stop_gradient(self.teacher.apply(teacher_vars, images))
@@ -119,7 +125,7 @@ class Pretraining:
             return {"params": v["params"], "batch_stats": v["batch_stats"], "opt_state": self.tx.init(v["params"]),
                     "step": jnp.zeros((), jnp.int32)}
 
-        return jax.jit(init)(b, self.teacher_vars)
+        return self.replicate(jax.jit(init)(b, self.teacher_vars))
 
     def _local_grads(self, state, lb, teacher_vars):
         """Device-averaged gradients, loss, terms and synchronised batch statistics."""
@@ -178,6 +184,18 @@ def _trim_metrics(path: Path, last_step: int):
     path.write_text("".join(ln + "\n" for ln in keep))
 
 
+_RUNS: dict = {}
+
+
+def pretraining_for(config) -> Pretraining:
+    """One Pretraining per config in a process, so that running the same config again (a resume,
+    a second workdir) reuses the traced and compiled step instead of tracing it anew."""
+    key = config.to_json()
+    if key not in _RUNS:
+        _RUNS[key] = Pretraining(config)
+    return _RUNS[key]
+
+
 def pretrain(config, workdir, progress: bool = True, stop_after: int | None = None):
     """Train config.pretrain.steps steps (resuming); returns (state, last metrics).
 
@@ -186,7 +204,7 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
     workdir = Path(workdir)
     pc = config.pretrain
     loader = PretrainLoader(config, dataset_dir(config, workdir))
-    run = Pretraining(config)
+    run = pretraining_for(config)
     first = loader.batch(0)
     state = run.init_state(first)
     metrics_path = workdir / "metrics.jsonl"
@@ -194,6 +212,7 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
     with Checkpointer(workdir / "checkpoints", pc.checkpoint_every, pc.keep_checkpoints) as ckpt:
         if ckpt.latest_step() is not None:
             state, meta = ckpt.restore(state)
+            state = run.replicate(state)
             start = int(meta["step"])
             if int(meta["seed"]) != int(config.seed):
                 raise ValueError(f"checkpoint in {workdir} was made with seed {meta['seed']}, config has {config.seed}")
