@@ -27,7 +27,8 @@ def base_config() -> mlc.ConfigDict:
     c.model = mlc.ConfigDict(dict(arch="minkunet34", width=1.0, embed_dim=64, in_features=("intensity",),
                                   grid="cylindrical", voxel_size=(0.1, 1.0, 0.1), levels=5,
                                   # level-0 voxel capacities a batch may take: one compile each
-                                  buckets=(16384, 32768, 65536, 131072)))
+                                  buckets=(16384, 32768, 65536, 131072),
+                                  probe_buckets=(8192, 16384, 32768, 65536, 131072)))
     c.teacher = mlc.ConfigDict(dict(name="efficientnet_lite0", weights="default", endpoint="stage5"))
     c.pretrain = mlc.ConfigDict(dict(
         steps=200, batch_size=2, lr=1e-3, weight_decay=1e-4, warmup_frac=0.1, clip_norm=1.0,
@@ -38,6 +39,8 @@ def base_config() -> mlc.ConfigDict:
         num_shards=1, num_devices=0,      # data parallelism: shards of the batch over devices (0 = all)
         augment=mlc.ConfigDict(dict(rotate=True, flip=True, scale=(0.95, 1.05), image_flip=True)),
         log_every=5, checkpoint_every=50, keep_checkpoints=2, prefetch=2))
+    # linear probe (downstream issue): frozen backbone + frozen BN, softmax regression head
+    c.probe = mlc.ConfigDict(dict(enabled=True, source="", steps=300, lr=1e-2, max_train_frames=0))
     # multi-host: one process per host; without an address jax reads SLURM / cluster variables
     c.distributed = mlc.ConfigDict(dict(enabled=False, coordinator_address="", num_processes=1, process_id=0))
     # Eq. 12: each term's weight and switch (temporal / multi-source terms join with their issue)
@@ -54,6 +57,7 @@ def embedded_config(profiles, arg=None) -> mlc.ConfigDict:
     c = base_config()
     scenes, val, frames = (1, 1, 4) if smoke else (6, 2, 8)
     c.data.sources = {p: synthetic_source(p, scenes, val, frames, share=1 / len(profiles)) for p in profiles}
+    c.probe.source = profiles[0]
     if smoke:
         c.model.update(arch="minkunet18", width=0.25, buckets=(32768,))
         c.pretrain.update(steps=6, batch_size=2, image_hw=(96, 160), cameras_per_scan=1, log_every=2,

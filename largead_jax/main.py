@@ -8,8 +8,9 @@ Stages, each skipped when its output is already there (so a re-run resumes):
 2. report: superpixel / superpoint statistics per source and kind (DIR/data_report.json) and
    pictures of the first frame of each source (DIR/pictures);
 3. pretrain: image-to-LiDAR distillation from the frozen teacher (DIR/checkpoints, orbax;
-   DIR/metrics.jsonl), resuming from the latest checkpoint.
-Linear probing and the robustness benchmark attach here as they land (see the issues).
+   DIR/metrics.jsonl), resuming from the latest checkpoint;
+4. probe: linear probing of the pretrained backbone and of a random-initialised one on the
+   embedded validation scenes (DIR/eval.json), both mIoU printed.
 """
 from __future__ import annotations
 
@@ -41,10 +42,35 @@ def run(config, workdir) -> dict:
         maps, classes = src.superpixels(0, kind)
         frame_pictures(src[0], maps, workdir / "pictures", classes)
     print(f"pictures in {workdir / 'pictures'}, report in {workdir / 'data_report.json'}")
-    _, last = pretrain(config, workdir)
+    state, last = pretrain(config, workdir)
     print(f"pretrained {last.get('step')} steps: loss {last.get('loss', float('nan')):.4f}; "
           f"checkpoints in {workdir / 'checkpoints'}, metrics in {workdir / 'metrics.jsonl'}")
-    return {"data": report, "pretrain": last}
+    out = {"data": report, "pretrain": last}
+    if config.probe.enabled:
+        out["eval"] = probe_both(config, root, state, workdir)
+    return out
+
+
+def probe_both(config, root, state, workdir) -> dict:
+    """Linear-probe the pretrained backbone and a random one the same way; write eval.json."""
+    import json
+
+    import jax
+
+    from .data.synthetic.classes import CLASS_NAMES
+    from .eval.linear_probe import linear_probe, random_backbone
+
+    state = jax.device_get(state)
+    pre = linear_probe(config, root, state["params"]["backbone"], state["batch_stats"]["backbone"], CLASS_NAMES)
+    src = PreparedSource(root, "train", pre["source"])
+    f0 = src[0]
+    rp, rs = random_backbone(config, f0.points, f0.features[:, :len(config.model.in_features)], int(config.seed))
+    rnd = linear_probe(config, root, rp, rs, CLASS_NAMES)
+    result = {"miou": pre["miou"], "per_class_iou": pre["per_class_iou"], "pretrained": pre, "random_init": rnd}
+    (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))
+    print(f"linear probe on {pre['source']} val ({pre['val_points']} points): "
+          f"pretrained mIoU {100 * pre['miou']:.2f} | random init {100 * rnd['miou']:.2f}")
+    return result
 
 
 def enable_compilation_cache():

@@ -143,3 +143,18 @@ def test_synchronised_batchnorm_makes_shards_see_global_statistics(tiny_prepared
     # batch-norm running statistics depend only on the global batch's valid voxels
     for x, y in zip(jax.tree_util.tree_leaves(s1["batch_stats"]), jax.tree_util.tree_leaves(s2["batch_stats"])):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
+
+
+def test_main_job_end_to_end_writes_its_outputs(tiny_prepared, tmp_path):
+    from largead_jax.main import run
+
+    c = _cfg(tiny_prepared, steps=2)
+    c.probe.update(steps=50)
+    c.probe.source = "nusc"
+    out = run(c, tmp_path)
+    ev = json.loads((tmp_path / "eval.json").read_text())
+    assert 0.0 <= ev["pretrained"]["miou"] <= 1.0 and 0.0 <= ev["random_init"]["miou"] <= 1.0
+    assert "road" in ev["per_class_iou"] and ev["pretrained"]["val_points"] > 1000
+    assert (tmp_path / "metrics.jsonl").exists() and (tmp_path / "data_report.json").exists()
+    assert any(p.name.endswith("_bev_labels.png") for p in (tmp_path / "pictures").iterdir())
+    assert out["pretrain"]["step"] == 2

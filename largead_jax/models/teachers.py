@@ -23,8 +23,7 @@ def build_teacher(name: str, weights: str = "default", endpoint: str | None = No
             raise ValueError(f"unknown endpoint {endpoint!r}; choose from {sorted(efficientnet_lite.ENDPOINTS)}")
         module = efficientnet_lite.EfficientNetLite0(endpoint=endpoint)
         if weights == "random":
-            full = efficientnet_lite.EfficientNetLite0(endpoint="head")
-            variables = jax.jit(lambda k: full.init(k, jnp.zeros((1, 64, 64, 3)), logits=True))(jax.random.key(seed))
+            variables = _random_init(efficientnet_lite.EfficientNetLite0(endpoint="head"), seed)
         else:
             path = efficientnet_lite.default_weights_path() if weights == "default" else weights
             variables = efficientnet_lite.convert_state_dict(load_state_dict(path))
@@ -36,8 +35,7 @@ def build_teacher(name: str, weights: str = "default", endpoint: str | None = No
             raise ValueError(f"unknown endpoint {endpoint!r}; choose from {sorted(resnet.ENDPOINTS)}")
         module = resnet.ResNet50(endpoint=endpoint)
         if weights == "random":
-            full = resnet.ResNet50()
-            variables = jax.jit(lambda k: full.init(k, jnp.zeros((1, 64, 64, 3)), logits=True))(jax.random.key(seed))
+            variables = _random_init(resnet.ResNet50(), seed)
         else:
             variables = resnet.convert_state_dict(load_state_dict(_local_path(name, weights)))
         stride, channels = resnet.ENDPOINTS[endpoint]
@@ -53,6 +51,11 @@ def build_teacher(name: str, weights: str = "default", endpoint: str | None = No
             variables = vit.convert_state_dict(load_state_dict(_local_path(name, weights)), arch)
         return module, variables, vit.ARCHS[arch][0], vit.PATCH
     raise ValueError(f"unknown teacher {name!r}; available: {', '.join(TEACHERS)}")
+
+
+def _random_init(classifier, seed):
+    """Variables of the whole network (classifier head included, so every layer exists)."""
+    return jax.jit(lambda k: classifier.init(k, jnp.zeros((1, 64, 64, 3)), logits=True))(jax.random.key(seed))
 
 
 def _local_path(name, weights):

@@ -1,0 +1,59 @@
+"""What the ImageNet teacher gives: pretrain with the real EfficientNet-Lite0 weights and with a
+random-initialised teacher of the same architecture, linear-probe both backbones (and an
+untrained one) the same way, and print the three mIoU side by side.
+
+    python experiments/teacher_vs_random.py [--config configs/nuscenes_like.py] [--steps 60]
+
+Last line: one JSON object.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import jax
+
+sys.path.insert(0, str(Path(__file__).parent))
+from bench_pretrain import load_config  # noqa: E402
+
+from largead_jax.data.cache import PreparedSource  # noqa: E402
+from largead_jax.data.prepare import dataset_dir, prepare  # noqa: E402
+from largead_jax.data.synthetic.classes import CLASS_NAMES  # noqa: E402
+from largead_jax.eval.linear_probe import linear_probe, random_backbone  # noqa: E402
+from largead_jax.train.pretrain import pretrain  # noqa: E402
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--config", default=str(Path(__file__).parents[1] / "configs" / "nuscenes_like.py"))
+    p.add_argument("--workdir", default="/tmp/largead_teacher_vs_random")
+    p.add_argument("--steps", type=int, default=60)
+    a = p.parse_args()
+    base = load_config(a.config)
+    base.pretrain.steps = a.steps
+    work = Path(a.workdir)
+    root = prepare(base, work / "shared", progress=True)
+    res = {"config": a.config, "steps": a.steps}
+    for weights in ("default", "random"):
+        c = base.copy_and_resolve_references()
+        c.teacher.weights = weights
+        c.data.dataset_dir = str(root)
+        state, last = pretrain(c, work / f"teacher_{weights}")
+        state = jax.device_get(state)
+        r = linear_probe(c, root, state["params"]["backbone"], state["batch_stats"]["backbone"], CLASS_NAMES)
+        res[f"teacher_{weights}_miou"] = r["miou"]
+        res[f"teacher_{weights}_final_loss"] = last.get("loss")
+    f0 = PreparedSource(root, "train", next(iter(base.data.sources.values())).name)[0]
+    rp, rs = random_backbone(base, f0.points, f0.features[:, :1], int(base.seed))
+    base.data.dataset_dir = str(root)
+    res["random_backbone_miou"] = linear_probe(base, root, rp, rs, CLASS_NAMES)["miou"]
+    print(f"linear-probe mIoU after {a.steps} pretraining steps: ImageNet teacher "
+          f"{100 * res['teacher_default_miou']:.2f} | random teacher {100 * res['teacher_random_miou']:.2f} | "
+          f"no pretraining {100 * res['random_backbone_miou']:.2f}")
+    print(json.dumps(res))
+
+
+if __name__ == "__main__":
+    main()
