@@ -13,37 +13,30 @@ import jax.numpy as jnp
 from . import efficientnet_lite, resnet, vit
 from .torch_checkpoint import load_state_dict
 
-TEACHERS = ("efficientnet_lite0", "resnet50", "dinov2_vits14", "dinov2_vitb14", "dinov2_vitl14")
+# CNN teachers: (module class, endpoints, default endpoint, converter, bundled weights or None)
+_CNNS = {
+    "efficientnet_lite0": (efficientnet_lite.EfficientNetLite0, efficientnet_lite.ENDPOINTS, "stage5",
+                           efficientnet_lite.convert_state_dict, efficientnet_lite.default_weights_path),
+    "resnet50": (resnet.ResNet50, resnet.ENDPOINTS, "layer3", resnet.convert_state_dict, None),
+}
+TEACHERS = tuple(_CNNS) + tuple(f"dinov2_{a}" for a in vit.ARCHS)
 
 
 def build_teacher(name: str, weights: str = "default", endpoint: str | None = None, seed: int = 0):
-    if name == "efficientnet_lite0":
-        endpoint = endpoint or "stage5"
-        if endpoint not in efficientnet_lite.ENDPOINTS:
-            raise ValueError(f"unknown endpoint {endpoint!r}; choose from {sorted(efficientnet_lite.ENDPOINTS)}")
-        module = efficientnet_lite.EfficientNetLite0(endpoint=endpoint)
-        if weights == "random":
-            variables = _random_init(efficientnet_lite.EfficientNetLite0(endpoint="head"), seed)
+    if name in _CNNS:
+        cls, endpoints, default_endpoint, convert, bundled = _CNNS[name]
+        endpoint = endpoint or default_endpoint
+        if endpoint not in endpoints:
+            raise ValueError(f"unknown endpoint {endpoint!r} for {name}; choose from {sorted(endpoints)}")
+        if weights == "random":  # the whole classifier, so that every layer has variables
+            variables = jax.jit(lambda k: cls().init(k, jnp.zeros((1, 64, 64, 3)), logits=True))(jax.random.key(seed))
         else:
-            path = efficientnet_lite.default_weights_path() if weights == "default" else weights
-            variables = efficientnet_lite.convert_state_dict(load_state_dict(path))
-        stride, channels = efficientnet_lite.ENDPOINTS[endpoint]
-        return module, variables, channels, stride
-    if name == "resnet50":
-        endpoint = endpoint or "layer3"
-        if endpoint not in resnet.ENDPOINTS:
-            raise ValueError(f"unknown endpoint {endpoint!r}; choose from {sorted(resnet.ENDPOINTS)}")
-        module = resnet.ResNet50(endpoint=endpoint)
-        if weights == "random":
-            variables = _random_init(resnet.ResNet50(), seed)
-        else:
-            variables = resnet.convert_state_dict(load_state_dict(_local_path(name, weights)))
-        stride, channels = resnet.ENDPOINTS[endpoint]
-        return module, variables, channels, stride
-    if name.startswith("dinov2_"):
+            path = bundled() if (weights == "default" and bundled is not None) else _local_path(name, weights)
+            variables = convert(load_state_dict(path))
+        stride, channels = endpoints[endpoint]
+        return cls(endpoint=endpoint), variables, channels, stride
+    if name.startswith("dinov2_") and name.split("_", 1)[1] in vit.ARCHS:
         arch = name.split("_", 1)[1]
-        if arch not in vit.ARCHS:
-            raise ValueError(f"unknown DINOv2 model {name!r}")
         module = vit.DinoV2(arch)
         if weights == "random":
             variables = jax.jit(lambda k: module.init(k, jnp.zeros((1, 28, 28, 3))))(jax.random.key(seed))
@@ -51,11 +44,6 @@ def build_teacher(name: str, weights: str = "default", endpoint: str | None = No
             variables = vit.convert_state_dict(load_state_dict(_local_path(name, weights)), arch)
         return module, variables, vit.ARCHS[arch][0], vit.PATCH
     raise ValueError(f"unknown teacher {name!r}; available: {', '.join(TEACHERS)}")
-
-
-def _random_init(classifier, seed):
-    """Variables of the whole network (classifier head included, so every layer exists)."""
-    return jax.jit(lambda k: classifier.init(k, jnp.zeros((1, 64, 64, 3)), logits=True))(jax.random.key(seed))
 
 
 def _local_path(name, weights):
