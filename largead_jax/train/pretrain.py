@@ -91,7 +91,6 @@ class Pretraining:
     def __init__(self, config, devices=None):
         self.config = config
         mc, tc, pc = config.model, config.teacher, config.pretrain
-        self.model = Pretrainer(mc.arch, float(mc.width), int(mc.embed_dim), bn_axes=("shard", "data"))
         self.teacher, self.teacher_vars, _, self.teacher_stride = build_teacher(tc.name, tc.weights, tc.get("endpoint"),
                                                                               seed=int(config.seed))
         self.tx, self.schedule = make_optimizer(pc)
@@ -104,6 +103,11 @@ class Pretraining:
         while shards % n:  # the largest device count that divides the shards
             n -= 1
         self.mesh = jax.sharding.Mesh(np.array(devices[:n]), ("data",))
+        # One shard per device runs unbatched: under vmap the conv's lax.cond that skips padding
+        # blocks would become a select and compute them all.
+        self.local_shards = shards // n
+        axes = ("shard", "data") if self.local_shards > 1 else ("data",)
+        self.model = Pretrainer(mc.arch, float(mc.width), int(mc.embed_dim), bn_axes=axes)
         self.teacher_vars = self.replicate(self.teacher_vars)
         self.step_fn = jax.jit(self._step, donate_argnums=0)
 
@@ -139,6 +143,9 @@ class Pretraining:
             return sum(weights[k] * v for k, v in terms.items()), (terms, upd["batch_stats"])
 
         def loss_fn(params):
+            if self.local_shards == 1:
+                tot, (terms, stats) = one_shard(params, jax.tree_util.tree_map(lambda a: a[0], lb))
+                return tot, jax.tree_util.tree_map(lambda a: a[None], (terms, stats))
             tot, (terms, stats) = jax.vmap(lambda b: one_shard(params, b), axis_name="shard")(lb)
             return tot.mean(), (terms, stats)
 
