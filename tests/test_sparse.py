@@ -1,5 +1,3 @@
-import itertools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -8,7 +6,7 @@ import pytest
 from largead_jax.models.minkunet import MinkUNet
 from largead_jax.models.sparse_layers import MaskedBatchNorm
 from largead_jax.sparse.batch import CapacityError, build_batch
-from largead_jax.sparse.kernel_map import OFFSETS_2, OFFSETS_3, blocks_from_pairs, strided_map, submanifold_map
+from largead_jax.sparse.kernel_map import OFFSETS_2, OFFSETS_3, strided_map, submanifold_map
 from largead_jax.sparse.ops import sparse_conv, sparse_conv_reference
 from largead_jax.sparse.voxelize import grid_coords, pack, unique_voxels, unpack
 

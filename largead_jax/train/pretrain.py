@@ -275,4 +275,4 @@ def load_backbone(workdir, config):
     return state["params"]["backbone"], state["batch_stats"]["backbone"]
 
 
-__all__ = ["pretrain", "Pretraining", "loss_terms", "load_backbone", "np"]
+__all__ = ["pretrain", "Pretraining", "pretraining_for", "loss_terms", "load_backbone"]
