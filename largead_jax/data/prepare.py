@@ -80,9 +80,15 @@ def prepare_item(out_dir: Path, frame, kinds, slic_cfg=None) -> dict:
     return rec
 
 
+_OPEN: dict = {}
+
+
 def _work(args):
     src_cfg, split, i, out_dir, kinds, slic_cfg = args
-    frame = open_source(src_cfg, split)[i]
+    key = (src_cfg.to_json(), split)
+    if key not in _OPEN:  # one open source per worker process, not one per item
+        _OPEN[key] = open_source(src_cfg, split)
+    frame = _OPEN[key][i]
     return prepare_item(out_dir, frame, kinds, slic_cfg)
 
 

@@ -263,16 +263,4 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
     return state, last
 
 
-def load_backbone(workdir, config):
-    """(params, batch_stats) of the pretrained backbone from WORKDIR/checkpoints (latest)."""
-    loader = PretrainLoader(config, dataset_dir(config, workdir))
-    run = Pretraining(config)
-    state = run.init_state(loader.batch(0))
-    with Checkpointer(Path(workdir) / "checkpoints", 1, 10) as ckpt:
-        if ckpt.latest_step() is None:
-            raise FileNotFoundError(f"{workdir}/checkpoints: no checkpoint")
-        state, _ = ckpt.restore(state)
-    return state["params"]["backbone"], state["batch_stats"]["backbone"]
-
-
-__all__ = ["pretrain", "Pretraining", "pretraining_for", "loss_terms", "load_backbone"]
+__all__ = ["pretrain", "Pretraining", "pretraining_for", "loss_terms"]
