@@ -89,30 +89,37 @@ def _points_to_prototypes(point_feats, point_ids, protos, proto_valid, num_segme
     return jnp.where(seg_ok, per_seg[:, 0], 0.0).sum() / jnp.maximum(seg_ok.sum(), 1)
 
 
-def temporal_consistency_loss(feats_t, seg_t, feats_t1, seg_t1, num_segments: int, temperature: float = 0.07):
+def temporal_consistency_loss(feats_t, seg_t, feats_t1, seg_t1, num_segments: int, temperature: float = 0.07,
+                              queries=None):
     """L_tmp = L^{t->t+1} + L^{t+1->t} (Eq. 4, made symmetric as the paper says).
 
     L^{t->t+1}: each point of frame t in temporal segment i is contrasted against the mean
     features of the segments of frame t+1; the positive is segment i's mean, the negatives the
     other segments' means. Our reading of the 1/M_k normalisation: point losses are averaged
     within a segment, then over the segments present in both frames.
+    queries: optional (q_feats_t, q_seg_t, q_feats_t1, q_seg_t1), the points whose terms are
+    averaged (e.g. a sample of each frame); the segment means always use every point.
     """
     c1, n1 = segment_mean(feats_t1, seg_t1, num_segments)
     c0, n0 = segment_mean(feats_t, seg_t, num_segments)
     both = (n0 > 0) & (n1 > 0)
-    fwd = _points_to_prototypes(feats_t, seg_t, c1, both, num_segments, temperature)
-    bwd = _points_to_prototypes(feats_t1, seg_t1, c0, both, num_segments, temperature)
+    qf0, qs0, qf1, qs1 = (feats_t, seg_t, feats_t1, seg_t1) if queries is None else queries
+    fwd = _points_to_prototypes(qf0, qs0, c1, both, num_segments, temperature)
+    bwd = _points_to_prototypes(qf1, qs1, c0, both, num_segments, temperature)
     return fwd + bwd
 
 
-def point_to_segment_loss(feats, seg, num_segments: int, temperature: float = 0.07):
+def point_to_segment_loss(feats, seg, num_segments: int, temperature: float = 0.07, queries=None):
     """L_p2s (Eq. 5). The paper's sum over (j, a) is ill-formed; our reading: the prototypes
     c_j are the element-wise max-pooled point features of each segment (the text says
     max-pooling), and each point a of segment i is classified over all prototypes with c_i as the
     positive; losses are averaged over the N_k points of a segment, then over the M_k segments.
+    queries: optional (q_feats, q_seg), the points whose terms are averaged (prototypes always
+    pool every point).
     """
     c, n = segment_max(feats, seg, num_segments)
-    return _points_to_prototypes(feats, seg, c, n > 0, num_segments, temperature)
+    qf, qs = (feats, seg) if queries is None else queries
+    return _points_to_prototypes(qf, qs, c, n > 0, num_segments, temperature)
 
 
 def cross_source_loss(keys_m, keys_n, valid_m, valid_n, temperature: float = 0.07, symmetric: bool = True):
@@ -143,3 +150,46 @@ def ppkt_loss(point_feats, pixel_feats, mask=None, temperature: float = 0.07):
     (a matched point) is positive with row p of pixel_feats (the pixel it projects to); the other
     sampled pairs' pixels are negatives. Same form as info_nce with points as queries."""
     return info_nce(point_feats, pixel_feats, temperature, mask)
+
+
+# ----------------------------------------------------------------------- downstream segmentation
+def _lovasz_grad(gt_sorted):
+    """Gradient of the Lovasz extension of the Jaccard loss at sorted errors (Berman et al. 2018,
+    Alg. 1): with g = cumulative ground truth, J_i = 1 - (G - g_i) / (G + i + 1 - g_i); grad =
+    J_i - J_{i-1}."""
+    gts = gt_sorted.sum()
+    inter = gts - jnp.cumsum(gt_sorted)
+    union = gts + jnp.cumsum(1.0 - gt_sorted)
+    jac = 1.0 - inter / jnp.maximum(union, 1e-12)
+    return jnp.concatenate([jac[:1], jac[1:] - jac[:-1]])
+
+
+def lovasz_softmax(probs, labels, mask=None):
+    """Lovasz-Softmax loss (N, C) probabilities vs (N,) int labels, averaged over the classes
+    present among the valid rows (`mask`, default all); rows outside the mask take no part (they
+    sort last with zero error, so they change neither the ranking nor the Jaccard terms of the
+    valid rows). Returns 0 when no row is valid."""
+    n, c = probs.shape
+    mask = jnp.ones((n,), bool) if mask is None else mask
+    fg = jax.nn.one_hot(labels, c, dtype=probs.dtype) * mask[:, None]
+    err = jnp.where(mask[:, None], jnp.abs(fg - probs), -1.0)   # masked rows sort last
+    order = jnp.argsort(-err, axis=0)
+    err_s = jnp.take_along_axis(err, order, axis=0)
+    fg_s = jnp.take_along_axis(fg, order, axis=0)
+    grads = jax.vmap(_lovasz_grad, in_axes=1, out_axes=1)(fg_s)
+    per_class = jnp.sum(jnp.maximum(err_s, 0.0) * grads, axis=0)
+    present = fg.sum(0) > 0
+    return jnp.where(present, per_class, 0.0).sum() / jnp.maximum(present.sum(), 1)
+
+
+def segmentation_loss(logits, labels, mask=None, ignore_index: int = 0, lovasz_weight: float = 1.0):
+    """Fine-tuning loss: cross-entropy + Lovasz-Softmax over the rows that are valid (`mask`) and
+    not labelled `ignore_index`; the ignore class is also never a target of the softmax."""
+    n, c = logits.shape
+    mask = jnp.ones((n,), bool) if mask is None else mask
+    valid = mask & (labels != ignore_index)
+    if 0 <= ignore_index < c:
+        logits = logits.at[:, ignore_index].set(_NEG)
+    ce = -jnp.take_along_axis(jax.nn.log_softmax(logits, axis=1), labels[:, None], axis=1)[:, 0]
+    ce = jnp.where(valid, ce, 0.0).sum() / jnp.maximum(valid.sum(), 1)
+    return ce + lovasz_weight * lovasz_softmax(jax.nn.softmax(logits, axis=1), labels, valid)

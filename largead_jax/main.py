@@ -3,10 +3,10 @@
     python -m largead_jax.main --config configs/multisource.py --workdir DIR [--config.a.b=v]
 
 Stages, each skipped when its output is already there (so a re-run resumes):
-1. prepare: frames and superpixels of every configured source under DIR/data (embedded
+1. prepare: frames, superpixels and temporal segments of every configured source under DIR/data (embedded
    procedural scenes by default; nothing needs downloading);
 2. report: superpixel / superpoint statistics per source and kind (DIR/data_report.json) and
-   pictures of the first frame of each source (DIR/pictures);
+   pictures of the first frame of each source and of its temporal pair (DIR/pictures);
 3. pretrain: image-to-LiDAR distillation from the frozen teacher (DIR/checkpoints, orbax;
    DIR/metrics.jsonl), resuming from the latest checkpoint;
 4. probe: linear probing of the pretrained backbone and of a random-initialised one on the
@@ -21,7 +21,9 @@ from .data.cache import PreparedSource
 from .data.prepare import is_prepared, prepare
 from .data.report import data_report, print_report, write_report
 from .train.pretrain import maybe_initialize_distributed, pretrain
-from .viz.frame_pictures import frame_pictures
+from .data.sources import class_info
+from .viz.draw import class_palette
+from .viz.frame_pictures import frame_pictures, temporal_pair_picture
 
 log = logging.getLogger(__name__)
 
@@ -40,15 +42,66 @@ def run(config, workdir) -> dict:
     for src_cfg in config.data.sources.values():
         src = PreparedSource(root, "train", src_cfg.name)
         maps, classes = src.superpixels(0, kind)
-        frame_pictures(src[0], maps, workdir / "pictures", classes)
+        frame_pictures(src[0], maps, workdir / "pictures", classes,
+                       palette=class_palette(len(class_info(src_cfg.name, src_cfg.get("options"))[0])))
+        temporal_pair_picture(src, 0, workdir / "pictures")
     print(f"pictures in {workdir / 'pictures'}, report in {workdir / 'data_report.json'}")
+    job = config.get("job", "pretrain")
+    if job not in JOBS:
+        raise ValueError(f"config.job {job!r}: choose from {JOBS}")
+    out = {"data": report}
+    if job == "pretrain":
+        state, out["pretrain"] = _pretrain(config, workdir)
+        if config.probe.enabled:
+            out["eval"] = probe_both(config, root, state, workdir)
+        return out
+    backbones = downstream_backbones(config, workdir, out)
+    if job == "robustness":
+        from .eval.robustness import robustness, source_info
+        from .viz.corruption_panel import corruption_panel
+
+        src = PreparedSource(root, "val", config.data.sources[config.probe.source or next(iter(config.data.sources))].name)
+        from .eval.linear_probe import probe_classes
+
+        pic = corruption_panel(src[0], workdir / "pictures" / "corruptions.png", info=source_info(config),
+                               palette=class_palette(len(probe_classes(config)[0])))
+        print(f"corruption panel: {pic}")
+        out["robustness"] = robustness(config, root, backbones, workdir)
+    else:
+        from .eval.downstream import downstream
+
+        out["eval"] = downstream(config, root, backbones, workdir, job)
+    return out
+
+
+JOBS = ("pretrain", "linear_probe", "finetune", "robustness")
+
+
+def _pretrain(config, workdir):
     state, last = pretrain(config, workdir)
     print(f"pretrained {last.get('step')} steps: loss {last.get('loss', float('nan')):.4f}; "
           f"checkpoints in {workdir / 'checkpoints'}, metrics in {workdir / 'metrics.jsonl'}")
-    out = {"data": report, "pretrain": last}
-    if config.probe.enabled:
-        out["eval"] = probe_both(config, root, state, workdir)
-    return out
+    return state, last
+
+
+def downstream_backbones(config, workdir, out: dict) -> dict:
+    """name -> (params, batch_stats) of the backbones a downstream job evaluates: the one named by
+    config.downstream.checkpoint ("" = pretrain here first, "random" = none besides the
+    random-init baseline every job adds)."""
+    import jax
+
+    from .train.checkpoint import load_backbone
+
+    ck = config.downstream.checkpoint
+    if ck == "random":
+        return {}
+    if ck == "":
+        state, out["pretrain"] = _pretrain(config, workdir)
+        state = jax.device_get(state)
+        return {"pretrained": (state["params"]["backbone"], state["batch_stats"]["backbone"])}
+    params, stats, meta = load_backbone(ck)
+    print(f"backbone from {ck} (step {meta.get('step')})")
+    return {"pretrained": (params, stats)}
 
 
 def probe_both(config, root, state, workdir) -> dict:
@@ -57,10 +110,10 @@ def probe_both(config, root, state, workdir) -> dict:
 
     import jax
 
-    from .data.synthetic.classes import CLASS_NAMES
-    from .eval.linear_probe import linear_probe, random_backbone
+    from .eval.linear_probe import linear_probe, probe_classes, random_backbone
 
     state = jax.device_get(state)
+    CLASS_NAMES = probe_classes(config)[0]
     pre = linear_probe(config, root, state["params"]["backbone"], state["batch_stats"]["backbone"], CLASS_NAMES)
     src = PreparedSource(root, "train", pre["source"])
     f0 = src[0]

@@ -13,7 +13,8 @@ def _load(name):
     return mod
 
 
-@pytest.mark.parametrize("name", ["multisource", "nuscenes_like", "kitti_like", "waymo_like"])
+@pytest.mark.parametrize("name", ["multisource", "nuscenes_like", "kitti_like", "waymo_like", "linear_probe",
+                                  "finetune", "robustness"])
 def test_configs_build_with_and_without_smoke(name):
     mod = _load(name)
     full, smoke = mod.get_config(), mod.get_config("smoke")
@@ -25,10 +26,26 @@ def test_configs_build_with_and_without_smoke(name):
         mod.get_config("nope")
 
 
-def test_multisource_has_the_three_profiles():
+def test_multisource_has_the_three_profiles_and_every_term_on():
     c = _load("multisource").get_config()
     assert sorted(s.name for s in c.data.sources.values()) == [
         "synthetic:kitti_like", "synthetic:nuscenes_like", "synthetic:waymo_like"]
+    assert all(c.loss[k].enabled for k in ("vfm", "tmp", "p2s", "cdp")) and c.data.temporal.enabled
+    assert c.pretrain.batch_size % 4 == 0   # two temporal pairs, so two sources can meet in L_cdp
+    assert c.job == "pretrain"
+
+
+@pytest.mark.parametrize("name,job", [("linear_probe", "linear_probe"), ("finetune", "finetune"),
+                                      ("robustness", "robustness")])
+def test_downstream_configs_name_their_job(name, job):
+    c = _load(name).get_config()
+    assert c.job == job and c.downstream.checkpoint == "" and c.downstream.label_fraction == 100.0
+
+
+def test_unknown_job_is_refused(tmp_path):
+    from largead_jax.main import JOBS
+
+    assert set(JOBS) == {"pretrain", "linear_probe", "finetune", "robustness"}
 
 
 def test_dotted_overrides_reach_the_config(monkeypatch):

@@ -1,6 +1,7 @@
 """Each loss against a plain numpy loop over segments, with padding, empty segments and
 permuted ids."""
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -160,3 +161,64 @@ def test_losses_fall_when_embeddings_align(data):
     ids = np.repeat(np.arange(S), 5)
     rand = _l2(np.random.default_rng(6).normal(size=aligned.shape)).astype(np.float32)
     assert float(losses.superpixel_loss(pts, pid, aligned, ids, S)) < float(losses.superpixel_loss(pts, pid, rand, ids, S))
+
+
+def _lovasz_numpy(probs, labels):
+    """Berman et al.'s Lovasz-Softmax written out with loops (classes present only)."""
+    losses_c = []
+    for c in range(probs.shape[1]):
+        fg = (labels == c).astype(np.float64)
+        if fg.sum() == 0:
+            continue
+        err = np.abs(fg - probs[:, c])
+        order = np.argsort(-err, kind="stable")
+        e, g = err[order], fg[order]
+        total, jac_prev, loss = g.sum(), 0.0, 0.0
+        for i in range(len(e)):
+            inter = total - g[: i + 1].sum()
+            union = total + (1 - g[: i + 1]).sum()
+            jac = 1 - inter / union
+            loss += e[i] * (jac - jac_prev)
+            jac_prev = jac
+        losses_c.append(loss)
+    return float(np.mean(losses_c)) if losses_c else 0.0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_lovasz_softmax_matches_numpy_with_mask_and_absent_classes(seed):
+    rng = np.random.default_rng(seed)
+    n, c = 40, 6
+    logits = rng.normal(size=(n, c))
+    probs = np.exp(logits) / np.exp(logits).sum(1, keepdims=True)
+    labels = rng.choice([0, 1, 3, 4], size=n)          # classes 2 and 5 absent
+    mask = rng.random(n) < 0.7
+    got = float(losses.lovasz_softmax(jnp.asarray(probs, jnp.float32), jnp.asarray(labels), jnp.asarray(mask)))
+    np.testing.assert_allclose(got, _lovasz_numpy(probs[mask], labels[mask]), rtol=1e-5, atol=1e-6)
+    # the rows outside the mask really take no part
+    other = probs.copy()
+    other[~mask] = rng.dirichlet(np.ones(c), size=(~mask).sum())
+    got2 = float(losses.lovasz_softmax(jnp.asarray(other, jnp.float32), jnp.asarray(labels), jnp.asarray(mask)))
+    np.testing.assert_allclose(got2, got, rtol=1e-6)
+
+
+def test_lovasz_is_zero_for_perfect_predictions_and_differentiable():
+    labels = np.array([1, 2, 2, 0, 1])
+    perfect = np.eye(3)[labels]
+    assert float(losses.lovasz_softmax(jnp.asarray(perfect), jnp.asarray(labels))) == pytest.approx(0.0, abs=1e-7)
+    g = jax.grad(lambda p: losses.lovasz_softmax(jax.nn.softmax(p), jnp.asarray(labels)))(jnp.zeros((5, 3)))
+    assert np.isfinite(np.asarray(g)).all() and np.abs(np.asarray(g)).sum() > 0
+
+
+def test_segmentation_loss_is_ce_plus_lovasz_on_valid_non_ignored_rows():
+    rng = np.random.default_rng(3)
+    n, c = 30, 5
+    logits = rng.normal(size=(n, c)).astype(np.float32)
+    labels = rng.integers(0, c, n)
+    mask = rng.random(n) < 0.8
+    got = float(losses.segmentation_loss(jnp.asarray(logits), jnp.asarray(labels), jnp.asarray(mask), 0, 1.0))
+    keep = mask & (labels != 0)
+    lg = logits[:, 1:]                                  # the ignore class is never a target
+    logp = lg - np.log(np.exp(lg).sum(1, keepdims=True))
+    ce = -logp[keep, labels[keep] - 1].mean()
+    p = np.concatenate([np.zeros((n, 1)), np.exp(logp)], 1)
+    np.testing.assert_allclose(got, ce + _lovasz_numpy(p[keep], labels[keep]), rtol=1e-5)

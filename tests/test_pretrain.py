@@ -45,12 +45,14 @@ def test_image_flip_keeps_point_pixel_pairs(tiny_prepared):
     flips = 0
     for seed in range(6):
         rng = np.random.default_rng(seed)
-        pts, feats, point_ids, images, pix_ids, _, _ = ld._scan(entry, 0, 0, rng)
+        sc = ld._scan(entry, 0, 0, rng)
+        point_ids, pix_ids = sc["sp"], sc["pix_ids"]
         # recompute the unflipped assignment with the same draws: the ids must agree
         c2 = _cfg(tiny_prepared, max_points_per_scan=0)
         c2.pretrain.augment.image_flip = False
         ld2 = PretrainLoader(c2, c2.data.dataset_dir)
-        _, _, ids2, _, pix2, _, _ = ld2._scan(ld2.sources[0], 0, 0, np.random.default_rng(seed))
+        sc2 = ld2._scan(ld2.sources[0], 0, 0, np.random.default_rng(seed))
+        ids2, pix2 = sc2["sp"], sc2["pix_ids"]
         np.testing.assert_array_equal(point_ids, ids2)  # same superpoints, flipped or not
         flips += not np.array_equal(pix_ids, pix2)
         if not np.array_equal(pix_ids, pix2):
@@ -76,6 +78,7 @@ def test_pretrain_runs_logs_and_learns(tiny_prepared, tmp_path):
     lines = [json.loads(ln) for ln in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in lines] == [1, 2, 3, 4, 5, 6]
     assert all(np.isfinite(r["loss_vfm"]) and r["dropped_superpixels"] == 0 for r in lines)
+    assert all(np.isfinite(r["loss_tmp"]) and r["loss_tmp"] > 0 and r["loss_p2s"] > 0 for r in lines)
     assert int(state["step"]) == 6 and sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["4", "6"]
 
 
@@ -109,7 +112,7 @@ def test_two_device_step_equals_one_device_step(tiny_prepared):
     from largead_jax.train.pretrain import Pretraining, device_batch
 
     assert len(jax.devices()) >= 2, "conftest sets --xla_force_host_platform_device_count=2"
-    c = _cfg(tiny_prepared, num_shards=2)
+    c = _cfg(tiny_prepared, num_shards=2, batch_size=4)  # one temporal pair per shard
     batch = PretrainLoader(c, c.data.dataset_dir).batch(0)
     outs = []
     for devs in (jax.devices()[:1], jax.devices()[:2]):
@@ -130,11 +133,12 @@ def test_two_device_step_equals_one_device_step(tiny_prepared):
 
 
 def test_synchronised_batchnorm_makes_shards_see_global_statistics(tiny_prepared):
-    """Two shards of one scan each give the same step as one shard holding both scans."""
+    """Two shards of one temporal pair each give the same step as one shard holding both pairs."""
     from largead_jax.train.pretrain import Pretraining, device_batch
 
-    c1 = _cfg(tiny_prepared, num_shards=1)
-    c2 = _cfg(tiny_prepared, num_shards=2)
+    c1 = _cfg(tiny_prepared, num_shards=1, batch_size=4, max_points_per_scan=1500)
+    c1.model.buckets = (32768,)  # four sparse scans in one shard
+    c2 = _cfg(tiny_prepared, num_shards=2, batch_size=4, max_points_per_scan=1500)
     b1 = PretrainLoader(c1, c1.data.dataset_dir).batch(0)
     b2 = PretrainLoader(c2, c2.data.dataset_dir).batch(0)
     r1, r2 = Pretraining(c1, devices=jax.devices()[:1]), Pretraining(c2, devices=jax.devices()[:1])
@@ -158,3 +162,57 @@ def test_main_job_end_to_end_writes_its_outputs(tiny_prepared, tmp_path):
     assert (tmp_path / "metrics.jsonl").exists() and (tmp_path / "data_report.json").exists()
     assert any(p.name.endswith("_bev_labels.png") for p in (tmp_path / "pictures").iterdir())
     assert out["pretrain"]["step"] == 2
+
+
+def test_loader_yields_temporal_pairs_with_shared_ids(tiny_prepared):
+    from largead_jax.data.cache import PreparedSource
+
+    c = _cfg(tiny_prepared, max_points_per_scan=0)
+    c.model.buckets = (65536,)  # whole scans (the loader only, nothing is compiled)
+    ld = PretrainLoader(c, c.data.dataset_dir)
+    b = ld.batch(1)
+    pb, t0, t1 = b["point_batch"][0], b["point_tmp0"][0], b["point_tmp1"][0]
+    assert (t0[pb != 0] == -1).all() and (t1[pb != 1] == -1).all()   # frame t in slot 0, t+n in slot 1
+    src = PreparedSource(c.data.dataset_dir, "train", c.data.sources.nusc.name)
+    # the anchor is whichever cached item has exactly these ids (uncropped scans keep point order)
+    found = [i for i in src.temporal_anchors()
+             if np.array_equal(src.temporal(i)[0], t0[pb == 0]) and np.array_equal(src.temporal(i)[2], t1[pb == 1])]
+    assert len(found) == 1
+    assert set(t0[t0 >= 0]) & set(t1[t1 >= 0])
+
+
+def test_loader_refuses_odd_pairs(tiny_prepared):
+    c = _cfg(tiny_prepared, batch_size=3)
+    with pytest.raises(ValueError, match="even"):
+        PretrainLoader(c, c.data.dataset_dir)
+
+
+def test_cross_source_term_pools_per_source_and_class():
+    """L_cdp wiring against a numpy pooling: rows = (source, VFM class) means of the point
+    embeddings, averaged over the source pairs that share a class."""
+    import jax.numpy as jnp
+
+    from largead_jax import losses
+    from largead_jax.train.pretrain import cross_source_term
+
+    rng = np.random.default_rng(0)
+    P, D, S, C = 300, 8, 3, 5
+    emb = rng.normal(size=(P, D)).astype(np.float32)
+    batch = {"source": np.array([2, 0, 2, 1], np.int32), "point_batch": rng.integers(-1, 4, P).astype(np.int32),
+             "point_cls": rng.integers(-1, C, P).astype(np.int32)}
+    batch["point_cls"][(batch["point_batch"] == 3) & (batch["point_cls"] == 4)] = 0  # class 4 absent in source 1
+    batch["point_mask"] = batch["point_batch"] >= 0
+    got = float(cross_source_term(jnp.asarray(emb), batch, S, C, 0.07))
+    pooled, valid = np.zeros((S, C, D), np.float32), np.zeros((S, C), bool)
+    for s in range(S):
+        for k in range(C):
+            sel = batch["point_mask"] & (batch["point_cls"] == k) & \
+                (batch["source"][np.clip(batch["point_batch"], 0, None)] == s)
+            if sel.any():
+                pooled[s, k], valid[s, k] = emb[sel].mean(0), True
+    vals = [float(losses.cross_source_loss(pooled[m], pooled[n], valid[m], valid[n], 0.07))
+            for m in range(S) for n in range(m + 1, S) if (valid[m] & valid[n]).any()]
+    assert len(vals) == 3 and not valid[1, 4]
+    np.testing.assert_allclose(got, np.mean(vals), rtol=1e-5)
+    one = dict(batch, source=np.zeros(4, np.int32))  # a single source in the shard: no pair, zero
+    assert float(cross_source_term(jnp.asarray(emb), one, S, C, 0.07)) == 0.0

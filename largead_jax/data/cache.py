@@ -133,6 +133,25 @@ def ids_from_png(data: bytes, path="<bytes>") -> np.ndarray:
     return img.astype(np.int32) - 1
 
 
+def load_json(path, what: str, error=None):
+    """Parsed JSON of `path`; a missing or corrupted file raises `error` (default CacheError)
+    naming the file and `what` it should hold."""
+    error = error or CacheError
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise error(f"{path}: missing {what}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        raise error(f"{path}: corrupted {what} ({e})") from None
+
+
+def read_frame(out_dir: Path, item: str) -> Frame:
+    """The prepared frame `item` of one source folder (checksum verified)."""
+    rec = load_json(Path(out_dir) / "done" / f"{item}.json", "done record (item not prepared?)")
+    fpath = Path(out_dir) / rec["frame"]
+    return frame_from_bytes(_read_verified(fpath, rec["sha256"][rec["frame"]]), fpath)
+
+
 class PreparedSource(Sequence):
     """Frames of one source and split from a prepared dataset folder, in item order."""
 
@@ -159,18 +178,12 @@ class PreparedSource(Sequence):
         return len(self.items)
 
     def record(self, i: int) -> dict:
-        path = self.dir / "done" / f"{self.items[i]}.json"
-        try:
-            return json.loads(path.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
-            raise CacheError(f"{path}: corrupted done record ({e})") from None
+        return load_json(self.dir / "done" / f"{self.items[i]}.json", "done record")
 
     def __getitem__(self, i):
         if isinstance(i, slice):
             return [self[j] for j in range(*i.indices(len(self)))]
-        rec = self.record(int(i))
-        path = self.dir / rec["frame"]
-        return frame_from_bytes(_read_verified(path, rec["sha256"][rec["frame"]]), path)
+        return read_frame(self.dir, self.items[int(i)])
 
     def superpixels(self, i: int, kind: str):
         """(id maps per camera, classes per camera or None) of item i for superpixel `kind`."""
@@ -191,8 +204,54 @@ class PreparedSource(Sequence):
                 offs += n
         return maps, classes
 
+    def temporal(self, i: int):
+        """(ids of item i, index of its partner item, partner's ids) or None when item i has no
+        temporal partner (the last frames of a sequence). Ids: -1 = ground / noise."""
+        item = self.items[int(i)]
+        rec = read_temporal_record(self.dir, item)
+        if rec is None:
+            return None
+        try:
+            j = self.items.index(rec["partner"])
+        except ValueError:
+            raise CacheError(f"{self.dir}/temporal/{item}.json: partner {rec['partner']} is not prepared") from None
+        ids, pids = read_temporal(self.dir, item, rec)
+        return ids, j, pids
+
+    def temporal_anchors(self) -> list[int]:
+        """Items that have a prepared temporal partner."""
+        return [i for i, it in enumerate(self.items) if temporal_paths(self.dir, it)[1].exists()]
+
     def stats(self) -> dict:
         path = self.dir / "stats.json"
         if not path.exists():
             raise CacheError(f"{path}: missing feature statistics (run prepare)")
         return json.loads(path.read_text())
+
+
+# ----------------------------------------------------------------------------------- temporal
+# <source>/<split>/temporal/<item>.npz (ids of the item and of its partner item) and
+# <source>/<split>/temporal/<item>.json (partner, params, sha256), written last.
+def temporal_paths(out_dir: Path, item: str) -> tuple[Path, Path]:
+    d = Path(out_dir) / "temporal"
+    return d / f"{item}.npz", d / f"{item}.json"
+
+
+def write_temporal(out_dir: Path, item: str, partner: str, ids: np.ndarray, partner_ids: np.ndarray,
+                   params: dict) -> None:
+    npz, rec = temporal_paths(out_dir, item)
+    buf = io.BytesIO()
+    np.savez(buf, ids=ids.astype(np.int32), partner_ids=partner_ids.astype(np.int32))
+    sha = atomic_write_bytes(npz, buf.getvalue())
+    atomic_write_bytes(rec, json.dumps({"partner": partner, "params": params, "sha256": sha}).encode())
+
+
+def read_temporal_record(out_dir: Path, item: str) -> dict | None:
+    _, rec = temporal_paths(out_dir, item)
+    return load_json(rec, "temporal record") if rec.exists() else None
+
+
+def read_temporal(out_dir: Path, item: str, record: dict) -> tuple[np.ndarray, np.ndarray]:
+    npz, _ = temporal_paths(out_dir, item)
+    with np.load(io.BytesIO(_read_verified(npz, record["sha256"])), allow_pickle=False) as z:
+        return z["ids"], z["partner_ids"]

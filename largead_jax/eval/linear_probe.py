@@ -16,18 +16,23 @@ from tqdm import tqdm
 
 from ..data.cache import PreparedSource
 from ..models.minkunet import MinkUNet
-from ..sparse.batch import build_batch
+from .inputs import normalised_features, sparse_inputs
 from .metrics import confusion_matrix, miou
 
 
-def sparse_inputs(mc, points, feats):
-    """(point features with the occupancy channel, batch dict) of one scan, padded to a bucket."""
-    sb = build_batch([points], levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size),
-                     buckets=tuple(mc.probe_buckets))
-    f = np.zeros((sb.capacity.points, feats.shape[1] + 1), np.float32)
-    f[: len(points), :-1] = feats
-    f[: len(points), -1] = 1.0
-    return jnp.asarray(f), {k: jnp.asarray(v) for k, v in sb.as_dict().items()}
+_JITTED: dict = {}
+
+
+def _jitted(kind: str, arch: str, width: float):
+    """One jitted eval-mode apply / init of a backbone architecture per process (probing many
+    backbones of one architecture traces it once)."""
+    key = (kind, arch, width)
+    if key not in _JITTED:
+        model = MinkUNet(arch, width)
+        fn = (lambda v, f, b: model.apply(v, f, b, train=False)) if kind == "apply" else \
+            (lambda k, f, b: model.init(k, f, b, train=True))
+        _JITTED[key] = jax.jit(fn)
+    return _JITTED[key]
 
 
 class FeatureExtractor:
@@ -36,9 +41,8 @@ class FeatureExtractor:
     def __init__(self, config, params, batch_stats):
         mc = config.model
         self.mc = mc
-        self.model = MinkUNet(mc.arch, float(mc.width))
         self.variables = {"params": params, "batch_stats": batch_stats}
-        self.fn = jax.jit(lambda v, f, b: self.model.apply(v, f, b, train=False))
+        self.fn = _jitted("apply", mc.arch, float(mc.width))
 
     def point_features(self, points, feats) -> np.ndarray:
         f, b = sparse_inputs(self.mc, points, feats)
@@ -49,24 +53,18 @@ def random_backbone(config, example_points, example_feats, seed: int):
     """(params, batch_stats) of a randomly initialised backbone (the probe's baseline)."""
     mc = config.model
     f, b = sparse_inputs(mc, example_points, example_feats)
-    model = MinkUNet(mc.arch, float(mc.width))
-    v = jax.jit(lambda k, f, b: model.init(k, f, b, train=True))(jax.random.key(seed), f, b)
+    v = _jitted("init", mc.arch, float(mc.width))(jax.random.key(seed), f, b)
     return v["params"], v["batch_stats"]
 
 
-def _normalised(frame, stats, names):
-    cols = [stats["names"].index(n) for n in names]
-    return ((frame.features[:, cols] - np.asarray(stats["mean"])[cols]) / np.asarray(stats["std"])[cols]).astype(np.float32)
-
-
-def collect(extractor, source: PreparedSource, stats, names, max_frames=None, progress=False, desc="features"):
+def collect(extractor, source: PreparedSource, stats, names, indices=None, progress=False, desc="features"):
     feats, labels = [], []
-    n = len(source) if max_frames is None else min(len(source), max_frames)
-    for i in tqdm(range(n), desc=desc, disable=not progress, unit="scan"):
+    indices = range(len(source)) if indices is None else indices
+    for i in tqdm(indices, desc=desc, disable=not progress, unit="scan"):
         fr = source[i]
         if fr.labels is None:
             raise ValueError(f"{source.dir}: frame {i} has no labels; the probe needs labelled scans")
-        feats.append(extractor.point_features(fr.points, _normalised(fr, stats, names)))
+        feats.append(extractor.point_features(fr.points, normalised_features(fr, stats, names)))
         labels.append(fr.labels)
     return feats, labels
 
@@ -108,19 +106,62 @@ def predict(params, feats, ignore_index=0):
     return logits.argmax(1)
 
 
-def linear_probe(config, root, params, batch_stats, class_names, progress=True, seed=0) -> dict:
-    """Probe one backbone: train on the train split of the first source, evaluate on its val split."""
+def probe_source(config):
     pc = config.probe
-    src_cfg = config.data.sources[pc.source] if pc.source else next(iter(config.data.sources.values()))
-    train = PreparedSource(root, "train", src_cfg.name)
-    val = PreparedSource(root, "val", src_cfg.name)
+    return config.data.sources[pc.source] if pc.source else next(iter(config.data.sources.values()))
+
+
+def probe_classes(config) -> tuple[tuple, tuple]:
+    """(class names, vehicle classes) of the probe source's label space."""
+    from ..data.sources import class_info
+
+    src = probe_source(config)
+    return class_info(src.name, src.get("options"))
+
+
+def fit_probe(config, root, params, batch_stats, num_classes, progress=True, seed=0, indices=None):
+    """(extractor, classifier, train stats, number of train frames): the probe of one backbone,
+    trained on the train split of the probe source (the frames `indices`, default all, or the
+    first probe.max_train_frames)."""
+    pc = config.probe
+    train = PreparedSource(root, "train", probe_source(config).name)
     stats = train.stats()
     ex = FeatureExtractor(config, params, batch_stats)
     names = tuple(config.model.in_features)
-    ftr, ltr = collect(ex, train, stats, names, pc.get("max_train_frames") or None, progress, "probe features (train)")
-    clf = train_classifier(ftr, ltr, len(class_names), int(pc.steps), float(pc.lr), seed=seed)
-    fva, lva = collect(ex, val, stats, names, None, progress, "probe features (val)")
-    conf = sum(confusion_matrix(predict(clf, f), l, len(class_names)) for f, l in zip(fva, lva))
+    if indices is None:
+        indices = range(min(len(train), int(pc.get("max_train_frames") or len(train))))
+    ftr, ltr = collect(ex, train, stats, names, indices, progress, "probe features (train)")
+    clf = train_classifier(ftr, ltr, num_classes, int(pc.steps), float(pc.lr), seed=seed)
+    return ex, clf, stats, len(ftr)
+
+
+def evaluate_frames(ex, clf, frames, stats, names, class_names) -> dict:
+    """Scores of a probe (extractor + classifier) over `frames`; see evaluate_predictor."""
+    return evaluate_predictor(lambda p, f: predict(clf, ex.point_features(p, f)), frames, stats, names, class_names)
+
+
+def evaluate_predictor(predict_fn, frames, stats, names, class_names) -> dict:
+    """Confusion matrix over the points of `frames` (an iterable of labelled Frames) -> scores.
+    predict_fn(points, normalised features) -> class per point."""
+    conf = np.zeros((len(class_names),) * 2, np.int64)
+    n = 0
+    for fr in frames:
+        if fr.labels is None:
+            raise ValueError(f"frame {fr.sequence}/{fr.index} has no labels; evaluation needs labelled scans")
+        if fr.num_points:
+            conf += confusion_matrix(predict_fn(fr.points, normalised_features(fr, stats, names)), fr.labels,
+                                     len(class_names))
+        n += 1
     m, iou = miou(conf, ignore_index=0)
-    return {"miou": m, "per_class_iou": {n: (None if np.isnan(v) else float(v)) for n, v in zip(class_names[1:], iou)},
-            "source": src_cfg.name, "train_frames": len(ftr), "val_frames": len(fva), "val_points": int(conf.sum())}
+    return {"miou": m, "per_class_iou": {c: (None if np.isnan(v) else float(v)) for c, v in zip(class_names[1:], iou)},
+            "val_frames": n, "val_points": int(conf.sum())}
+
+
+def linear_probe(config, root, params, batch_stats, class_names, progress=True, seed=0) -> dict:
+    """Probe one backbone: train on the train split of the probe source, evaluate on its val split."""
+    src_cfg = probe_source(config)
+    ex, clf, stats, n_train = fit_probe(config, root, params, batch_stats, len(class_names), progress, seed)
+    val = PreparedSource(root, "val", src_cfg.name)
+    frames = (val[i] for i in tqdm(range(len(val)), desc="probe (val)", disable=not progress, unit="scan"))
+    out = evaluate_frames(ex, clf, frames, stats, tuple(config.model.in_features), class_names)
+    return {**out, "source": src_cfg.name, "train_frames": n_train}

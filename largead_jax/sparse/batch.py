@@ -22,6 +22,10 @@ DEFAULT_BUCKETS = (2048, 4096, 6144, 8192, 12288, 16384, 24576, 32768, 49152, 65
 LEVEL_RATIO = (1.0, 0.65, 0.35, 0.17, 0.09, 0.05)
 PAIRS_PER_VOXEL = (6, 7, 8, 9, 10, 11)  # centre offset excluded (done densely)
 POINTS_PER_VOXEL = 3.0
+# point capacities of a bucket: the smallest tier x bucket that holds the points. Cropped scans
+# have about one point per voxel, full dense scans up to three; one tier would make every
+# per-point op (heads, losses) run on three times the rows cropped batches need.
+POINT_TIERS = (1, 2, 3)
 
 
 def _block_for(pairs: int, offsets: int, max_block: int) -> int:
@@ -92,8 +96,9 @@ def _fits(cap: Capacity, npts, nvox, sub_counts, down_counts) -> bool:
 
 
 def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_size=(0.1, 1.0, 0.1),
-                buckets=DEFAULT_BUCKETS, max_block: int = 2048) -> SparseBatch:
-    """Voxelise scans (list of (N_b, 3) arrays) into one padded sparse batch."""
+                buckets=DEFAULT_BUCKETS, max_block: int = 2048, min_points: int = 0) -> SparseBatch:
+    """Voxelise scans (list of (N_b, 3) arrays) into one padded sparse batch. The point capacity
+    is the smallest POINT_TIERS multiple of the bucket holding max(points, min_points)."""
     coords0, p2v, pb, offs = [], [], [], 0
     for b, pts in enumerate(point_sets):
         c, inv = unique_voxels(grid_coords(pts, grid, voxel_size))
@@ -125,6 +130,12 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
     if cap is None:
         raise CapacityError(f"batch of {len(point_sets)} scans ({npts} points, voxels per level {nvox}) exceeds "
                             f"the largest bucket {buckets[-1]}: crop the scans or add a bucket")
+    want = max(npts, int(min_points))
+    tiers = [t * cap.bucket for t in POINT_TIERS if t * cap.bucket >= want]
+    if not tiers:
+        raise CapacityError(f"{want} points exceed the point capacity {POINT_TIERS[-1] * cap.bucket} of bucket "
+                            f"{cap.bucket}")
+    cap = dataclasses.replace(cap, points=tiers[0])
     out_coords, masks, sub_maps, down_maps = [], [], [], []
     for l in range(levels):
         v = cap.voxels[l]

@@ -41,3 +41,31 @@ class Checkpointer:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def load_backbone(directory, step=None):
+    """(params, batch_stats, meta) of the backbone in a pretraining checkpoint folder, restored
+    as saved (numpy arrays), without building the train state it came from."""
+    import warnings
+
+    import numpy as np
+
+    d = Path(directory).absolute()
+    if not d.is_dir():
+        raise FileNotFoundError(f"{d}: no checkpoint folder (point at WORKDIR/checkpoints of a pretraining run)")
+    mngr = ocp.CheckpointManager(d, options=ocp.CheckpointManagerOptions(create=False))
+    try:
+        step = mngr.latest_step() if step is None else int(step)
+        if step is None:
+            raise FileNotFoundError(f"{d}: no checkpoint in this folder")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # orbax warns when restoring without a template
+            out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                             meta=ocp.args.JsonRestore()))
+    finally:
+        mngr.close()
+    state = jax.tree_util.tree_map(np.asarray, out["state"])
+    try:
+        return state["params"]["backbone"], state["batch_stats"]["backbone"], dict(out["meta"])
+    except KeyError:
+        raise ValueError(f"{d}/{step}: not a pretraining checkpoint (no params/backbone)") from None

@@ -67,14 +67,57 @@ def maybe_initialize_distributed(config) -> None:
     jax.distributed.initialize(**kw)  # with no arguments it reads SLURM / cluster variables
 
 
-def loss_terms(point_emb, pixel_emb, batch, config, num_segments):
+def segment_sizes(config) -> dict:
+    """Static segment counts per shard, shared by the loader's id offsets and the losses."""
+    pc, lc = config.pretrain, config.loss
+    per = int(pc.batch_size) // int(pc.get("num_shards", 1))
+    return {"superpixels": per * int(pc.cameras_per_scan) * int(pc.max_superpixels_per_image),
+            "temporal": per // 2 * int(pc.get("max_temporal_segments", 256)),
+            "sources": len(config.data.sources), "classes": int(lc.get("cdp", {}).get("num_classes", 0))}
+
+
+def cross_source_term(point_emb, batch, num_sources: int, num_classes: int, temperature: float):
+    """L_cdp over every pair of sources in the shard: superpoints pooled per (source, VFM class),
+    cross_source_loss per pair, averaged over the pairs that share at least one class."""
+    src = batch["source"][jnp.clip(batch["point_batch"], 0)]
+    cls = batch["point_cls"]
+    ids = jnp.where((cls >= 0) & batch["point_mask"], src * num_classes + cls, -1)
+    pooled, counts = losses.segment_mean(point_emb, ids, num_sources * num_classes)
+    pooled = pooled.reshape(num_sources, num_classes, -1)
+    valid = (counts > 0).reshape(num_sources, num_classes)
+    total, pairs = 0.0, 0.0
+    for m in range(num_sources):
+        for n in range(m + 1, num_sources):
+            use = (valid[m] & valid[n]).any()
+            lmn = losses.cross_source_loss(pooled[m], pooled[n], valid[m], valid[n], temperature)
+            total = total + jnp.where(use, lmn, 0.0)
+            pairs = pairs + use
+    return total / jnp.maximum(pairs, 1.0)
+
+
+def loss_terms(point_emb, pixel_emb, batch, config, sizes):
     """Every enabled loss term, unweighted: the wiring of features to losses lives here only."""
     lc, tau = config.loss, float(config.pretrain.temperature)
     d = pixel_emb.shape[-1]
     terms = {}
     if lc.vfm.enabled:  # L_vfm / L_slic depending on the superpixel kind
         terms["vfm"] = losses.superpixel_loss(point_emb, batch["point_sp"], pixel_emb.reshape(-1, d),
-                                              batch["pixel_sp"].reshape(-1), num_segments, tau)
+                                              batch["pixel_sp"].reshape(-1), sizes["superpixels"], tau)
+    T = sizes["temporal"]
+    if "point_tmp0" in batch:
+        t0, t1 = batch["point_tmp0"], batch["point_tmp1"]
+        # per-point terms on the loader's sample of segmented points (prototypes use every point)
+        idx = batch["tmp_sample"]
+        ok = idx >= 0
+        qe = point_emb[jnp.maximum(idx, 0)]
+        q0, q1 = jnp.where(ok, t0[jnp.maximum(idx, 0)], -1), jnp.where(ok, t1[jnp.maximum(idx, 0)], -1)
+    if lc.get("tmp", {}).get("enabled", False):  # Eq. 4 between the frames of each pair
+        terms["tmp"] = losses.temporal_consistency_loss(point_emb, t0, point_emb, t1, T, tau, queries=(qe, q0, qe, q1))
+    if lc.get("p2s", {}).get("enabled", False):  # Eq. 5 within each frame: frame t+n ids shifted by T
+        shift = lambda a, b: jnp.where(a >= 0, a, jnp.where(b >= 0, b + T, -1))  # noqa: E731
+        terms["p2s"] = losses.point_to_segment_loss(point_emb, shift(t0, t1), 2 * T, tau, queries=(qe, shift(q0, q1)))
+    if lc.get("cdp", {}).get("enabled", False) and sizes["sources"] > 1:  # Eq. 10
+        terms["cdp"] = cross_source_term(point_emb, batch, sizes["sources"], sizes["classes"], tau)
     return terms
 
 
@@ -96,7 +139,7 @@ class Pretraining:
         self.tx, self.schedule = make_optimizer(pc)
         self.image_hw = tuple(pc.image_hw)
         shards = int(pc.get("num_shards", 1))
-        self.num_segments = int(pc.batch_size) // shards * int(pc.cameras_per_scan) * int(pc.max_superpixels_per_image)
+        self.sizes = segment_sizes(config)
         devices = list(jax.devices() if devices is None else devices)
         n = int(pc.get("num_devices", 0)) or len(devices)
         n = min(n, len(devices))
@@ -119,13 +162,15 @@ class Pretraining:
     def teacher_features(self, teacher_vars, images):
         return jax.lax.stop_gradient(self.teacher.apply(teacher_vars, images))
 
-    def init_state(self, batch):
+    def init_state(self, batch, seed=None):
+        """Initial train state (parameters drawn with `seed`, default config.seed)."""
         b = jax.tree_util.tree_map(lambda a: a[0], device_batch(batch))  # shapes of one shard
+        seed = int(self.config.seed if seed is None else seed)
 
         def init(b, tv):
             feats = self.teacher_features(tv, b["images"])
             model = Pretrainer(self.model.arch, self.model.width, self.model.embed_dim)  # unsynchronised: no axes
-            v = model.init(jax.random.key(int(self.config.seed)), b["point_feats"], b, feats, self.image_hw, train=True)
+            v = model.init(jax.random.key(seed), b["point_feats"], b, feats, self.image_hw, train=True)
             return {"params": v["params"], "batch_stats": v["batch_stats"], "opt_state": self.tx.init(v["params"]),
                     "step": jnp.zeros((), jnp.int32)}
 
@@ -133,13 +178,13 @@ class Pretraining:
 
     def _local_grads(self, state, lb, teacher_vars):
         """Device-averaged gradients, loss, terms and synchronised batch statistics."""
-        weights = {k: float(v.weight) for k, v in self.config.loss.items()}
+        weights = {k: float(v.weight) for k, v in self.config.loss.items() if v.enabled}
 
         def one_shard(params, b):
             feats = self.teacher_features(teacher_vars, b["images"])
             (pe, ie), upd = self.model.apply({"params": params, "batch_stats": state["batch_stats"]}, b["point_feats"], b,
                                              feats, self.image_hw, train=True, mutable=["batch_stats"])
-            terms = loss_terms(pe, ie, b, self.config, self.num_segments)
+            terms = loss_terms(pe, ie, b, self.config, self.sizes)
             return sum(weights[k] * v for k, v in terms.items()), (terms, upd["batch_stats"])
 
         def loss_fn(params):
@@ -183,7 +228,7 @@ class Pretraining:
         return jax.jit(self._sharded(local, (P(), P(), P())))(state, gb, self.teacher_vars)
 
 
-def _trim_metrics(path: Path, last_step: int):
+def trim_metrics(path: Path, last_step: int):
     """On resume, drop metric lines past the restored step (they will be logged again)."""
     if not path.exists():
         return
@@ -194,10 +239,26 @@ def _trim_metrics(path: Path, last_step: int):
 _RUNS: dict = {}
 
 
+# what only the data side reads: runs that differ in these share one traced step
+_DATA_ONLY = ("superpixels", "id_mode", "misalignment_percent", "max_points_per_scan", "augment", "log_every",
+              "checkpoint_every", "keep_checkpoints", "prefetch", "mixing", "temporal_points_per_scan")
+
+
+def step_key(config) -> str:
+    """The part of a config the jitted step depends on (model, teacher, losses, optimizer, shapes)."""
+    pc = {k: v for k, v in config.pretrain.to_dict().items() if k not in _DATA_ONLY}
+    key = {"model": config.model.to_dict(), "teacher": config.teacher.to_dict(), "loss": config.loss.to_dict(),
+           "pretrain": pc, "sources": len(config.data.sources)}
+    if config.teacher.weights == "random":  # the seed draws a random teacher
+        key["seed"] = int(config.seed)
+    return json.dumps(key, sort_keys=True, default=str)
+
+
 def pretraining_for(config) -> Pretraining:
-    """One Pretraining per config in a process, so that running the same config again (a resume,
-    a second workdir) reuses the traced and compiled step instead of tracing it anew."""
-    key = config.to_json()
+    """One Pretraining per step key in a process, so that running the same step again (a resume,
+    a second workdir, an ablation row that changes only the data or the seed) reuses the traced
+    and compiled step instead of tracing it anew."""
+    key = step_key(config)
     if key not in _RUNS:
         _RUNS[key] = Pretraining(config)
     return _RUNS[key]
@@ -213,7 +274,7 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
     loader = PretrainLoader(config, dataset_dir(config, workdir))
     run = pretraining_for(config)
     first = loader.batch(0)
-    state = run.init_state(first)
+    state = run.init_state(first, int(config.seed))
     metrics_path = workdir / "metrics.jsonl"
     start = 0
     with Checkpointer(workdir / "checkpoints", pc.checkpoint_every, pc.keep_checkpoints) as ckpt:
@@ -224,7 +285,7 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
             if int(meta["seed"]) != int(config.seed):
                 raise ValueError(f"checkpoint in {workdir} was made with seed {meta['seed']}, config has {config.seed}")
             log.info("resuming from step %d", start)
-            _trim_metrics(metrics_path, start)
+            trim_metrics(metrics_path, start)
         elif metrics_path.exists():
             metrics_path.unlink()
         total = int(pc.steps)

@@ -57,3 +57,14 @@ def save_png(path, rgb: np.ndarray) -> None:
     path = str(path)
     if not cv2.imwrite(path, cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)):
         raise OSError(f"{path}: could not write PNG")
+
+
+def class_palette(num_classes: int) -> np.ndarray:
+    """(num_classes, 3) colours: the embedded palette, extended with stable id colours for
+    label spaces with more classes (nuScenes 17, SemanticKITTI 20, Waymo 23)."""
+    from ..data.synthetic.classes import PALETTE
+
+    base = np.asarray(PALETTE, np.uint8)
+    if num_classes <= len(base):
+        return base[:num_classes]
+    return np.concatenate([base, id_colours(np.arange(len(base), num_classes) * 7919)])

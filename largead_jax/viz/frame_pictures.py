@@ -4,7 +4,8 @@
         --split train --index 0 --kind slic --out DIR/pictures
 
 writes <out>/<item>_<camera>.png (superpixel boundaries + projected points coloured by depth),
-<out>/<item>_bev_labels.png (BEV by semantic label) and <out>/<item>_bev_superpoints.png.
+<out>/<item>_bev_labels.png (BEV by semantic label), <out>/<item>_bev_superpoints.png and, when
+temporal segments are prepared, <out>/<item>_temporal_pair.png (frames t, t+n by segment id).
 """
 from __future__ import annotations
 
@@ -40,6 +41,24 @@ def frame_pictures(frame, id_maps, out_dir, classes=None, id_mode="per_image", p
     return written
 
 
+def temporal_pair_picture(src: PreparedSource, anchor: int, out_dir) -> Path | None:
+    """Frames t and t+n side by side in BEV, both in frame t's coordinates, coloured by temporal
+    segment id (ground / noise grey): a segment keeps its colour across the pair."""
+    pair = src.temporal(anchor)
+    if pair is None:
+        return None
+    ids, j, pids = pair
+    f0, f1 = src[anchor], src[j]
+    rel = np.linalg.inv(f0.pose) @ f1.pose                     # t+n LiDAR -> t LiDAR
+    p1 = f1.points.astype(np.float64) @ rel[:3, :3].T + rel[:3, 3]
+    left, right = bev(f0.points, id_colours(ids)), bev(p1, id_colours(pids))
+    gap = np.full((left.shape[0], 8, 3), 255, np.uint8)
+    out = Path(out_dir) / f"{f0.source.replace(':', '__')}_{item_name(f0)}_temporal_pair.png"
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_png(out, np.concatenate([left, gap, right], axis=1))
+    return out
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--dataset", required=True, help="prepared dataset folder (WORKDIR/data)")
@@ -52,8 +71,9 @@ def main(argv=None):
     src = PreparedSource(a.dataset, a.split, a.source)
     frame = src[a.index]
     maps, classes = src.superpixels(a.index, a.kind)
-    for path in frame_pictures(frame, maps, a.out, classes):
-        print(path)
+    for path in frame_pictures(frame, maps, a.out, classes) + [temporal_pair_picture(src, a.index, a.out)]:
+        if path is not None:
+            print(path)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,154 @@
+"""SemanticKITTI and the datasets in its layout (ScribbleKITTI, SemanticPOSS, SemanticSTF,
+SynLiDAR, RELLIS-3D): `sequences/XX/velodyne/NNNNNN.bin` (float32 x, y, z, remission),
+`labels/NNNNNN.label` (uint32: semantic = & 0xFFFF, instance = >> 16), `calib.txt` (P2, Tr),
+`poses.txt` (camera-0 poses; LiDAR pose = inv(Tr) P Tr) and `image_2/NNNNNN.png`.
+
+Classes come from a label-map file in semantic-kitti-api's YAML layout (`learning_map`, and
+optionally `labels` + `learning_map_inv` for names and `split` for sequences); without one the
+SemanticKITTI map and split of REFERENCE.md are used. A dataset without images (no image_2
+folder) yields frames without cameras; a missing image inside an existing image_2 is an error.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..frame import Camera, Frame
+from .common import ItemSource, ReaderError, apply_lut, lookup_table, read_float32, read_image, read_labels
+
+CLASS_NAMES = ("ignore", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",
+               "motorcyclist", "road", "parking", "sidewalk", "other-ground", "building", "fence", "vegetation",
+               "trunk", "terrain", "pole", "traffic-sign")
+LEARNING_MAP = {0: 0, 1: 0, 10: 1, 11: 2, 13: 5, 15: 3, 16: 5, 18: 4, 20: 5, 30: 6, 31: 7, 32: 8, 40: 9, 44: 10,
+                48: 11, 49: 12, 50: 13, 51: 14, 52: 0, 60: 9, 70: 15, 71: 16, 72: 17, 80: 18, 81: 19, 99: 0,
+                252: 1, 253: 7, 254: 6, 255: 8, 256: 5, 257: 5, 258: 4, 259: 5}
+SPLITS = {"train": [0, 1, 2, 3, 4, 5, 6, 7, 9, 10], "val": [8], "test": list(range(11, 22))}
+VEHICLE_CLASSES = (1, 2, 3, 4, 5)   # car, bicycle, motorcycle, truck, other-vehicle
+
+
+def load_label_map(path) -> dict:
+    """{"learning_map": {raw: class}, "names": [...], "split": {...}} from a YAML / JSON file."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ReaderError(f"{path}: missing label-map file") from None
+    if path.suffix == ".json":
+        data = json.loads(text)
+    else:
+        import yaml  # PyYAML comes with flax
+
+        data = yaml.safe_load(text)
+    if not isinstance(data, dict) or "learning_map" not in data:
+        raise ReaderError(f"{path}: a label map needs a 'learning_map' (raw id -> class)")
+    lm = {int(k): int(v) for k, v in data["learning_map"].items()}
+    names = None
+    if "labels" in data and "learning_map_inv" in data:
+        inv = {int(k): int(v) for k, v in data["learning_map_inv"].items()}
+        names = [data["labels"].get(inv[c], data["labels"].get(str(inv[c]), str(c))) for c in sorted(inv)]
+    split = data.get("split")
+    if split is not None:
+        split = {("val" if k == "valid" else k): [int(s) for s in v] for k, v in split.items()}
+    return {"learning_map": lm, "names": names, "split": split}
+
+
+def parse_calib(path) -> dict:
+    """{"P2": (3, 4), "Tr": (4, 4)} from a KITTI calib.txt."""
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except FileNotFoundError:
+        raise ReaderError(f"{path}: missing calibration file") from None
+    rec = {}
+    for ln in lines:
+        if ":" in ln:
+            k, v = ln.split(":", 1)
+            try:
+                rec[k.strip()] = np.array([float(x) for x in v.split()])
+            except ValueError:
+                raise ReaderError(f"{path}: unparsable line {ln!r}") from None
+    for k in ("P2", "Tr"):
+        if k not in rec or rec[k].size != 12:
+            raise ReaderError(f"{path}: missing or malformed {k} (12 floats expected)")
+    Tr = np.eye(4)
+    Tr[:3] = rec["Tr"].reshape(3, 4)
+    return {"P2": rec["P2"].reshape(3, 4), "Tr": Tr}
+
+
+def parse_poses(path, count: int) -> np.ndarray:
+    path = Path(path)
+    try:
+        vals = np.loadtxt(path, ndmin=2)
+    except FileNotFoundError:
+        raise ReaderError(f"{path}: missing poses file") from None
+    except ValueError as e:
+        raise ReaderError(f"{path}: unparsable poses ({e})") from None
+    if vals.shape[1] != 12 or len(vals) < count:
+        raise ReaderError(f"{path}: {len(vals)} poses of {vals.shape[1]} values for {count} scans (12 per scan)")
+    P = np.tile(np.eye(4), (len(vals), 1, 1))
+    P[:, :3] = vals.reshape(-1, 3, 4)
+    return P
+
+
+def camera_from_p2(P2: np.ndarray, Tr: np.ndarray):
+    """(K, T_cam_lidar) of image_2: P2 = K [I | t], so T = [I | t] Tr (rectified camera 2)."""
+    K = P2[:, :3].copy()
+    shift = np.eye(4)
+    shift[:3, 3] = np.linalg.solve(K, P2[:, 3])
+    return K, shift @ Tr
+
+
+class KittiFormatSource(ItemSource):
+    def __init__(self, root, split: str = "train", label_map=None, sequences=None, cameras: bool = True,
+                 name: str = "semantickitti"):
+        self.root, self.name, self.with_cameras = Path(root), name, cameras
+        lm = load_label_map(label_map) if label_map else {"learning_map": LEARNING_MAP, "names": CLASS_NAMES,
+                                                          "split": SPLITS}
+        self.lut = lookup_table(lm["learning_map"])
+        self.class_names = tuple(lm["names"] or CLASS_NAMES)
+        if sequences is None:
+            splits = lm["split"] or SPLITS
+            if split not in splits:
+                raise ReaderError(f"{label_map or 'SemanticKITTI'}: no split {split!r} (has {sorted(splits)})")
+            sequences = splits[split]
+        self.items, self._seq = [], {}
+        for s in sequences:
+            seq = f"{int(s):02d}" if str(s).isdigit() else str(s)
+            d = self.root / "sequences" / seq
+            scans = sorted((d / "velodyne").glob("*.bin"))
+            if not (d / "velodyne").is_dir():
+                raise ReaderError(f"{d / 'velodyne'}: missing scan folder of sequence {seq}")
+            self.items += [(seq, k, p) for k, p in enumerate(scans)]
+        if not self.items:
+            raise ReaderError(f"{self.root}/sequences: no scans in sequences {list(sequences)}")
+
+    def _sequence(self, seq):
+        if seq not in self._seq:
+            d = self.root / "sequences" / seq
+            calib = parse_calib(d / "calib.txt")
+            n = len(list((d / "velodyne").glob("*.bin")))
+            poses = parse_poses(d / "poses.txt", n)
+            Tr, Tr_inv = calib["Tr"], np.linalg.inv(calib["Tr"])
+            self._seq[seq] = (calib, np.einsum("ij,njk,kl->nil", Tr_inv, poses, Tr))
+        return self._seq[seq]
+
+    def __getitem__(self, i) -> Frame:
+        seq, k, path = self.items[int(i)]
+        raw = read_float32(path, 4)
+        calib, poses = self._sequence(seq)
+        d = self.root / "sequences" / seq
+        labels = instances = None
+        lpath = d / "labels" / f"{path.stem}.label"
+        if (d / "labels").is_dir():
+            lab = read_labels(lpath, np.uint32, len(raw))
+            labels = apply_lut(self.lut, lab & 0xFFFF, lpath)
+            instances = (lab >> 16).astype(np.int32)
+        cams = []
+        if self.with_cameras and (d / "image_2").is_dir():
+            K, T = camera_from_p2(calib["P2"], calib["Tr"])
+            cams.append(Camera("image_2", read_image(d / "image_2" / f"{path.stem}.png"), K, T))
+        return Frame(points=raw[:, :3], features=raw[:, 3:4], cameras=cams, pose=poses[k], timestamp=0.1 * k,
+                     source=self.name, labels=labels, instances=instances, sequence=seq, index=k,
+                     feature_names=("intensity",))

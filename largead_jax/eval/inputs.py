@@ -1,0 +1,24 @@
+"""What a downstream model reads from one scan: normalised features and the padded sparse batch."""
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..sparse.batch import build_batch
+
+
+def normalised_features(frame, stats, names) -> np.ndarray:
+    """Eq. 11 with the per-source statistics of the preparation step (columns named `names`)."""
+    cols = [stats["names"].index(n) for n in names]
+    return ((frame.features[:, cols] - np.asarray(stats["mean"])[cols]) / np.asarray(stats["std"])[cols]).astype(
+        np.float32)
+
+
+def sparse_inputs(mc, points, feats):
+    """(point features with the occupancy channel, batch dict) of one scan, padded to a bucket."""
+    sb = build_batch([points], levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size),
+                     buckets=tuple(mc.probe_buckets))
+    f = np.zeros((sb.capacity.points, feats.shape[1] + 1), np.float32)
+    f[: len(points), :-1] = feats
+    f[: len(points), -1] = 1.0
+    return jnp.asarray(f), {k: jnp.asarray(v) for k, v in sb.as_dict().items()}

@@ -1,0 +1,90 @@
+"""The corrupted benchmark (Table "robustness"): a backbone on the clean validation split and
+under the 8 corruptions x 3 levels, scored with mCE / mRR.
+
+    python -m largead_jax.main --config configs/robustness.py --workdir DIR
+
+On the embedded data it pretrains (or resumes) in DIR, then linear-probes the pretrained and a
+random-initialised backbone the same way and evaluates both. The CE baseline there is the
+project's own random-init model (the published MinkUNet-18 numbers belong to real nuScenes-C);
+with `robustness.baseline = "minkunet18_nuscenes_c"` the published row is used instead.
+Writes DIR/robustness.json, DIR/pictures/corruptions.png and prints the table.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from ..data.cache import PreparedSource
+from .corruptions import CORRUPTIONS, LEVELS, SourceInfo, corrupt
+from .linear_probe import evaluate_frames, fit_probe, probe_classes, probe_source, random_backbone
+from .metrics import NUSCENES_C_MINKUNET18, mce_mrr
+
+
+def source_info(config) -> SourceInfo:
+    """What the corruptions need to know about the probe source (its vehicle classes)."""
+    return SourceInfo(vehicle_classes=probe_classes(config)[1])
+
+
+def corrupted_scores(ex, clf, frames, stats, names, class_names, info, seed, progress, label) -> dict:
+    """{"clean": mIoU%, corruption: [mIoU% per level]} of one probed backbone over `frames`."""
+    out = {"clean": 100 * evaluate_frames(ex, clf, frames, stats, names, class_names)["miou"]}
+    jobs = [(c, lv) for c in CORRUPTIONS for lv in range(len(LEVELS))]
+    for c, lv in tqdm(jobs, desc=f"corruptions ({label})", disable=not progress, unit="set"):
+        cf = (corrupt(f, c, lv, seed=seed, info=info) for f in frames)
+        out.setdefault(c, []).append(100 * evaluate_frames(ex, clf, cf, stats, names, class_names)["miou"])
+    return out
+
+
+def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
+    """backbones: name -> (params, batch_stats); "random_init" is added when missing. Returns
+    and writes the table {model: {mCE, mRR, clean, per-corruption mIoU}}."""
+    rc = config.robustness
+    src_cfg = probe_source(config)
+    val = PreparedSource(root, "val", src_cfg.name)
+    n_val = min(len(val), int(rc.get("max_frames", 0)) or len(val))
+    frames = [val[i] for i in range(n_val)]
+    names = tuple(config.model.in_features)
+    info = source_info(config)
+    CLASS_NAMES = probe_classes(config)[0]
+    if "random_init" not in backbones:
+        f0 = PreparedSource(root, "train", src_cfg.name)[0]
+        backbones = dict(backbones, random_init=random_backbone(config, f0.points, f0.features[:, :len(names)],
+                                                                int(config.seed)))
+    raw = {}
+    for model, (params, bstats) in backbones.items():
+        ex, clf, stats, _ = fit_probe(config, root, params, bstats, len(CLASS_NAMES), progress, int(config.seed))
+        raw[model] = corrupted_scores(ex, clf, frames, stats, names, CLASS_NAMES, info, int(rc.seed), progress, model)
+    if rc.baseline == "random_init":
+        base, base_name = raw["random_init"], "this project's random-init backbone (embedded data)"
+    elif rc.baseline == "minkunet18_nuscenes_c":
+        base, base_name = NUSCENES_C_MINKUNET18, "Robo3D MinkUNet-18 on nuScenes-C (published)"
+    else:
+        raise ValueError(f"robustness.baseline {rc.baseline!r}: 'random_init' or 'minkunet18_nuscenes_c'")
+    table = {}
+    for model, r in raw.items():
+        per = {c: r[c] for c in CORRUPTIONS}
+        s = mce_mrr(per, r["clean"], {c: base[c] for c in CORRUPTIONS})
+        table[model] = {"mCE": s["mCE"], "mRR": s["mRR"], "clean": r["clean"],
+                        "miou": {c: float(np.mean(v)) for c, v in per.items()}, "miou_per_level": per}
+    result = {"source": src_cfg.name, "baseline": base_name, "levels": list(LEVELS), "seed": int(rc.seed),
+              "val_frames": n_val, "models": table}
+    Path(workdir).mkdir(parents=True, exist_ok=True)
+    (Path(workdir) / "robustness.json").write_text(json.dumps(result, indent=1))
+    print(format_table(result))
+    return result
+
+
+def format_table(result: dict) -> str:
+    cols = list(CORRUPTIONS)
+    short = {"wet_ground": "wet", "motion_blur": "motion", "beam_missing": "beam", "incomplete_echo": "echo",
+             "cross_sensor": "x-sensor", "crosstalk": "x-talk"}
+    head = f"{'model':<14}{'mCE':>8}{'mRR':>8}{'clean':>8}" + "".join(f"{short.get(c, c):>9}" for c in cols)
+    lines = [f"robustness on {result['source']} val ({result['val_frames']} scans); CE baseline: {result['baseline']}",
+             head]
+    for m, r in result["models"].items():
+        lines.append(f"{m:<14}{r['mCE']:>8.2f}{r['mRR']:>8.2f}{r['clean']:>8.2f}"
+                     + "".join(f"{r['miou'][c]:>9.2f}" for c in cols))
+    return "\n".join(lines)

@@ -1,0 +1,30 @@
+"""The qualitative figure: a validation scan in BEV coloured by prediction, errors in red."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..data.synthetic.classes import PALETTE
+from .draw import bev, save_png
+
+ERROR = (255, 0, 0)
+
+
+def prediction_colours(pred, labels, palette=PALETTE, ignore_index: int = 0) -> np.ndarray:
+    """Palette colour of the prediction; red where it disagrees with a (non-ignored) label;
+    grey for ignored points."""
+    col = np.asarray(palette)[np.clip(pred, 0, len(palette) - 1)].astype(np.uint8)
+    wrong = (pred != labels) & (labels != ignore_index)
+    col[wrong] = ERROR
+    col[labels == ignore_index] = (90, 90, 90)
+    return col
+
+
+def prediction_bev(frame, pred, path, palette=PALETTE) -> Path:
+    if frame.labels is None:
+        raise ValueError(f"frame {frame.sequence}/{frame.index}: the prediction picture needs labels")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_png(path, bev(frame.points, prediction_colours(pred, frame.labels, palette)))
+    return path

@@ -1,0 +1,98 @@
+"""Downstream jobs: label fractions, fine-tuning (resumable), linear probing, the robustness
+benchmark and the prediction picture."""
+import json
+
+import jax
+import numpy as np
+import pytest
+
+from largead_jax.data.cache import PreparedSource
+from largead_jax.eval.label_fraction import fraction_subset
+from largead_jax.viz.prediction import ERROR, prediction_colours
+
+
+def test_fraction_subsets_by_scene_and_by_scan():
+    items = [f"scene-{s:04d}_{i:06d}" for s in range(12) for i in range(3)]
+    idx, rec = fraction_subset(items, 25, "scenes")          # k = 4: scenes 0, 4, 8
+    assert rec["k"] == 4 and rec["scenes_kept"] == ["scene-0000", "scene-0004", "scene-0008"]
+    assert idx == [0, 1, 2, 12, 13, 14, 24, 25, 26] and rec["frames"] == 9
+    idx, rec = fraction_subset(items, 10, "scans")           # k = 10: scans 0, 10, 20, 30
+    assert idx == [0, 10, 20, 30] and rec["k"] == 10
+    assert fraction_subset(items, 1, "scenes")[1]["scenes_kept"] == ["scene-0000"]   # k = 100
+    assert fraction_subset(items, 5, "scans")[1]["k"] == 20
+    assert len(fraction_subset(items, 100, "scenes")[0]) == 36
+    with pytest.raises(ValueError, match="fraction"):
+        fraction_subset(items, 0, "scenes")
+    with pytest.raises(ValueError, match="mode"):
+        fraction_subset(items, 10, "frames")
+
+
+def test_prediction_colours_mark_errors_red():
+    pal = np.array([[0, 0, 0], [10, 10, 10], [20, 20, 20]], np.uint8)
+    col = prediction_colours(np.array([1, 2, 1, 2]), np.array([1, 1, 0, 2]), pal)
+    np.testing.assert_array_equal(col, [[10, 10, 10], ERROR, [90, 90, 90], [20, 20, 20]])
+
+
+def _job(tiny_prepared, job, **down):
+    c, root = tiny_prepared
+    c = c.copy_and_resolve_references()
+    c.job = job
+    c.probe.update(steps=50, source="nusc")
+    c.downstream.update(**down)
+    c.finetune.update(steps=4, max_points_per_scan=3000, log_every=1, checkpoint_every=2)
+    c.pretrain.steps = 2
+    return c
+
+
+def test_finetune_resumes_exactly(tiny_prepared, tmp_path):
+    from largead_jax.train.finetune import finetune
+
+    c = _job(tiny_prepared, "finetune")
+    src = PreparedSource(c.data.dataset_dir, "train", c.data.sources.nusc.name)
+    args = (c, src, [0, 1], src.stats(), None, 12)
+    _, full = finetune(*args, tmp_path / "a", "m", progress=False)
+    finetune(*args, tmp_path / "b", "m", progress=False, stop_after=3)   # killed after 3, checkpoint at 2
+    _, resumed = finetune(*args, tmp_path / "b", "m", progress=False)
+    for x, y in zip(jax.tree_util.tree_leaves(full), jax.tree_util.tree_leaves(resumed)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
+    lines = [json.loads(s) for s in (tmp_path / "b" / "finetune" / "m" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [1, 2, 3, 4] and all(np.isfinite(r["loss"]) for r in lines)
+
+
+@pytest.mark.parametrize("job", ["finetune", "linear_probe"])
+def test_downstream_job_writes_eval_json_and_picture(tiny_prepared, tmp_path, job):
+    from largead_jax.main import run
+
+    c = _job(tiny_prepared, job, checkpoint="random", label_fraction=50.0, fraction_mode="scans")
+    run(c, tmp_path)
+    ev = json.loads((tmp_path / "eval.json").read_text())
+    assert ev["job"] == job and list(ev["models"]) == ["random_init"]
+    assert 0.0 <= ev["miou"] <= 1.0 and "road" in ev["per_class_iou"]
+    assert ev["label_fraction"] == {"percent": 50.0, "k": 2, "mode": "scans", "frames": 2, "frames_total": 3}
+    assert (tmp_path / "pictures" / "prediction_random_init.png").exists()
+
+
+def test_missing_checkpoint_is_a_clear_error(tiny_prepared, tmp_path):
+    from largead_jax.main import run
+
+    c = _job(tiny_prepared, "linear_probe", checkpoint=str(tmp_path / "nowhere"))
+    with pytest.raises(FileNotFoundError, match="nowhere"):
+        run(c, tmp_path)
+
+
+def test_robustness_job_pretrains_then_scores_both_backbones(tiny_prepared, tmp_path):
+    from largead_jax.eval.corruptions import CORRUPTIONS
+    from largead_jax.main import run
+
+    c = _job(tiny_prepared, "robustness")
+    c.robustness.max_frames = 1
+    run(c, tmp_path)
+    r = json.loads((tmp_path / "robustness.json").read_text())
+    assert set(r["models"]) == {"pretrained", "random_init"} and "random-init" in r["baseline"]
+    assert r["val_frames"] == 1
+    rnd = r["models"]["random_init"]
+    assert rnd["mCE"] == pytest.approx(100.0)          # the baseline against itself
+    for m in r["models"].values():
+        assert set(m["miou"]) == set(CORRUPTIONS) and all(len(v) == 3 for v in m["miou_per_level"].values())
+        assert m["mRR"] == pytest.approx(np.mean([np.mean(v) for v in m["miou_per_level"].values()]) / m["clean"] * 100)
+    assert (tmp_path / "pictures" / "corruptions.png").exists() and (tmp_path / "checkpoints").exists()

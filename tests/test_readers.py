@@ -1,0 +1,356 @@
+"""Readers of nuScenes, the SemanticKITTI family and Waymo v2: fixtures written in the real
+formats read back as the frames they came from; bad input fails with the file and the problem."""
+import json
+
+import numpy as np
+import pytest
+
+from formats import TO_KITTI_RAW, TO_NUSC_RAW, TO_WAYMO, waymo_grid, write_kitti, write_nuscenes, write_waymo
+from largead_jax.data.projection import project_points
+from largead_jax.data.readers import kitti_format, nuscenes
+from largead_jax.data.readers.common import ReaderError, matrix_quaternion, quaternion_matrix
+from largead_jax.data.sources import class_info, load_source
+from largead_jax.data.synthetic.profiles import get_profile
+
+
+@pytest.fixture(scope="module")
+def synth():
+    def frames(profile, n=2, cameras=True):
+        src = load_source(f"synthetic:{profile}", num_scenes=1, frames_per_scene=n, seed=5, cameras=cameras)
+        return [src[i] for i in range(n)]
+    return {"nuscenes_like": frames("nuscenes_like"), "kitti_like": frames("kitti_like"),
+            "waymo_like": frames("waymo_like")}
+
+
+def _same_pairs(a, b, hw):
+    """The point -> pixel matches of two cameras over the same points agree (same points, the
+    same sub-pixel position; a rounded pixel may differ only where uv sits on a .5 boundary)."""
+    ia, pa, uva, _ = project_points(a[0], a[1], a[2], hw)
+    ib, pb, uvb, _ = project_points(b[0], b[1], b[2], hw)
+    np.testing.assert_array_equal(ia, ib)
+    np.testing.assert_allclose(uva, uvb, atol=1e-6)
+    tie = (np.abs(np.abs(uva - np.floor(uva)) - 0.5) < 1e-6)[:, ::-1]     # (u, v) -> (row, col)
+    assert ((pa == pb) | tie).all()
+
+
+def test_quaternions_by_hand():
+    c = np.sqrt(0.5)
+    np.testing.assert_allclose(quaternion_matrix([c, 0, 0, c]), [[0, -1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+    R = quaternion_matrix(nuscenes_q := [0.70780, -0.00649, 0.01065, -0.70631])
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(matrix_quaternion(R), np.asarray(nuscenes_q) / np.linalg.norm(nuscenes_q), atol=1e-12)
+
+
+# ------------------------------------------------------------------------------- nuScenes
+@pytest.fixture(scope="module")
+def nusc_root(tmp_path_factory, synth):
+    root = tmp_path_factory.mktemp("nuscenes")
+    write_nuscenes(root, {"scene-0001": synth["nuscenes_like"], "scene-0002": synth["nuscenes_like"][:1]})
+    (root / "splits.json").write_text(json.dumps({"train": ["scene-0001"], "val": ["scene-0002"]}))
+    return root
+
+
+def test_nuscenes_reads_back_the_frame(nusc_root, synth):
+    src = load_source("nuscenes", nusc_root, "train", split_file=str(nusc_root / "splits.json"))
+    assert len(src) == 2 and len(load_source("nuscenes", nusc_root, "val", split_file=str(nusc_root / "splits.json"))) == 1
+    for k, want in enumerate(synth["nuscenes_like"]):
+        got = src[k]
+        assert (got.sequence, got.index, got.source) == ("scene-0001", k, "nuscenes") and src.item_name(k) == f"scene-0001_{k:06d}"
+        np.testing.assert_array_equal(got.points, want.points)
+        np.testing.assert_array_equal(got.features, want.features[:, :2])
+        np.testing.assert_array_equal(got.labels, nuscenes.LUT[np.vectorize(TO_NUSC_RAW.get)(want.labels)])
+        np.testing.assert_allclose(got.pose, want.pose, atol=1e-9)
+        assert [c.name for c in got.cameras] == list(nuscenes.CAMERAS)
+        for gc, wc in zip(got.cameras, want.cameras):
+            assert np.abs(gc.image.astype(int) - wc.image).mean() < 3.0      # JPEG at quality 100, 4:2:0 chroma
+            np.testing.assert_allclose(gc.T_cam_lidar, wc.T_cam_lidar, atol=1e-9)
+            _same_pairs((got.points, gc.K, gc.T_cam_lidar), (want.points, wc.K, wc.T_cam_lidar), wc.hw)
+    names, vehicles = class_info("nuscenes")
+    assert len(names) == 17 and names[4] == "car" and 4 in vehicles
+
+
+def test_nuscenes_bad_inputs(nusc_root, tmp_path):
+    import shutil
+
+    root = tmp_path / "n"
+    shutil.copytree(nusc_root, root)
+    split = str(root / "splits.json")
+    src = load_source("nuscenes", root, "train", split_file=split)
+    sd = json.loads((root / "v1.0-mini" / "sample_data.json").read_text())
+    lidar = next(r for r in sd if r["filename"].endswith(".pcd.bin"))
+    bin_path = root / lidar["filename"]
+    data = bin_path.read_bytes()
+    bin_path.write_bytes(data[:-7])                                          # truncated scan
+    with pytest.raises(ReaderError, match="truncated") as e:
+        src[0]
+    assert str(bin_path) in str(e.value)
+    pts = np.frombuffer(data, "<f4").copy().reshape(-1, 5)
+    pts[3, 1] = np.nan
+    pts.astype("<f4").tofile(bin_path)                                       # NaN point
+    with pytest.raises(ReaderError, match="NaN"):
+        src[0]
+    bin_path.write_bytes(data)
+    seg = root / f"lidarseg/v1.0-mini/{lidar['token']}_lidarseg.bin"
+    lab = seg.read_bytes()
+    seg.write_bytes(lab[:-3])                                                # label count disagrees
+    with pytest.raises(ReaderError, match="labels for a scan"):
+        src[0]
+    seg.write_bytes(lab)
+    cam = next(r for r in sd if r["filename"].endswith(".jpg") and r["sample_token"] == lidar["sample_token"])
+    img = root / cam["filename"]
+    img.write_bytes(b"not a jpeg")                                           # undecodable image
+    with pytest.raises(ReaderError, match="undecodable") as e:
+        src[0]
+    assert str(img) in str(e.value)
+    cs = json.loads((root / "v1.0-mini" / "calibrated_sensor.json").read_text())
+    (root / "v1.0-mini" / "calibrated_sensor.json").write_text(
+        json.dumps([r for r in cs if r["token"] != cam["calibrated_sensor_token"]]))   # missing calibration record
+    with pytest.raises(ReaderError, match="calibrated_sensor"):
+        load_source("nuscenes", root, "train", split_file=split)
+    (root / "v1.0-mini" / "ego_pose.json").unlink()                          # missing table
+    with pytest.raises(ReaderError, match="ego_pose.json: missing"):
+        load_source("nuscenes", root, "train", split_file=split)
+    with pytest.raises(ReaderError, match="split_file"):
+        load_source("nuscenes", root, "train", version="v1.0-trainval")
+
+
+# ------------------------------------------------------------------------------- KITTI family
+@pytest.fixture(scope="module")
+def kitti_root(tmp_path_factory, synth):
+    root = tmp_path_factory.mktemp("kitti")
+    write_kitti(root, "00", synth["kitti_like"])
+    write_kitti(root, "08", synth["kitti_like"][:1])
+    return root
+
+
+def test_semantickitti_reads_back_the_frame(kitti_root, synth):
+    src = load_source("semantickitti", kitti_root, "train", sequences=[0])
+    assert len(src) == 2 and len(load_source("semantickitti", kitti_root, "val")) == 1    # val = sequence 08
+    for k, want in enumerate(synth["kitti_like"]):
+        got = src[k]
+        np.testing.assert_array_equal(got.points, want.points)
+        np.testing.assert_array_equal(got.features, want.features)
+        lm = kitti_format.lookup_table(kitti_format.LEARNING_MAP)
+        np.testing.assert_array_equal(got.labels, lm[np.vectorize(TO_KITTI_RAW.get)(want.labels)])
+        np.testing.assert_array_equal(got.instances, want.instances)
+        np.testing.assert_allclose(got.pose, want.pose, atol=1e-6)
+        (gc,), (wc,) = got.cameras, want.cameras
+        np.testing.assert_array_equal(gc.image, wc.image)                     # PNG: lossless
+        np.testing.assert_allclose(gc.K, wc.K, rtol=1e-9)
+        np.testing.assert_allclose(gc.T_cam_lidar, wc.T_cam_lidar, atol=1e-9)
+        _same_pairs((got.points, gc.K, gc.T_cam_lidar), (want.points, wc.K, wc.T_cam_lidar), wc.hw)
+
+
+def test_kitti_family_label_map_file(kitti_root, tmp_path):
+    """Another dataset of the family: its own yaml (semantic-kitti-api layout) maps the classes."""
+    (tmp_path / "poss.yaml").write_text(
+        "labels:\n  0: unlabeled\n  40: road\n  10: car\n"
+        "learning_map:\n  0: 0\n  40: 1\n  10: 2\n  48: 1\n  72: 0\n  50: 0\n  70: 0\n  80: 0\n  81: 0\n  18: 2\n"
+        "  30: 0\n  31: 0\n"
+        "learning_map_inv:\n  0: 0\n  1: 40\n  2: 10\n"
+        "split:\n  train: [0]\n  valid: [8]\n")
+    src = load_source("semanticposs", kitti_root, "val", label_map=str(tmp_path / "poss.yaml"))
+    f = src[0]
+    assert set(np.unique(f.labels)) <= {0, 1, 2} and (f.labels == 2).any()
+    names, vehicles = class_info("semanticposs", {"label_map": str(tmp_path / "poss.yaml")})
+    assert names == ("unlabeled", "road", "car") and vehicles == (2,)
+
+
+def test_kitti_bad_inputs(kitti_root, tmp_path):
+    import shutil
+
+    root = tmp_path / "k"
+    shutil.copytree(kitti_root, root)
+    d = root / "sequences" / "00"
+    scan = d / "velodyne" / "000000.bin"
+    data = scan.read_bytes()
+    scan.write_bytes(data[:-2])
+    with pytest.raises(ReaderError, match="truncated") as e:
+        load_source("semantickitti", root, "train", sequences=[0])[0]
+    assert str(scan) in str(e.value)
+    scan.write_bytes(data)
+    lab = d / "labels" / "000000.label"
+    lab.write_bytes(lab.read_bytes()[:-8])
+    with pytest.raises(ReaderError, match="labels for a scan"):
+        load_source("semantickitti", root, "train", sequences=[0])[0]
+    shutil.copy(kitti_root / "sequences" / "00" / "labels" / "000000.label", lab)
+    calib = (d / "calib.txt").read_text()
+    (d / "calib.txt").write_text("\n".join(ln for ln in calib.splitlines() if not ln.startswith("Tr")))
+    with pytest.raises(ReaderError, match="Tr"):
+        load_source("semantickitti", root, "train", sequences=[0])[0]
+    (d / "calib.txt").write_text(calib)
+    (d / "image_2" / "000001.png").write_bytes(b"\x89PNG broken")
+    with pytest.raises(ReaderError, match="undecodable"):
+        load_source("semantickitti", root, "train", sequences=[0])[1]
+    (d / "poses.txt").unlink()
+    with pytest.raises(ReaderError, match="poses.txt: missing"):
+        load_source("semantickitti", root, "train", sequences=[0])[0]
+
+
+# ------------------------------------------------------------------------------- Waymo v2
+@pytest.fixture(scope="module")
+def waymo_root(tmp_path_factory, synth):
+    pytest.importorskip("pyarrow")
+    root = tmp_path_factory.mktemp("waymo")
+    write_waymo(root, "training", "segment-1", synth["waymo_like"], get_profile("waymo_like"))
+    return root
+
+
+def test_waymo_reads_back_the_frame(waymo_root, synth):
+    from largead_jax.data.readers import waymo
+
+    src = load_source("waymo", waymo_root, "train")
+    assert len(src) == 2
+    _, E = waymo_grid(get_profile("waymo_like"))
+    for k, want in enumerate(synth["waymo_like"]):
+        got = src[k]
+        from sklearn.neighbors import NearestNeighbors
+
+        vehicle = want.points.astype(np.float64) @ E[:3, :3].T + E[:3, 3]
+        assert len(got.points) == len(want.points)
+        dist, nn = NearestNeighbors(n_neighbors=1).fit(vehicle).kneighbors(got.points)
+        match = nn[:, 0]                                   # the range image reorders points
+        assert dist.max() < 2e-4 and len(np.unique(match)) == len(match)
+        np.testing.assert_allclose(got.features, want.features[match], atol=1e-5)
+        np.testing.assert_array_equal(got.labels, np.vectorize(TO_WAYMO.get)(want.labels)[match])
+        np.testing.assert_allclose(got.pose @ E, want.pose, atol=1e-9)       # world <- vehicle <- sensor
+        assert [c.name for c in got.cameras] == list(waymo.CAMERA_NAMES.values())
+        for gc, wc in zip(got.cameras, want.cameras):
+            assert np.abs(gc.image.astype(int) - wc.image).mean() < 3.0
+            np.testing.assert_allclose(gc.T_cam_lidar, wc.T_cam_lidar @ np.linalg.inv(E), atol=1e-9)
+            gi, _, guv, _ = project_points(got.points, gc.K, gc.T_cam_lidar, wc.hw)
+            wi, _, wuv, _ = project_points(want.points[match], wc.K, wc.T_cam_lidar, wc.hw)
+            np.testing.assert_array_equal(gi, wi)
+            np.testing.assert_allclose(guv, wuv, atol=0.05)      # float32 points: sub-pixel agreement
+    assert class_info("waymo")[0][18] == "road"
+
+
+def test_waymo_range_image_formula_by_hand():
+    """One return per column of a 2 x 4 range image against the toolkit's formula written out."""
+    from largead_jax.data.readers.waymo import range_image_to_points
+
+    E = np.eye(4)
+    E[:3, 3] = [1.0, 0.0, 2.0]
+    ri = np.zeros((2, 4, 4))
+    ri[0, :, 0] = 10.0
+    inc = np.radians([5.0, -5.0])                 # row 0 is the top beam
+    pts, keep = range_image_to_points(ri, E, inc)
+    assert keep.sum() == 4
+    for j in range(4):
+        az = (2 * ((4 - j - 0.5) / 4) - 1) * np.pi
+        want = [10 * np.cos(az) * np.cos(inc[0]) + 1, 10 * np.sin(az) * np.cos(inc[0]), 10 * np.sin(inc[0]) + 2]
+        np.testing.assert_allclose(pts[j], want, atol=1e-12)
+
+
+def test_waymo_bad_inputs(waymo_root, tmp_path):
+    import shutil
+
+    import pyarrow.parquet as pq
+
+    root = tmp_path / "w"
+    shutil.copytree(waymo_root, root)
+    cal = root / "training" / "lidar_calibration" / "segment-1.parquet"
+    t = pq.read_table(cal)
+    pq.write_table(t.drop_columns(["[LiDARCalibrationComponent].extrinsic.transform"]), cal)
+    with pytest.raises(ReaderError, match="missing column") as e:
+        load_source("waymo", root, "train")[0]
+    assert str(cal) in str(e.value)
+    pq.write_table(t, cal)
+    img = root / "training" / "camera_image" / "segment-1.parquet"
+    ti = pq.read_table(img).to_pylist()
+    ti[0]["[CameraImageComponent].image"] = b"broken"
+    import pyarrow as pa
+
+    pq.write_table(pa.Table.from_pylist(ti), img)
+    with pytest.raises(ReaderError, match="undecodable"):
+        load_source("waymo", root, "train")[0]
+    (root / "training" / "vehicle_pose" / "segment-1.parquet").unlink()
+    with pytest.raises(ReaderError, match="vehicle_pose.*missing parquet"):
+        load_source("waymo", root, "train", cameras=False)[0]
+
+
+def _kitti_config(root, on_error):
+    import ml_collections as mlc
+
+    from largead_jax.config_defaults import base_config, dataset_source
+
+    c = base_config()
+    c.data.sources = mlc.ConfigDict(dict(kitti=dataset_source("semantickitti", root, on_error=on_error, sequences=[0])))
+    c.data.superpixels = ("slic",)
+    c.data.temporal.enabled = False
+    c.data.prepare_workers = 1
+    return c
+
+
+def test_prepare_skips_bad_frames_only_when_asked(kitti_root, tmp_path, caplog):
+    import logging
+    import shutil
+
+    from largead_jax.data.cache import CacheError, PreparedSource
+    from largead_jax.data.prepare import is_prepared, prepare
+
+    root = tmp_path / "k"
+    shutil.copytree(kitti_root, root)
+    bad = root / "sequences" / "00" / "velodyne" / "000001.bin"
+    bad.write_bytes(bad.read_bytes()[:-3])
+    with pytest.raises(ReaderError, match="truncated"):
+        prepare(_kitti_config(root, "raise"), tmp_path / "w1", splits=("train",), progress=False)
+    c = _kitti_config(root, "skip")
+    with caplog.at_level(logging.WARNING):
+        data = prepare(c, tmp_path / "w2", splits=("train",), progress=False)
+    assert "1 bad frames skipped" in caplog.text and str(bad) in caplog.text
+    out = data / "semantickitti" / "train"
+    skipped = json.loads((out / "skipped.json").read_text())
+    assert [r["skipped"] for r in skipped] == [1] and "truncated" in skipped[0]["error"]
+    assert is_prepared(c, tmp_path / "w2", splits=("train",))
+    src = PreparedSource(data, "train", "semantickitti")
+    assert len(src) == 1 and src.items == ["00_000000"]
+    png = out / "superpixels" / "slic" / "00_000000_image_2.png"
+    png.unlink()                                                  # a missing superpixel file
+    with pytest.raises(CacheError, match="missing") as e:
+        src.superpixels(0, "slic")
+    assert str(png) in str(e.value)
+
+
+def test_imported_vfm_masks_are_prepared_for_a_real_dataset(kitti_root, tmp_path):
+    """SAM masks (RLE JSON) and a SEEM panoptic map written offline become the prepared
+    superpixels of a KITTI-format dataset; a missing mask file names itself."""
+    import cv2
+
+    from largead_jax.data.cache import PreparedSource
+    from largead_jax.data.prepare import prepare
+    from largead_jax.superpixels.vfm_files import VFMFileError
+    from largead_jax.superpixels.vfm_import import encode_rle, sam_masks_to_ids
+
+    H, W = 188, 620
+    vfm = tmp_path / "vfm"
+    (vfm / "sam").mkdir(parents=True)
+    (vfm / "seem").mkdir()
+    yy, xx = np.mgrid[:H, :W]
+    wanted = {}
+    for k in range(2):
+        masks = [{"segmentation": encode_rle(xx < 300 + 10 * k), "area": int((xx < 300 + 10 * k).sum())},
+                 {"segmentation": encode_rle((yy > 100) & (xx > 50)), "area": int(((yy > 100) & (xx > 50)).sum())}]
+        (vfm / "sam" / f"00_{k:06d}_image_2.json").write_text(json.dumps(masks))
+        wanted[k] = sam_masks_to_ids(masks, (H, W))
+        pan = np.where(yy < 90, 7, 12).astype(np.uint16)
+        cv2.imwrite(str(vfm / "seem" / f"00_{k:06d}_image_2.png"), pan)
+        (vfm / "seem" / f"00_{k:06d}_image_2.json").write_text(
+            json.dumps([{"id": 7, "category_id": 3}, {"id": 12, "category_id": 5}]))
+    c = _kitti_config(kitti_root, "raise")
+    c.data.sources.kitti.vfm_dir = str(vfm)
+    c.data.superpixels = ("sam", "seem")
+    data = prepare(c, tmp_path / "w", splits=("train",), progress=False)
+    src = PreparedSource(data, "train", "semantickitti")
+    for k in range(2):
+        (sam,), _ = src.superpixels(k, "sam")
+        np.testing.assert_array_equal(sam, wanted[k])
+        (seem,), (cls,) = src.superpixels(k, "seem")
+        np.testing.assert_array_equal(seem, np.where(yy < 90, 0, 1))
+        np.testing.assert_array_equal(cls, [3, 5])
+    (vfm / "sam" / "00_000001_image_2.json").unlink()
+    with pytest.raises(VFMFileError, match="00_000001_image_2.json: missing SAM masks"):
+        prepare(c, tmp_path / "w2", splits=("train",), progress=False)
+    c.data.sources.kitti.vfm_dir = ""
+    with pytest.raises(ValueError, match="vfm_dir"):
+        prepare(c, tmp_path / "w3", splits=("train",), progress=False)
