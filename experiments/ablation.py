@@ -65,7 +65,7 @@ print(table)
 # %%
 sweep = {}
 base = summary["(g) all+CDP"]["runs"][0]
-for term in ablation.TERMS:
+for term in S["sweep_terms"]:
     sweep[term] = {1.0: base}
     for w in S["sweep"]:
         cfg = ablation.row_config("(g) all+CDP", SETTING, S["seeds"][0], {term: w})

@@ -34,5 +34,5 @@ def test_notebook_runs_in_its_smoke_setting(tmp_path):
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = json.loads((tmp_path / "ablation.json").read_text())
     assert set(out["rows"]) == set(ablation.ROWS) and all(0 <= v["mean"] <= 100 for v in out["rows"].values())
-    assert set(out["sweep"]) == set(ablation.TERMS) and (tmp_path / "weight_sweep.png").stat().st_size > 1000
+    assert set(out["sweep"]) == set(ablation.SETTINGS["smoke"]["sweep_terms"]) and (tmp_path / "weight_sweep.png").stat().st_size > 1000
     assert "LP mIoU" in (tmp_path / "ablation.md").read_text()

@@ -26,6 +26,9 @@ def load_source(name: str, root=None, split: str = "train", **options):
         if root is None:
             raise ValueError("the prepared source needs root=<dataset folder>")
         return PreparedSource(root, split=split, **options)
+    if name not in ("nuscenes", "waymo") + KITTI_FORMAT:
+        raise ValueError(f"unknown source {name!r}: use 'synthetic:<profile>', 'nuscenes', one of {KITTI_FORMAT}, "
+                         "'waymo' or 'prepared'")
     if root is None:
         raise ValueError(f"source {name!r} reads a dataset on disk: set its root (config.data.sources.<key>.root)")
     if name == "nuscenes":
@@ -36,12 +39,9 @@ def load_source(name: str, root=None, split: str = "train", **options):
         from .readers.kitti_format import KittiFormatSource
 
         return KittiFormatSource(root, split=split, name=name, **options)
-    if name == "waymo":
-        from .readers.waymo import WaymoSource
+    from .readers.waymo import WaymoSource
 
-        return WaymoSource(root, split=split, **options)
-    raise ValueError(f"unknown source {name!r}: use 'synthetic:<profile>', 'nuscenes', one of {KITTI_FORMAT}, "
-                     "'waymo' or 'prepared'")
+    return WaymoSource(root, split=split, **options)
 
 
 def class_info(name: str, options: dict | None = None) -> tuple[tuple, tuple]:

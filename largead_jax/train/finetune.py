@@ -92,6 +92,32 @@ def make_finetune_optimizer(fc):
         {"backbone": tx(float(fc.lr)), "head": tx(float(fc.lr) * float(fc.head_lr_mult))}, labels))
 
 
+_STEPS: dict = {}
+
+
+def _train_step(model, tx, fc):
+    """The jitted fine-tuning step, one per (model, optimizer settings) in a process: fine-tuning
+    several backbones of one architecture (or resuming) traces it once."""
+    key = (model.arch, model.width, model.num_classes, fc.to_json())
+    if key in _STEPS:
+        return _STEPS[key]
+
+    def step_fn(state, b):
+        def loss_fn(p):
+            logits, upd = model.apply({"params": p, "batch_stats": state["batch_stats"]}, b["point_feats"], b,
+                                      train=True, mutable=["batch_stats"])
+            loss = losses.segmentation_loss(logits, b["labels"], b["point_mask"], 0, float(fc.lovasz_weight))
+            return loss, upd["batch_stats"]
+
+        (loss, bs), g = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+        u, opt = tx.update(g, state["opt_state"], state["params"])
+        return {"params": optax.apply_updates(state["params"], u), "batch_stats": bs, "opt_state": opt,
+                "step": state["step"] + 1}, loss
+
+    _STEPS[key] = jax.jit(step_fn, donate_argnums=0)
+    return _STEPS[key]
+
+
 def finetune(config, source: PreparedSource, indices, stats, backbone, num_classes: int, workdir, name: str,
              progress: bool = True, stop_after: int | None = None):
     """Fine-tune `backbone` = (params, batch_stats) or None (random init); returns variables."""
@@ -108,19 +134,7 @@ def finetune(config, source: PreparedSource, indices, stats, backbone, num_class
     tx = make_finetune_optimizer(fc)
     state = {"params": params, "batch_stats": bstats, "opt_state": tx.init(params), "step": jnp.zeros((), jnp.int32)}
 
-    def step_fn(state, b):
-        def loss_fn(p):
-            logits, upd = model.apply({"params": p, "batch_stats": state["batch_stats"]}, b["point_feats"], b,
-                                      train=True, mutable=["batch_stats"])
-            loss = losses.segmentation_loss(logits, b["labels"], b["point_mask"], 0, float(fc.lovasz_weight))
-            return loss, upd["batch_stats"]
-
-        (loss, bs), g = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
-        u, opt = tx.update(g, state["opt_state"], state["params"])
-        return {"params": optax.apply_updates(state["params"], u), "batch_stats": bs, "opt_state": opt,
-                "step": state["step"] + 1}, loss
-
-    step_fn = jax.jit(step_fn, donate_argnums=0)
+    step_fn = _train_step(model, tx, fc)
     out = Path(workdir) / "finetune" / name
     out.mkdir(parents=True, exist_ok=True)
     metrics = out / "metrics.jsonl"
