@@ -40,6 +40,7 @@ OUT = Path(os.environ.get("ABLATION_OUT", f"/tmp/largead_ablation_{SETTING}"))
 S = ablation.SETTINGS[SETTING]
 DATA = OUT / "data"
 enable_compilation_cache()
+ablation.prepare_data(SETTING, DATA)  # every source, before any JAX computation (forked workers)
 print(f"setting {SETTING}: seeds {S['seeds']}, {S['steps']} pretraining steps, {S['arch']} x{S['width']}; out {OUT}")
 
 # %% [markdown]

@@ -70,6 +70,16 @@ def row_config(row: str, setting: str, seed: int = 0, weights: dict | None = Non
     return c
 
 
+def prepare_data(setting: str, dataset, progress: bool = True):
+    """Prepare every source any row reads, before the first JAX computation of the process: the
+    preparation workers are forked, and a fork of a process whose JAX threads run can deadlock."""
+    from .data.prepare import prepare
+
+    c = row_config("(g) all+CDP", setting)
+    c.data.dataset_dir = str(dataset)
+    return prepare(c, dataset, progress=progress)
+
+
 def run_row(config, workdir, dataset, pretrained: bool = True, progress: bool = False) -> dict:
     """Pretrain (resuming) in `workdir` on the shared `dataset`, then probe; result cached in
     workdir/result.json."""

@@ -110,7 +110,7 @@ def embedded_config(profiles, arg=None) -> mlc.ConfigDict:
     if len(profiles) > 1:
         # L_cdp needs two sources in a shard, and temporal losses make scans come in pairs:
         # two pairs per batch, smaller crops to keep the step's cost
-        c.pretrain.update(batch_size=4, max_points_per_scan=8000 if smoke else 15000)
+        c.pretrain.update(batch_size=4, max_points_per_scan=6000 if smoke else 15000)
         if not smoke:  # four scans a step on 2 CPU cores: one camera each, 150 steps (~9 min)
             c.pretrain.update(cameras_per_scan=1, steps=150)
     return c
