@@ -29,6 +29,8 @@ log = logging.getLogger(__name__)
 
 
 def run(config, workdir) -> dict:
+    if config.get("job", "pretrain") not in JOBS:  # refused before any data is prepared
+        raise ValueError(f"config.job {config.get('job')!r}: choose from {JOBS}")
     maybe_initialize_distributed(config)  # before any JAX computation
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
@@ -47,8 +49,6 @@ def run(config, workdir) -> dict:
         temporal_pair_picture(src, 0, workdir / "pictures")
     print(f"pictures in {workdir / 'pictures'}, report in {workdir / 'data_report.json'}")
     job = config.get("job", "pretrain")
-    if job not in JOBS:
-        raise ValueError(f"config.job {job!r}: choose from {JOBS}")
     out = {"data": report}
     if job == "pretrain":
         state, out["pretrain"] = _pretrain(config, workdir)

@@ -43,9 +43,14 @@ def test_downstream_configs_name_their_job(name, job):
 
 
 def test_unknown_job_is_refused(tmp_path):
-    from largead_jax.main import JOBS
+    from largead_jax.main import JOBS, run
 
     assert set(JOBS) == {"pretrain", "linear_probe", "finetune", "robustness"}
+    c = _load("multisource").get_config("smoke")
+    c.job = "segment_everything"
+    with pytest.raises(ValueError, match="segment_everything"):
+        run(c, tmp_path)
+    assert not (tmp_path / "data").exists()   # refused before preparing anything
 
 
 def test_dotted_overrides_reach_the_config(monkeypatch):
