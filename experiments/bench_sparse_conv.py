@@ -8,6 +8,8 @@ Measures (medians over --reps, torch and JAX interleaved so machine noise hits b
   (index_select / mm / index_add_ per offset over the same kernel map);
 - the same conv as three whole-array XLA ops (the straightforward JAX formulation);
 - a dense matmul's GFLOP/s and the conv's useful GFLOP/s (2 * pairs * Cin * Cout / time);
+- one block's (block x 64) @ (64 x 64) product in a loop, XLA against torch: the rate that
+  bounds the blocked conv's forward and dx passes;
 - host kernel-map building time for that grid (numpy, done in the loader thread);
 - MinkUNet-34 forward+backward on a nuScenes-sized embedded scan (~30k points);
 - jit compilations over 20 scans of different sizes, against the number of buckets used.
@@ -82,6 +84,20 @@ def torch_conv_fns(i, o, k, V):
     return fwd, fwd_bwd, torch.get_num_threads()
 
 
+def torch_block_matmul(nblk, block):
+    import torch
+
+    a = torch.randn(nblk, block, C)
+    w = torch.randn(27, C, C)
+
+    def run():
+        with torch.no_grad():
+            for j in range(nblk):
+                a[j] @ w[j % 27]
+
+    return run
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--reps", type=int, default=10)
@@ -116,17 +132,24 @@ def main():
     B = jnp.asarray(rng.normal(size=(1024, 1024)).astype(np.float32))
     dense = jax.jit(lambda A, B: A @ B)
 
+    # the conv's per-block product in both frameworks: what bounds the forward and the dW pass
+    nblk = km.num_blocks
+    Ab = jnp.asarray(rng.normal(size=(nblk, a.max_block, C)).astype(np.float32))
+    blk_mm = jax.jit(lambda Ab, W: jax.lax.fori_loop(0, nblk, lambda j, c: c + (Ab[j] @ W[j % 27])[0], jnp.zeros(C)))
+
     try:
         t_fwd, t_fb, threads = torch_conv_fns(i, o, k, V)
+        t_mm = torch_block_matmul(nblk, a.max_block)
     except ImportError:
-        t_fwd = t_fb = None
+        t_fwd = t_fb = t_mm = None
         threads = None
     # interleave the peers rep by rep so that machine noise affects both alike
-    times = {n: [] for n in ("jax_fwd", "jax_fb", "xla3_fwd", "xla3_fb", "torch_fwd", "torch_fb", "dense")}
+    times = {n: [] for n in ("jax_fwd", "jax_fb", "xla3_fwd", "xla3_fb", "torch_fwd", "torch_fb", "dense", "blk_mm",
+                             "torch_blk_mm")}
     runs = {"jax_fwd": jax_timer(fwd, x, W), "jax_fb": jax_timer(fb, x, W), "xla3_fwd": jax_timer(ref_fwd, x, W),
-            "xla3_fb": jax_timer(ref_fb, x, W), "dense": jax_timer(dense, A, B)}
+            "xla3_fb": jax_timer(ref_fb, x, W), "dense": jax_timer(dense, A, B), "blk_mm": jax_timer(blk_mm, Ab, W)}
     if t_fwd is not None:
-        runs.update(torch_fwd=t_fwd, torch_fb=t_fb)
+        runs.update(torch_fwd=t_fwd, torch_fb=t_fb, torch_blk_mm=t_mm)
     for r in runs.values():
         r()
     for _ in range(a.reps):
@@ -142,6 +165,9 @@ def main():
                xla_whole_array_fwd_bwd_ms=med["xla3_fb"], torch_fwd_ms=med["torch_fwd"],
                torch_fwd_bwd_ms=med["torch_fb"], torch_threads=threads, dense_matmul_gflops=dense_gflops,
                conv_fwd_useful_gflops=conv_gflops, roofline_fraction_fwd=conv_gflops / dense_gflops)
+    blk_flops = 2 * nblk * a.max_block * C * C
+    res["block_matmul_gflops"] = blk_flops / (med["blk_mm"] / 1e3) / 1e9
+    res["torch_block_matmul_gflops"] = blk_flops / (med["torch_blk_mm"] / 1e3) / 1e9 if med["torch_blk_mm"] else None
     res["speedup_vs_torch_fwd"] = med["torch_fwd"] / med["jax_fwd"] if med["torch_fwd"] else None
     res["speedup_vs_torch_fwd_bwd"] = med["torch_fb"] / med["jax_fb"] if med["torch_fb"] else None
 
@@ -153,6 +179,9 @@ def main():
     print(f"{'jax, blocked scan (this project)':<34}{_f(med['jax_fwd']):>12}{_f(med['jax_fb']):>12}")
     print(f"dense matmul {dense_gflops:.1f} GFLOP/s; conv forward {conv_gflops:.1f} useful GFLOP/s "
           f"= {100 * res['roofline_fraction_fwd']:.0f}% of it")
+    tb = res["torch_block_matmul_gflops"]
+    print(f"one block's product ({a.max_block}x{C} @ {C}x{C}, {nblk} in a loop): XLA {res['block_matmul_gflops']:.0f} "
+          f"GFLOP/s, torch {'n/a' if tb is None else f'{tb:.0f}'} GFLOP/s")
 
     if not a.no_minkunet:
         res.update(minkunet_and_compilations(a.reps, a.max_block))

@@ -39,12 +39,16 @@ SETTINGS = {
     # CI: the smallest model and data, one seed, a two-point sweep of one weight
     "smoke": dict(seeds=(0,), sweep=(0.5,), sweep_terms=("tmp",), steps=2, arch="minkunet18", width=0.125,
                   scenes=(1, 1, 3), points=3000, image_hw=(48, 80), probe_steps=60),
-    # about 40 minutes on 2 cores: three seeds, a small MinkUNet, a three-point sweep
+    # about 70 minutes on 2 cores: three seeds, a small MinkUNet, a three-point sweep
     "quick": dict(seeds=(0, 1, 2), sweep=(0.25, 4.0), sweep_terms=TERMS, steps=40, arch="minkunet18", width=0.25,
                   scenes=(4, 2, 6), points=12000, image_hw=(96, 160), probe_steps=300),
-    # the main job's model and data
-    "full": dict(seeds=(0, 1, 2), sweep=(0.25, 0.5, 2.0, 4.0), sweep_terms=TERMS, steps=200, arch="minkunet34",
-                 width=0.5, scenes=(6, 2, 8), points=30000, image_hw=(160, 288), probe_steps=300),
+    # the README's table, about 2 hours on 2 cores: as quick, with twice the pretraining
+    "full": dict(seeds=(0, 1, 2), sweep=(0.25, 4.0), sweep_terms=TERMS, steps=80, arch="minkunet18", width=0.25,
+                 scenes=(4, 2, 6), points=12000, image_hw=(96, 160), probe_steps=300),
+    # the main job's model and data (about 6 hours on 2 cores; for a GPU)
+    "paper_scale": dict(seeds=(0, 1, 2), sweep=(0.25, 0.5, 2.0, 4.0), sweep_terms=TERMS, steps=200,
+                        arch="minkunet34", width=0.5, scenes=(6, 2, 8), points=30000, image_hw=(160, 288),
+                        probe_steps=300),
 }
 
 

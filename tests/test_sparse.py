@@ -244,3 +244,21 @@ def test_centre_offset_done_densely_equals_full_map():
     np.testing.assert_allclose(split, full, rtol=1e-5, atol=1e-5)
     dense = _sub_dense(_dense(c, np.asarray(x), 1), W)[c[:, 0], c[:, 1], c[:, 2], c[:, 3]]
     np.testing.assert_allclose(split, dense, rtol=1e-4, atol=1e-4)
+    # gradients through the dense centre term (its backward lives in the conv's custom vjp),
+    # with two padding rows whose features must not reach dW and which get no dx
+    R = jnp.asarray(rng.normal(size=(n, 5)).astype(np.float32))
+    xp = jnp.concatenate([x, jnp.full((2, 4), 7.0)])
+    km = submanifold_map(c, 8, n_in=n + 2, with_centre=False)
+    mask = jnp.arange(n + 2) < n
+
+    def split_loss(x, W):
+        return (sparse_conv(x, W, *_maps(km), n + 2, centre_mask=mask)[:n] * R).sum()
+
+    def dense_loss(x, W):
+        return (_sub_dense(_dense_j(c, x, 1), W)[c[:, 0], c[:, 1], c[:, 2], c[:, 3]] * R).sum()
+
+    gs = jax.grad(split_loss, argnums=(0, 1))(xp, W)
+    gd = jax.grad(dense_loss, argnums=(0, 1))(x, W)
+    np.testing.assert_allclose(gs[0][:n], gd[0], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(gs[0][n:], 0.0)
+    np.testing.assert_allclose(gs[1], gd[1], rtol=1e-4, atol=1e-3)

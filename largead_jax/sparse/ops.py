@@ -7,7 +7,7 @@ Why a scan over blocks: on CPU a 300k x 64 gather -> matmul -> scatter done as t
 ops streams every intermediate through main memory and runs the matmul at a third of its cached
 rate (measured: 39 ms for 297k x 64 @ 64 x 64, 1.3 ms for 30k rows). One block per scan step
 keeps the gathered rows in cache between the gather, the matmul and the scatter-add. The
-backward pass is written by hand (custom_vjp) so that it recomputes the gathers block by block
+loops are fori_loops over the real blocks only (a dynamic trip count). The backward pass is written by hand (custom_vjp) so that it recomputes the gathers block by block
 instead of storing them, and shares the gathered output gradient between dx and dW.
 """
 from __future__ import annotations
@@ -21,79 +21,85 @@ import jax.numpy as jnp
 # Kernel maps index rows 0..n (n = the appended zero / dump row) by construction, so the
 # gathers and scatters skip XLA's bounds handling.
 _IN_BOUNDS = "promise_in_bounds"
+_NO_CENTRE = -1
 
 
 def _pad_row(a):
     return jnp.concatenate([a, jnp.zeros((1, a.shape[1]), a.dtype)], axis=0)
 
 
-def _conv_fwd_impl(x, weight, in_idx, out_idx, offset, num_out, unroll):
-    cout = weight.shape[-1]
+def _real_blocks(offset):
+    # blocks_from_pairs puts the real blocks first and pads with offset -1, so the loops run
+    # over the real ones only: a bucket's padding blocks cost nothing
+    return (offset >= 0).sum()
+
+
+def _conv_fwd_impl(x, weight, in_idx, out_idx, offset, mask, num_out, centre):
     xz = _pad_row(x)
+    if centre == _NO_CENTRE:
+        init = jnp.zeros((num_out + 1, weight.shape[-1]), x.dtype)
+    else:  # the centre offset as one dense matmul on the valid rows, the accumulator's start
+        init = _pad_row(jnp.where(mask[:, None], x, 0) @ weight[centre])
 
-    def step(acc, blk):
-        bi, bo, bk = blk
+    def body(j, acc):
+        g = xz.at[in_idx[j]].get(mode=_IN_BOUNDS)
+        return acc.at[out_idx[j]].add(g @ weight[offset[j]], mode=_IN_BOUNDS)  # (B, Cout) block product
 
-        def add(acc):
-            g = xz.at[bi].get(mode=_IN_BOUNDS)
-            return acc.at[bo].add(g @ weight[bk], mode=_IN_BOUNDS)  # (B, Cout) block product
-
-        return jax.lax.cond(bk >= 0, add, lambda a: a, acc), None  # padding blocks cost nothing
-
-    acc, _ = jax.lax.scan(step, jnp.zeros((num_out + 1, cout), x.dtype), (in_idx, out_idx, offset), unroll=unroll)
-    return acc[:num_out]
+    return jax.lax.fori_loop(0, _real_blocks(offset), body, init)[:num_out]
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(5, 6))
-def _conv(x, weight, in_idx, out_idx, offset, num_out, unroll):
-    return _conv_fwd_impl(x, weight, in_idx, out_idx, offset, num_out, unroll)
+@partial(jax.custom_vjp, nondiff_argnums=(6, 7))
+def _conv(x, weight, in_idx, out_idx, offset, mask, num_out, centre):
+    return _conv_fwd_impl(x, weight, in_idx, out_idx, offset, mask, num_out, centre)
 
 
-def _conv_fwd(x, weight, in_idx, out_idx, offset, num_out, unroll):
-    return _conv_fwd_impl(x, weight, in_idx, out_idx, offset, num_out, unroll), (x, weight, in_idx, out_idx, offset)
+def _conv_fwd(x, weight, in_idx, out_idx, offset, mask, num_out, centre):
+    out = _conv_fwd_impl(x, weight, in_idx, out_idx, offset, mask, num_out, centre)
+    return out, (x, weight, in_idx, out_idx, offset, mask)
 
 
-def _conv_bwd(num_out, unroll, res, dy):
-    x, weight, in_idx, out_idx, offset = res
-    n_in, cin = x.shape
+def _conv_bwd(num_out, centre, res, dy):
+    x, weight, in_idx, out_idx, offset, mask = res
     xz, dyz = _pad_row(x), _pad_row(dy)
+    wt = jnp.swapaxes(weight, 1, 2)  # transposed once, not per block
+    if centre == _NO_CENTRE:
+        dx0, dw0 = jnp.zeros((x.shape[0] + 1, x.shape[1]), x.dtype), jnp.zeros_like(weight)
+    else:  # the centre term's gradients start the accumulators (kept inside the vjp: done
+        # outside, XLA fused the mask into the dots and the backward grew by a fifth)
+        dym = jnp.where(mask[:, None], dy, 0)
+        dx0, dw0 = _pad_row(dym @ wt[centre]), jnp.zeros_like(weight).at[centre].set(x.T @ dym)
 
-    def step(carry, blk):
-        bi, bo, bk = blk
+    def body(j, carry):
+        dx, dw = carry
+        gdy = dyz.at[out_idx[j]].get(mode=_IN_BOUNDS)  # one gather serves dx and dW
+        gx = xz.at[in_idx[j]].get(mode=_IN_BOUNDS)
+        gw = jax.lax.dot_general(gx, gdy, (((0,), (0,)), ((), ())))
+        return dx.at[in_idx[j]].add(gdy @ wt[offset[j]], mode=_IN_BOUNDS), dw.at[offset[j]].add(gw)
 
-        def add(carry):
-            dx, dw = carry
-            gdy = dyz.at[bo].get(mode=_IN_BOUNDS)                 # padding reads the zero row
-            gx = xz.at[bi].get(mode=_IN_BOUNDS)
-            return dx.at[bi].add(gdy @ weight[bk].T, mode=_IN_BOUNDS), dw.at[bk].add(gx.T @ gdy)
-
-        return jax.lax.cond(bk >= 0, add, lambda c: c, carry), None
-
-    init = (jnp.zeros((n_in + 1, cin), x.dtype), jnp.zeros_like(weight))
-    (dx, dw), _ = jax.lax.scan(step, init, (in_idx, out_idx, offset), unroll=unroll)
-    return dx[:n_in], dw, None, None, None
+    dx, dw = jax.lax.fori_loop(0, _real_blocks(offset), body, (dx0, dw0))
+    return dx[:-1], dw, None, None, None, None
 
 
 _conv.defvjp(_conv_fwd, _conv_bwd)
 
 
 def sparse_conv(x: jax.Array, weight: jax.Array, in_idx: jax.Array, out_idx: jax.Array, offset: jax.Array,
-                num_out: int, unroll: int = 1, centre_mask: jax.Array | None = None) -> jax.Array:
+                num_out: int, centre_mask: jax.Array | None = None) -> jax.Array:
     """Grouped gather-matmul-scatter over a blocked kernel map.
 
-    x: (n_in, Cin); weight: (K, Cin, Cout); in_idx/out_idx: (nb, B) int32; offset: (nb,) int32.
+    x: (n_in, Cin); weight: (K, Cin, Cout); in_idx/out_idx: (nb, B) int32; offset: (nb,) int32,
+    real blocks first, then padding blocks with offset -1 (as blocks_from_pairs builds them).
     Returns (num_out, Cout): out[o] = sum over pairs (i, o, k) of x[i] @ weight[k].
     Padding pairs read the appended zero row n_in and write the dropped row num_out.
     centre_mask: (n,) bool valid rows, for a submanifold map built without its centre offset
     (kernel_map.submanifold_map(with_centre=False)): the centre term x @ weight[13] is then added
     densely on the valid rows.
     """
-    out = _conv(x, weight, in_idx, out_idx, offset, int(num_out), int(unroll))
-    if centre_mask is not None:
-        if x.shape[0] != num_out or weight.shape[0] != 27:
-            raise ValueError("centre_mask is for 3x3x3 submanifold convs (same rows in and out)")
-        out = out + jnp.where(centre_mask[:, None], x @ weight[13], 0)
-    return out
+    if centre_mask is None:
+        return _conv(x, weight, in_idx, out_idx, offset, jnp.zeros((0,), bool), int(num_out), _NO_CENTRE)
+    if x.shape[0] != num_out or weight.shape[0] != 27:
+        raise ValueError("centre_mask is for 3x3x3 submanifold convs (same rows in and out)")
+    return _conv(x, weight, in_idx, out_idx, offset, centre_mask, int(num_out), 13)
 
 
 def sparse_conv_reference(x, weight, in_idx, out_idx, offset, num_out):
