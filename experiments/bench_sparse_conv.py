@@ -2,10 +2,10 @@
 
     python experiments/bench_sparse_conv.py [--reps 10] [--no-minkunet]
 
-Measures (medians over --reps, torch and JAX interleaved so machine noise hits both alike):
+Measures (medians over --reps, taken in rounds that alternate torch and JAX, see main()):
 - a submanifold 3x3x3 conv, 64 -> 64 channels, on a surface-like grid of ~30k voxels
   (~9 of 27 neighbours), forward and forward+backward, JAX (blocked grouped GEMM) vs torch
-  (index_select / mm / index_add_ per offset over the same kernel map);
+  (index_select / mm / in-place index_add_ per offset over the same kernel map);
 - the same conv as three whole-array XLA ops (the straightforward JAX formulation);
 - a dense matmul's GFLOP/s and the conv's useful GFLOP/s (2 * pairs * Cin * Cout / time);
 - one block's (block x 64) @ (64 x 64) product in a loop, XLA against torch: the rate that
@@ -69,8 +69,8 @@ def torch_conv_fns(i, o, k, V):
     def conv(x, W):
         out = torch.zeros(V, C)
         for q, (ii, oo) in enumerate(maps):
-            if len(ii):
-                out = out.index_add(0, oo, x.index_select(0, ii) @ W[q])
+            if len(ii):  # in place: an out-of-place index_add would copy the output per offset
+                out.index_add_(0, oo, x.index_select(0, ii) @ W[q])
         return out
 
     def fwd():
@@ -143,20 +143,24 @@ def main():
     except ImportError:
         t_fwd = t_fb = t_mm = None
         threads = None
-    # interleave the peers rep by rep so that machine noise affects both alike
-    times = {n: [] for n in ("jax_fwd", "jax_fb", "xla3_fwd", "xla3_fb", "torch_fwd", "torch_fb", "dense", "blk_mm",
-                             "torch_blk_mm")}
+    # Rounds of a few reps per measurement, each after a pause: torch's OpenMP threads spin for a
+    # while after their last parallel region and would steal the core from whatever runs next
+    # (rep-by-rep interleaving slowed JAX by a fifth); rounds still spread machine noise over both.
     runs = {"jax_fwd": jax_timer(fwd, x, W), "jax_fb": jax_timer(fb, x, W), "xla3_fwd": jax_timer(ref_fwd, x, W),
             "xla3_fb": jax_timer(ref_fb, x, W), "dense": jax_timer(dense, A, B), "blk_mm": jax_timer(blk_mm, Ab, W)}
     if t_fwd is not None:
         runs.update(torch_fwd=t_fwd, torch_fb=t_fb, torch_blk_mm=t_mm)
-    for r in runs.values():
-        r()
-    for _ in range(a.reps):
+    times = {n: [] for n in ("jax_fwd", "jax_fb", "xla3_fwd", "xla3_fb", "torch_fwd", "torch_fb", "dense", "blk_mm",
+                             "torch_blk_mm")}
+    rounds = max(1, min(4, a.reps // 3))
+    for rnd in range(rounds):
         for n, r in runs.items():
-            t = time.perf_counter()
+            time.sleep(0.5)
             r()
-            times[n].append(time.perf_counter() - t)
+            for _ in range(-(-a.reps // rounds)):
+                t = time.perf_counter()
+                r()
+                times[n].append(time.perf_counter() - t)
     med = {n: float(np.median(v)) * 1e3 if v else None for n, v in times.items()}
     flops = 2 * pairs * C * C
     dense_gflops = 2 * V * 1024 * 1024 / (med["dense"] / 1e3) / 1e9
