@@ -12,7 +12,8 @@ Measures (medians over --reps, taken in rounds that alternate torch and JAX, see
   bounds the blocked conv's forward and dx passes;
 - host kernel-map building time for that grid (numpy, done in the loader thread);
 - MinkUNet-34 forward+backward on a nuScenes-sized embedded scan (~30k points);
-- jit compilations over 20 scans of different sizes, against the number of buckets used.
+- jit compilations over 20 scans of different sizes, against the number of capacity classes used
+  (a voxel bucket and a point tier, sparse/batch.py: every static shape derives from the pair).
 Last line: one JSON object. torch is optional (`pip install torch==2.13.0`); without it the torch
 fields are null.
 """
@@ -240,13 +241,14 @@ def minkunet_and_compilations(reps, max_block):
         if v_small is None:
             v_small = jax.jit(lambda f, b: small.init(jax.random.key(0), f, b, train=True))(f, b)
         jax.block_until_ready(fwd(v_small, f, b))
-        buckets.add(sb.capacity.bucket)
+        buckets.add((sb.capacity.bucket, sb.capacity.points))  # a capacity class: voxel bucket x point tier
         sizes.append(int(keep.sum()))
     out["compilations"] = int(fwd._cache_size())
     out["buckets"] = len(buckets)
     out["scan_sizes"] = [min(sizes), max(sizes)]
+    out["voxel_buckets"] = len({b for b, _ in buckets})
     print(f"20 scans of {min(sizes)}..{max(sizes)} points: {out['compilations']} compilations, "
-          f"{out['buckets']} buckets used")
+          f"{out['buckets']} capacity classes used ({out['voxel_buckets']} voxel buckets x point tiers)")
     return out
 
 

@@ -107,3 +107,15 @@ def test_atomic_write_leaves_no_partial_file(tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         cache.atomic_write_bytes(target, b"123")
     assert not target.exists() and list(tmp_path.iterdir()) == []
+
+
+def test_feature_norm_selects_named_columns_and_refuses_unknown_ones():
+    from largead_jax.data.feature_norm import FeatureNorm
+
+    stats = {"names": ["intensity", "ring"], "mean": [10.0, 2.0], "std": [5.0, 4.0]}
+    feats = np.array([[20.0, 6.0], [0.0, 2.0]], np.float32)
+    out = FeatureNorm.from_stats(stats, ("ring", "intensity"))(feats)
+    np.testing.assert_array_equal(out, [[1.0, 2.0], [0.0, -2.0]])  # (6-2)/4, (20-10)/5; (2-2)/4, (0-10)/5
+    assert out.dtype == np.float32
+    with pytest.raises(ValueError, match="srcA.*'elongation'"):
+        FeatureNorm.from_stats(stats, ("intensity", "elongation"), "srcA")

@@ -64,3 +64,31 @@ def test_dotted_overrides_reach_the_config(monkeypatch):
     monkeypatch.setattr("sys.argv", argv)  # config_flags reads the overrides from sys.argv
     fv(argv)
     assert fv.config.pretrain.lr == 0.005 and fv.config.loss.vfm.weight == 0.5 and fv.config.pretrain.steps == 6
+
+
+def test_multisource_smoke_batches_fit_its_bucket():
+    """The smoke main job's worst batch (every scan from one source, cropped as the loader crops)
+    and its full validation scans fit the configured buckets: a config change that breaks this
+    would otherwise surface only as a CapacityError minutes into `multisource.py:smoke`."""
+    import numpy as np
+
+    from largead_jax.data import load_source
+    from largead_jax.sparse.batch import build_batch
+
+    c = _load("multisource").get_config("smoke")
+    mc, pc = c.model, c.pretrain
+    kw = dict(levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size))
+    rng = np.random.default_rng(0)
+    for sc in c.data.sources.values():
+        train = load_source(sc.name, split="train", num_scenes=sc.train_scenes, frames_per_scene=sc.frames_per_scene,
+                            seed=sc.seed, cameras=False)
+        scans = []
+        for i in range(pc.batch_size):
+            p = train[i % len(train)].points
+            if len(p) > pc.max_points_per_scan:
+                p = p[np.sort(rng.choice(len(p), pc.max_points_per_scan, replace=False))]
+            scans.append(p)
+        build_batch(scans, buckets=tuple(mc.buckets), **kw)  # raises CapacityError if it does not fit
+        val = load_source(sc.name, split="val", num_scenes=sc.val_scenes, frames_per_scene=sc.frames_per_scene,
+                          seed=sc.seed, cameras=False)
+        build_batch([val[0].points], buckets=tuple(mc.probe_buckets), **kw)

@@ -154,3 +154,14 @@ def test_prepare_caches_temporal_pairs_and_redoes_them_on_new_params(tiny_prepar
     with pytest.raises(cache.CacheError, match="checksum"):
         src.temporal(0)
     npz.write_bytes(data)
+
+
+def test_bev_draws_the_sensor_box_where_its_pose_puts_it():
+    from largead_jax.viz.draw import bev
+
+    none = np.zeros((0, 3))
+    for ego, rows, cols in [((10.0, 5.0, 0.0), (284, 316), (342, 358)),      # 3.2 m along x, 1.6 m along y
+                            ((0.0, 0.0, np.pi / 2), (392, 408), (384, 416))]:  # turned left: long side along y
+        img = bev(none, none, extent=40.0, size=800, ego=ego)  # 10 px per metre, origin at (400, 400)
+        r, c = np.nonzero((img == 255).all(-1))
+        assert (r.min(), r.max()) == rows and (c.min(), c.max()) == cols

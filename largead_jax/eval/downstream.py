@@ -16,9 +16,9 @@ import json
 from pathlib import Path
 
 from ..data.cache import PreparedSource
+from ..data.feature_norm import normalised_features
 from ..viz.draw import class_palette
 from ..viz.prediction import prediction_bev
-from .inputs import normalised_features
 from .label_fraction import fraction_subset
 from .linear_probe import evaluate_predictor, fit_probe, predict, probe_classes, probe_source, random_backbone
 

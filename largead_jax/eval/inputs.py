@@ -7,13 +7,6 @@ import numpy as np
 from ..sparse.batch import build_batch
 
 
-def normalised_features(frame, stats, names) -> np.ndarray:
-    """Eq. 11 with the per-source statistics of the preparation step (columns named `names`)."""
-    cols = [stats["names"].index(n) for n in names]
-    return ((frame.features[:, cols] - np.asarray(stats["mean"])[cols]) / np.asarray(stats["std"])[cols]).astype(
-        np.float32)
-
-
 def sparse_inputs(mc, points, feats):
     """(point features with the occupancy channel, batch dict) of one scan, padded to a bucket."""
     sb = build_batch([points], levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size),

@@ -15,10 +15,10 @@ import optax
 from tqdm import tqdm
 
 from ..data.cache import PreparedSource
+from ..data.feature_norm import normalised_features
 from ..models.minkunet import MinkUNet
-from .inputs import normalised_features, sparse_inputs
+from .inputs import sparse_inputs
 from .metrics import confusion_matrix, miou
-
 
 _JITTED: dict = {}
 

@@ -21,7 +21,8 @@ from tqdm import tqdm
 
 from .. import losses
 from ..data.cache import PreparedSource
-from ..eval.inputs import normalised_features, sparse_inputs
+from ..data.feature_norm import normalised_features
+from ..eval.inputs import sparse_inputs
 from ..models.minkunet import MinkUNet
 from ..sparse.batch import build_batch
 from .checkpoint import Checkpointer
@@ -93,6 +94,17 @@ def make_finetune_optimizer(fc):
 
 
 _STEPS: dict = {}
+_MODEL_FNS: dict = {}
+
+
+def _model_fns(model):
+    """(jitted init, jitted eval apply) of a Segmenter, one pair per architecture in a process:
+    a fresh jax.jit per call would trace (and compile) the model again every time."""
+    key = (model.arch, model.width, model.num_classes)
+    if key not in _MODEL_FNS:
+        _MODEL_FNS[key] = (jax.jit(lambda k, x, b: model.init(k, x, b, train=True)),
+                           jax.jit(lambda v, f, b: model.apply(v, f, b, train=False)))
+    return _MODEL_FNS[key]
 
 
 def _train_step(model, tx, fc):
@@ -125,8 +137,7 @@ def finetune(config, source: PreparedSource, indices, stats, backbone, num_class
     model = Segmenter(mc.arch, float(mc.width), num_classes)
     loader = SegLoader(config, source, indices, stats)
     first = loader.batch(0)
-    v = jax.jit(lambda k, x, b: model.init(k, x, b, train=True))(jax.random.key(int(config.seed)),
-                                                                first["point_feats"], first)
+    v = _model_fns(model)[0](jax.random.key(int(config.seed)), first["point_feats"], first)
     params, bstats = v["params"], v["batch_stats"]
     if backbone is not None:  # pretrained weights in, a fresh head on top
         params = dict(params, backbone=jax.tree_util.tree_map(jnp.asarray, backbone[0]))
@@ -167,7 +178,7 @@ class SegPredictor:
 
     def __init__(self, config, model, variables):
         self.mc, self.model, self.v = config.model, model, variables
-        self.fn = jax.jit(lambda v, f, b: model.apply(v, f, b, train=False))
+        self.fn = _model_fns(model)[1]
 
     def predict(self, points, feats) -> np.ndarray:
         f, b = sparse_inputs(self.mc, points, feats)

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from ..data.cache import PreparedSource
+from ..data.feature_norm import FeatureNorm
 from ..data.projection import perturbed_cameras, project_points
 from ..sparse.batch import build_batch
 
@@ -32,9 +33,7 @@ class SourceEntry:
     key: str
     data: PreparedSource
     share: float
-    mean: np.ndarray
-    std: np.ndarray
-    columns: list
+    norm: FeatureNorm
     anchors: list = dataclasses.field(default_factory=list)  # items with a temporal partner
 
 
@@ -91,14 +90,8 @@ class PretrainLoader:
         self.sources = []
         for key, sc in sorted(config.data.sources.items()):
             data = PreparedSource(dataset_root, "train", sc.name)
-            st = data.stats()
-            cols = []
-            for name in mc.in_features:
-                if name not in st["names"]:
-                    raise ValueError(f"source {sc.name} has features {st['names']}, not {name!r} (config.model.in_features)")
-                cols.append(st["names"].index(name))
-            self.sources.append(SourceEntry(key, data, float(sc.share), np.asarray(st["mean"])[cols],
-                                            np.asarray(st["std"])[cols], cols))
+            norm = FeatureNorm.from_stats(data.stats(), mc.in_features, sc.name)
+            self.sources.append(SourceEntry(key, data, float(sc.share), norm))
         shares = np.array([s.share for s in self.sources])
         if (shares < 0).any() or shares.sum() <= 0:
             raise ValueError(f"source shares must be >= 0 with a positive sum, got {shares}")
@@ -187,7 +180,7 @@ class PretrainLoader:
                                  f"{frame.num_points} points (stale cache: re-run prepare)")
             t, tmp_dropped = _drop_over(np.asarray(tmp_ids, np.int32), self.tmax)
             tmp = np.where(t >= 0, t + tmp_slot * self.tmax, -1).astype(np.int32)
-        feats = (frame.features[:, entry.columns] - entry.mean) / entry.std
+        feats = entry.norm(frame.features)
         aug = pc.augment
         pts = augment_points(frame.points, rng, aug.rotate, aug.flip, tuple(aug.scale) if aug.scale else None)
         cap = int(pc.get("max_points_per_scan", 0))

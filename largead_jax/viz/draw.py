@@ -35,8 +35,10 @@ def camera_overlay(image: np.ndarray, superpixel_ids: np.ndarray | None, pixels:
 
 
 def bev(points: np.ndarray, colours: np.ndarray, extent: float = 40.0, size: int = 800,
-        background=(20, 20, 20), dot: int = 2) -> np.ndarray:
-    """Bird's-eye view: x forward is up, y left is left; ego at the centre."""
+        background=(20, 20, 20), dot: int = 2, ego=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Bird's-eye view centred on the origin: x forward is up, y left is left. `ego` = (x, y,
+    yaw) of the sensor in these coordinates, drawn as a 1.6 x 3.2 m box (a frame drawn in
+    another frame's coordinates has its sensor elsewhere)."""
     img = np.full((size, size, 3), background, np.uint8)
     pts = np.asarray(points)
     scale = size / (2 * extent)
@@ -48,8 +50,12 @@ def bev(points: np.ndarray, colours: np.ndarray, extent: float = 40.0, size: int
     for dr in range(dot):
         for dc in range(dot):
             img[np.minimum(r + dr, size - 1), np.minimum(cc + dc, size - 1)] = colr
-    c = size // 2
-    cv2.rectangle(img, (c - 4, c - 8), (c + 4, c + 8), (255, 255, 255), 1)
+    ex, ey, yaw = (float(v) for v in ego)
+    corners = np.array([[1.6, 0.8], [1.6, -0.8], [-1.6, -0.8], [-1.6, 0.8]])  # (forward, left) metres
+    rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    xy = corners @ rot.T + (ex, ey)
+    poly = np.stack([size / 2 - xy[:, 1] * scale, size / 2 - xy[:, 0] * scale], 1)  # (col, row)
+    cv2.polylines(img, [np.round(poly).astype(np.int32)], True, (255, 255, 255), 1)
     return img
 
 

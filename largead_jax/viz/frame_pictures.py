@@ -51,7 +51,8 @@ def temporal_pair_picture(src: PreparedSource, anchor: int, out_dir) -> Path | N
     f0, f1 = src[anchor], src[j]
     rel = np.linalg.inv(f0.pose) @ f1.pose                     # t+n LiDAR -> t LiDAR
     p1 = f1.points.astype(np.float64) @ rel[:3, :3].T + rel[:3, 3]
-    left, right = bev(f0.points, id_colours(ids)), bev(p1, id_colours(pids))
+    ego1 = (rel[0, 3], rel[1, 3], np.arctan2(rel[1, 0], rel[0, 0]))  # frame t+n's sensor, in frame t
+    left, right = bev(f0.points, id_colours(ids)), bev(p1, id_colours(pids), ego=ego1)
     gap = np.full((left.shape[0], 8, 3), 255, np.uint8)
     out = Path(out_dir) / f"{f0.source.replace(':', '__')}_{item_name(f0)}_temporal_pair.png"
     out.parent.mkdir(parents=True, exist_ok=True)
