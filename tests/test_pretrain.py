@@ -82,6 +82,31 @@ def test_pretrain_runs_logs_and_learns(tiny_prepared, tmp_path):
     assert int(state["step"]) == 6 and sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["4", "6"]
 
 
+def test_loss_weights_are_an_input_of_one_compiled_step(tiny_prepared):
+    """Configs differing only in loss weights share one traced step (a sweep compiles once), and
+    the total is the weighted sum of the terms it reports."""
+    from largead_jax.train.pretrain import device_batch, pretraining_for
+
+    c = _cfg(tiny_prepared, steps=6, lr=3e-3)  # the step of the test above: already compiled
+    c2 = c.copy_and_resolve_references()
+    c2.loss.tmp.weight, c2.loss.p2s.weight = 3.0, 0.5
+    run = pretraining_for(c)
+    assert pretraining_for(c2) is run
+    batch = PretrainLoader(c, c.data.dataset_dir).batch(0)
+    out = {}
+    for name, cfg in (("base", c), ("swept", c2)):
+        state = run.init_state(batch)  # the step donates its state: a fresh one per call
+        _, m = run.step_fn(state, device_batch(batch, run.mesh), run.teacher_vars, run.loss_weights(cfg))
+        out[name] = {k: float(v) for k, v in jax.device_get(m).items()}
+    assert run._jit_step._cache_size() == 1
+    for name, cfg in (("base", c), ("swept", c2)):
+        m = out[name]
+        expect = sum(float(cfg.loss[k].weight) * m[f"loss_{k}"] for k in ("vfm", "tmp", "p2s"))
+        assert abs(m["loss"] - expect) < 1e-4 * max(1.0, abs(expect))
+    assert abs(out["base"]["loss_tmp"] - out["swept"]["loss_tmp"]) < 1e-5  # same state, same batch
+    assert abs(out["base"]["loss"] - out["swept"]["loss"]) > 0.1
+
+
 def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tiny_prepared, tmp_path):
     c = _cfg(tiny_prepared, steps=4)
     full, _ = pretrain(c, tmp_path / "a", progress=False)

@@ -152,7 +152,18 @@ class Pretraining:
         axes = ("shard", "data") if self.local_shards > 1 else ("data",)
         self.model = Pretrainer(mc.arch, float(mc.width), int(mc.embed_dim), bn_axes=axes)
         self.teacher_vars = self.replicate(self.teacher_vars)
-        self.step_fn = jax.jit(self._step, donate_argnums=0)
+        self._jit_step = jax.jit(self._step, donate_argnums=0)
+        self.weights = self.loss_weights(config)
+
+    def loss_weights(self, config) -> dict:
+        """The enabled terms' weights as replicated arrays: the step takes them as an argument,
+        so configs that differ only in weights (a sweep) share one compiled step."""
+        w = {k: jnp.float32(v.weight) for k, v in config.loss.items() if v.enabled}
+        return self.replicate(w)
+
+    def step_fn(self, state, gb, teacher_vars, weights=None):
+        """One optimisation step of the global batch; weights default to this config's."""
+        return self._jit_step(state, gb, teacher_vars, self.weights if weights is None else weights)
 
     def replicate(self, tree):
         """Place a pytree on every device of the mesh, as the step returns its state: an input
@@ -176,9 +187,8 @@ class Pretraining:
 
         return self.replicate(jax.jit(init)(b, self.teacher_vars))
 
-    def _local_grads(self, state, lb, teacher_vars):
+    def _local_grads(self, state, lb, teacher_vars, weights):
         """Device-averaged gradients, loss, terms and synchronised batch statistics."""
-        weights = {k: float(v.weight) for k, v in self.config.loss.items() if v.enabled}
 
         def one_shard(params, b):
             feats = self.teacher_features(teacher_vars, b["images"])
@@ -199,8 +209,8 @@ class Pretraining:
         stats = jax.tree_util.tree_map(lambda a: a[0], stats)  # synchronised: equal on every shard
         return grads, total, terms, stats
 
-    def _local_step(self, state, lb, teacher_vars):
-        grads, total, terms, stats = self._local_grads(state, lb, teacher_vars)
+    def _local_step(self, state, lb, teacher_vars, weights):
+        grads, total, terms, stats = self._local_grads(state, lb, teacher_vars, weights)
         updates, opt_state = self.tx.update(grads, state["opt_state"], state["params"])
         new = {"params": optax.apply_updates(state["params"], updates), "batch_stats": stats, "opt_state": opt_state,
                "step": state["step"] + 1}
@@ -211,21 +221,22 @@ class Pretraining:
 
     def _sharded(self, fn, out_specs):
         P = jax.sharding.PartitionSpec
-        return jax.shard_map(fn, mesh=self.mesh, in_specs=(P(), P("data"), P()), out_specs=out_specs, check_vma=False)
+        return jax.shard_map(fn, mesh=self.mesh, in_specs=(P(), P("data"), P(), P()), out_specs=out_specs,
+                             check_vma=False)
 
-    def _step(self, state, gb, teacher_vars):
+    def _step(self, state, gb, teacher_vars, weights):
         P = jax.sharding.PartitionSpec
-        return self._sharded(self._local_step, (P(), P()))(state, gb, teacher_vars)
+        return self._sharded(self._local_step, (P(), P()))(state, gb, teacher_vars, weights)
 
     def gradients(self, state, gb):
         """(grads, loss) of the global batch, as the step computes them (for tests and probes)."""
         P = jax.sharding.PartitionSpec
 
-        def local(state, lb, tv):
-            g, total, _, stats = self._local_grads(state, lb, tv)
+        def local(state, lb, tv, w):
+            g, total, _, stats = self._local_grads(state, lb, tv, w)
             return g, jax.lax.pmean(total, "data"), stats
 
-        return jax.jit(self._sharded(local, (P(), P(), P())))(state, gb, self.teacher_vars)
+        return jax.jit(self._sharded(local, (P(), P(), P())))(state, gb, self.teacher_vars, self.weights)
 
 
 def trim_metrics(path: Path, last_step: int):
@@ -247,7 +258,9 @@ _DATA_ONLY = ("superpixels", "id_mode", "misalignment_percent", "max_points_per_
 def step_key(config) -> str:
     """The part of a config the jitted step depends on (model, teacher, losses, optimizer, shapes)."""
     pc = {k: v for k, v in config.pretrain.to_dict().items() if k not in _DATA_ONLY}
-    key = {"model": config.model.to_dict(), "teacher": config.teacher.to_dict(), "loss": config.loss.to_dict(),
+    # the weights are an input of the step (loss_weights), not part of what it traces
+    loss = {k: {f: v for f, v in t.items() if f != "weight"} for k, t in config.loss.to_dict().items()}
+    key = {"model": config.model.to_dict(), "teacher": config.teacher.to_dict(), "loss": loss,
            "pretrain": pc, "sources": len(config.data.sources)}
     if config.teacher.weights == "random":  # the seed draws a random teacher
         key["seed"] = int(config.seed)
@@ -273,6 +286,7 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
     pc = config.pretrain
     loader = PretrainLoader(config, dataset_dir(config, workdir))
     run = pretraining_for(config)
+    weights = run.loss_weights(config)  # this config's, whichever config built the shared step
     first = loader.batch(0)
     state = run.init_state(first, int(config.seed))
     metrics_path = workdir / "metrics.jsonl"
@@ -303,7 +317,7 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
                 except StopIteration:
                     break
                 wait += time.perf_counter() - t_w
-                state, m = run.step_fn(state, device_batch(batch, run.mesh), run.teacher_vars)
+                state, m = run.step_fn(state, device_batch(batch, run.mesh), run.teacher_vars, weights)
                 done = step + 1
                 if done % int(pc.log_every) == 0 or done == end:
                     m = {k: float(v) for k, v in jax.device_get(m).items()}
