@@ -21,7 +21,12 @@
 #
 # Run as a script or open with jupytext:
 #
-#     ABLATION_SETTING=quick python experiments/ablation.py      # smoke | quick | full
+#     ABLATION_SETTING=full python experiments/ablation.py       # smoke | quick | full | paper_scale
+#
+# smoke: what CI runs (one seed, a tiny model; checks that the notebook works). quick: 3 seeds,
+# MinkUNet-18 x0.25, 40 steps (about 70 min on 2 cores). full: the same with 80 steps (the
+# README's table, about 2 h on 2 cores). paper_scale: the main job's MinkUNet-34 x0.5 and data,
+# 200 steps (about 6 h on 2 cores; for a GPU).
 #     ABLATION_OUT=DIR ...                                         # default /tmp/largead_ablation_<setting>
 #
 # Rows already finished in ABLATION_OUT are read back, so a killed run resumes.
