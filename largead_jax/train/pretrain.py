@@ -146,8 +146,8 @@ class Pretraining:
         while shards % n:  # the largest device count that divides the shards
             n -= 1
         self.mesh = jax.sharding.Mesh(np.array(devices[:n]), ("data",))
-        # One shard per device runs unbatched: under vmap the conv's lax.cond that skips padding
-        # blocks would become a select and compute them all.
+        # One shard per device runs unbatched: under vmap the conv's loop over its real blocks
+        # would become a select-guarded loop as long as the longest shard's.
         self.local_shards = shards // n
         axes = ("shard", "data") if self.local_shards > 1 else ("data",)
         self.model = Pretrainer(mc.arch, float(mc.width), int(mc.embed_dim), bn_axes=axes)
