@@ -80,22 +80,7 @@ for term in S["sweep_terms"]:
         print(f"weight {term} = {w:g}: LP mIoU {r['miou']:.2f}")
 
 # %%
-import matplotlib  # noqa: E402
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-
-fig, ax = plt.subplots(figsize=(6, 4))
-for term, pts in sweep.items():
-    ws = sorted(pts)
-    ax.plot(ws, [pts[w] for w in ws], marker="o", label=f"L_{term}")
-ax.set_xscale("log")
-ax.set_xlabel("loss weight (others at 1)")
-ax.set_ylabel("linear-probe mIoU (%)")
-ax.set_title(f"embedded ablation, weight sweep ({SETTING})")
-ax.legend()
-fig.tight_layout()
-fig.savefig(OUT / "weight_sweep.png", dpi=120)
+ablation.plot_sweep(sweep, OUT / "weight_sweep.png", f"embedded ablation, weight sweep ({SETTING})")
 
 # %%
 out = {"setting": SETTING, "seeds": list(S["seeds"]), "rows": summary,

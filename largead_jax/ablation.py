@@ -135,3 +135,28 @@ def format_table(summary: dict) -> str:
                      f"{mark(p2s)} | {mark(cdp)} | {f'{mis:g}%' if mis else '':>8} | "
                      f"{s['mean']:6.2f} ± {s['std']:4.2f} (n={s['n']})      |")
     return "\n".join(lines)
+
+
+def plot_sweep(sweep: dict, path, title: str) -> None:
+    """mIoU against each loss weight (term -> {weight: mIoU}), log x axis labelled at the weights."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    weights = sorted({float(w) for pts in sweep.values() for w in pts})
+    for term, pts in sweep.items():
+        ws = sorted(pts, key=float)
+        ax.plot([float(w) for w in ws], [pts[w] for w in ws], marker="o", label=f"L_{term}")
+    ax.set_xscale("log")
+    ax.set_xticks(weights, [f"{w:g}" for w in weights])
+    ax.xaxis.set_minor_formatter(NullFormatter())  # no 3x10^-1-style minor labels
+    ax.set_xlabel("loss weight (others at 1)")
+    ax.set_ylabel("linear-probe mIoU (%)")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)

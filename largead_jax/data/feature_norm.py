@@ -22,7 +22,8 @@ class FeatureNorm:
             raise ValueError(f"source {source or '?'} has features {stats['names']}, not {missing[0]!r} "
                              f"(config.model.in_features)")
         cols = tuple(stats["names"].index(n) for n in names)
-        return cls(cols, np.asarray(stats["mean"], np.float64)[list(cols)], np.asarray(stats["std"], np.float64)[list(cols)])
+        pick = lambda key: np.asarray(stats[key], np.float64)[list(cols)]  # noqa: E731
+        return cls(cols, pick("mean"), pick("std"))
 
     def __call__(self, features: np.ndarray) -> np.ndarray:
         return ((features[:, list(self.columns)] - self.mean) / self.std).astype(np.float32)

@@ -3,12 +3,13 @@
 Features are (capacity, C) arrays whose rows beyond the real voxels are padding; a (capacity,)
 bool mask tells which rows are real. Kernel maps come from kernel_map.py as device arrays.
 
-Why a scan over blocks: on CPU a 300k x 64 gather -> matmul -> scatter done as three whole-array
+Why a loop over blocks: on CPU a 300k x 64 gather -> matmul -> scatter done as three whole-array
 ops streams every intermediate through main memory and runs the matmul at a third of its cached
-rate (measured: 39 ms for 297k x 64 @ 64 x 64, 1.3 ms for 30k rows). One block per scan step
-keeps the gathered rows in cache between the gather, the matmul and the scatter-add. The
-loops are fori_loops over the real blocks only (a dynamic trip count). The backward pass is written by hand (custom_vjp) so that it recomputes the gathers block by block
-instead of storing them, and shares the gathered output gradient between dx and dW.
+rate (measured: 39 ms for 297k x 64 @ 64 x 64, 1.3 ms for 30k rows). One block per loop step
+keeps the gathered rows in cache between the gather, the matmul and the scatter-add. The loops
+are fori_loops over the real blocks only (a dynamic trip count). The backward pass is written
+by hand (custom_vjp) so that it recomputes the gathers block by block instead of storing them,
+and shares the gathered output gradient between dx and dW.
 """
 from __future__ import annotations
 
