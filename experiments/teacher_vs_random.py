@@ -18,7 +18,6 @@ import jax
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_pretrain import load_config  # noqa: E402
 
-from largead_jax.data.cache import PreparedSource  # noqa: E402
 from largead_jax.data.prepare import prepare  # noqa: E402
 from largead_jax.data.synthetic.classes import CLASS_NAMES  # noqa: E402
 from largead_jax.eval.linear_probe import linear_probe, random_backbone  # noqa: E402
@@ -45,8 +44,7 @@ def main():
         r = linear_probe(c, root, state["params"]["backbone"], state["batch_stats"]["backbone"], CLASS_NAMES)
         res[f"teacher_{weights}_miou"] = r["miou"]
         res[f"teacher_{weights}_final_loss"] = last.get("loss")
-    f0 = PreparedSource(root, "train", next(iter(base.data.sources.values())).name)[0]
-    rp, rs = random_backbone(base, f0.points, f0.features[:, :1], int(base.seed))
+    rp, rs = random_backbone(base, root)
     base.data.dataset_dir = str(root)
     res["random_backbone_miou"] = linear_probe(base, root, rp, rs, CLASS_NAMES)["miou"]
     print(f"linear-probe mIoU after {a.steps} pretraining steps: ImageNet teacher "

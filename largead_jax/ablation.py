@@ -89,7 +89,6 @@ def run_row(config, workdir, dataset, pretrained: bool = True, progress: bool = 
     workdir/result.json."""
     import jax
 
-    from .data.cache import PreparedSource
     from .data.prepare import prepare
     from .eval.linear_probe import linear_probe, probe_classes, random_backbone
     from .train.pretrain import pretrain
@@ -106,9 +105,7 @@ def run_row(config, workdir, dataset, pretrained: bool = True, progress: bool = 
         state = jax.device_get(state)
         params, stats = state["params"]["backbone"], state["batch_stats"]["backbone"]
     else:
-        f0 = PreparedSource(root, "train", config.data.sources[config.probe.source].name)[0]
-        params, stats = random_backbone(config, f0.points, f0.features[:, :len(config.model.in_features)],
-                                        int(config.seed))
+        params, stats = random_backbone(config, root)
         last = {}
     r = linear_probe(config, root, params, stats, probe_classes(config)[0], progress=progress, seed=int(config.seed))
     out = {"miou": 100 * r["miou"], "per_class_iou": r["per_class_iou"], "final_loss": last.get("loss"),

@@ -57,11 +57,11 @@ def run(config, workdir) -> dict:
         return out
     backbones = downstream_backbones(config, workdir, out)
     if job == "robustness":
+        from .eval.linear_probe import probe_classes, probe_source
         from .eval.robustness import robustness, source_info
         from .viz.corruption_panel import corruption_panel
 
-        src = PreparedSource(root, "val", config.data.sources[config.probe.source or next(iter(config.data.sources))].name)
-        from .eval.linear_probe import probe_classes
+        src = PreparedSource(root, "val", probe_source(config).name)
 
         pic = corruption_panel(src[0], workdir / "pictures" / "corruptions.png", info=source_info(config),
                                palette=class_palette(len(probe_classes(config)[0])))
@@ -115,9 +115,7 @@ def probe_both(config, root, state, workdir) -> dict:
     state = jax.device_get(state)
     CLASS_NAMES = probe_classes(config)[0]
     pre = linear_probe(config, root, state["params"]["backbone"], state["batch_stats"]["backbone"], CLASS_NAMES)
-    src = PreparedSource(root, "train", pre["source"])
-    f0 = src[0]
-    rp, rs = random_backbone(config, f0.points, f0.features[:, :len(config.model.in_features)], int(config.seed))
+    rp, rs = random_backbone(config, root)
     rnd = linear_probe(config, root, rp, rs, CLASS_NAMES)
     result = {"miou": pre["miou"], "per_class_iou": pre["per_class_iou"], "pretrained": pre, "random_init": rnd}
     (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))

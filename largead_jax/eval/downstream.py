@@ -37,8 +37,7 @@ def downstream(config, root, backbones: dict, workdir, job: str, progress: bool 
     for name, bb in backbones.items():
         if job == "linear_probe":
             if bb is None:
-                f0 = train[0]
-                bb = random_backbone(config, f0.points, f0.features[:, :len(names)], int(config.seed))
+                bb = random_backbone(config, root)
             ex, clf, _, _ = fit_probe(config, root, bb[0], bb[1], len(CLASS_NAMES), progress, int(config.seed), idx)
             predict_fn = lambda p, f, ex=ex, clf=clf: predict(clf, ex.point_features(p, f))  # noqa: E731
         elif job == "finetune":

@@ -2,16 +2,12 @@
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
 
-from ..sparse.batch import build_batch
+from ..sparse.batch import build_batch, point_features
 
 
 def sparse_inputs(mc, points, feats):
     """(point features with the occupancy channel, batch dict) of one scan, padded to a bucket."""
     sb = build_batch([points], levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size),
                      buckets=tuple(mc.probe_buckets))
-    f = np.zeros((sb.capacity.points, feats.shape[1] + 1), np.float32)
-    f[: len(points), :-1] = feats
-    f[: len(points), -1] = 1.0
-    return jnp.asarray(f), {k: jnp.asarray(v) for k, v in sb.as_dict().items()}
+    return jnp.asarray(point_features(feats, sb.capacity.points)), {k: jnp.asarray(v) for k, v in sb.as_dict().items()}

@@ -16,23 +16,10 @@ from tqdm import tqdm
 
 from ..data.cache import PreparedSource
 from ..data.feature_norm import normalised_features
+from ..models.jitted import init_and_apply
 from ..models.minkunet import MinkUNet
 from .inputs import sparse_inputs
 from .metrics import confusion_matrix, miou
-
-_JITTED: dict = {}
-
-
-def _jitted(kind: str, arch: str, width: float):
-    """One jitted eval-mode apply / init of a backbone architecture per process (probing many
-    backbones of one architecture traces it once)."""
-    key = (kind, arch, width)
-    if key not in _JITTED:
-        model = MinkUNet(arch, width)
-        fn = (lambda v, f, b: model.apply(v, f, b, train=False)) if kind == "apply" else \
-            (lambda k, f, b: model.init(k, f, b, train=True))
-        _JITTED[key] = jax.jit(fn)
-    return _JITTED[key]
 
 
 class FeatureExtractor:
@@ -42,18 +29,21 @@ class FeatureExtractor:
         mc = config.model
         self.mc = mc
         self.variables = {"params": params, "batch_stats": batch_stats}
-        self.fn = _jitted("apply", mc.arch, float(mc.width))
+        self.fn = init_and_apply(MinkUNet(mc.arch, float(mc.width)))[1]
 
     def point_features(self, points, feats) -> np.ndarray:
         f, b = sparse_inputs(self.mc, points, feats)
         return np.asarray(self.fn(self.variables, f, b))[: len(points)]
 
 
-def random_backbone(config, example_points, example_feats, seed: int):
-    """(params, batch_stats) of a randomly initialised backbone (the probe's baseline)."""
+def random_backbone(config, root, seed: int | None = None):
+    """(params, batch_stats) of a randomly initialised backbone (the probe's baseline), drawn with
+    `seed` (default config.seed); the probe source's first train scan gives the input shapes."""
     mc = config.model
-    f, b = sparse_inputs(mc, example_points, example_feats)
-    v = _jitted("init", mc.arch, float(mc.width))(jax.random.key(seed), f, b)
+    f0 = PreparedSource(root, "train", probe_source(config).name)[0]
+    f, b = sparse_inputs(mc, f0.points, f0.features[:, :len(mc.in_features)])  # values unused: shapes only
+    init = init_and_apply(MinkUNet(mc.arch, float(mc.width)))[0]
+    v = init(jax.random.key(int(config.seed if seed is None else seed)), f, b)
     return v["params"], v["batch_stats"]
 
 

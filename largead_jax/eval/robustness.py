@@ -50,9 +50,7 @@ def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
     info = source_info(config)
     CLASS_NAMES = probe_classes(config)[0]
     if "random_init" not in backbones:
-        f0 = PreparedSource(root, "train", src_cfg.name)[0]
-        backbones = dict(backbones, random_init=random_backbone(config, f0.points, f0.features[:, :len(names)],
-                                                                int(config.seed)))
+        backbones = dict(backbones, random_init=random_backbone(config, root))
     raw = {}
     for model, (params, bstats) in backbones.items():
         ex, clf, stats, _ = fit_probe(config, root, params, bstats, len(CLASS_NAMES), progress, int(config.seed))

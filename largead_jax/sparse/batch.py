@@ -95,6 +95,15 @@ def _fits(cap: Capacity, npts, nvox, sub_counts, down_counts) -> bool:
     return True
 
 
+def point_features(feats: np.ndarray, capacity: int) -> np.ndarray:
+    """(capacity, C + 1) float32: the real points' features, then an occupancy channel (1 on
+    real points, 0 on padding) that every model input carries."""
+    out = np.zeros((capacity, feats.shape[1] + 1), np.float32)
+    out[: len(feats), :-1] = feats
+    out[: len(feats), -1] = 1.0
+    return out
+
+
 def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_size=(0.1, 1.0, 0.1),
                 buckets=DEFAULT_BUCKETS, max_block: int = 2048, min_points: int = 0) -> SparseBatch:
     """Voxelise scans (list of (N_b, 3) arrays) into one padded sparse batch. The point capacity

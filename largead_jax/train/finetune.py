@@ -23,8 +23,9 @@ from .. import losses
 from ..data.cache import PreparedSource
 from ..data.feature_norm import normalised_features
 from ..eval.inputs import sparse_inputs
+from ..models.jitted import init_and_apply
 from ..models.minkunet import MinkUNet
-from ..sparse.batch import build_batch
+from ..sparse.batch import build_batch, point_features
 from .checkpoint import Checkpointer
 from .loader import augment_points
 from .pretrain import trim_metrics
@@ -70,11 +71,10 @@ class SegLoader:
             pts.append(p)
             feats.append(f)
             labels.append(lab)
-        sb = build_batch(pts, levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size), buckets=tuple(mc.buckets))
+        sb = build_batch(pts, levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size),
+                         buckets=tuple(mc.buckets))
         P, n = sb.capacity.points, sum(len(p) for p in pts)
-        x = np.zeros((P, len(self.names) + 1), np.float32)
-        x[:n, :-1] = np.concatenate(feats)
-        x[:n, -1] = 1.0
+        x = point_features(np.concatenate(feats), P)
         y = np.zeros(P, np.int32)
         y[:n] = np.concatenate(labels)
         return dict(sb.as_dict(), point_feats=x, labels=y)
@@ -94,17 +94,6 @@ def make_finetune_optimizer(fc):
 
 
 _STEPS: dict = {}
-_MODEL_FNS: dict = {}
-
-
-def _model_fns(model):
-    """(jitted init, jitted eval apply) of a Segmenter, one pair per architecture in a process:
-    a fresh jax.jit per call would trace (and compile) the model again every time."""
-    key = (model.arch, model.width, model.num_classes)
-    if key not in _MODEL_FNS:
-        _MODEL_FNS[key] = (jax.jit(lambda k, x, b: model.init(k, x, b, train=True)),
-                           jax.jit(lambda v, f, b: model.apply(v, f, b, train=False)))
-    return _MODEL_FNS[key]
 
 
 def _train_step(model, tx, fc):
@@ -137,7 +126,7 @@ def finetune(config, source: PreparedSource, indices, stats, backbone, num_class
     model = Segmenter(mc.arch, float(mc.width), num_classes)
     loader = SegLoader(config, source, indices, stats)
     first = loader.batch(0)
-    v = _model_fns(model)[0](jax.random.key(int(config.seed)), first["point_feats"], first)
+    v = init_and_apply(model)[0](jax.random.key(int(config.seed)), first["point_feats"], first)
     params, bstats = v["params"], v["batch_stats"]
     if backbone is not None:  # pretrained weights in, a fresh head on top
         params = dict(params, backbone=jax.tree_util.tree_map(jnp.asarray, backbone[0]))
@@ -178,7 +167,7 @@ class SegPredictor:
 
     def __init__(self, config, model, variables):
         self.mc, self.model, self.v = config.model, model, variables
-        self.fn = _model_fns(model)[1]
+        self.fn = init_and_apply(model)[1]
 
     def predict(self, points, feats) -> np.ndarray:
         f, b = sparse_inputs(self.mc, points, feats)

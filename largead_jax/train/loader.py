@@ -23,7 +23,7 @@ import numpy as np
 from ..data.cache import PreparedSource
 from ..data.feature_norm import FeatureNorm
 from ..data.projection import perturbed_cameras, project_points
-from ..sparse.batch import build_batch
+from ..sparse.batch import build_batch, point_features
 
 log = logging.getLogger(__name__)
 
@@ -244,12 +244,9 @@ class PretrainLoader:
         return out
 
     def _assemble(self, sb, scans, rng) -> dict:
-        mc = self.model_cfg
         P = sb.capacity.points
         n = sum(len(s["points"]) for s in scans)
-        feats = np.zeros((P, len(mc.in_features) + 1), np.float32)
-        feats[:n, :-1] = np.concatenate([s["feats"] for s in scans])
-        feats[:n, -1] = 1.0  # occupancy channel
+        feats = point_features(np.concatenate([s["feats"] for s in scans]), P)
 
         def padded(key, scan_filter=None):
             a = np.full(P, -1, np.int32)
