@@ -4,14 +4,17 @@
 
 Measures (medians over --reps, taken in rounds that alternate torch and JAX, see main()):
 - a submanifold 3x3x3 conv, 64 -> 64 channels, on a surface-like grid of ~30k voxels
-  (~9 of 27 neighbours), forward and forward+backward, JAX (blocked grouped GEMM) vs torch
-  (index_select / mm / in-place index_add_ per offset over the same kernel map);
+  (~9 of 27 neighbours), forward and forward+backward: this project's default conv (on CPU the
+  native gather-GEMM-scatter kernels, sparse/native.py), its pure-XLA blocked loop (what runs
+  without a C++ compiler and on GPU), and torch (index_select / mm / in-place index_add_ per
+  offset over the same kernel map);
 - the same conv as three whole-array XLA ops (the straightforward JAX formulation);
 - a dense matmul's GFLOP/s and the conv's useful GFLOP/s (2 * pairs * Cin * Cout / time);
 - one block's (block x 64) @ (64 x 64) product in a loop, XLA against torch: the rate that
   bounds the blocked conv's forward and dx passes;
 - host kernel-map building time for that grid (numpy, done in the loader thread);
-- MinkUNet-34 forward+backward on a nuScenes-sized embedded scan (~30k points);
+- MinkUNet-34 forward+backward on a nuScenes-sized embedded scan (~30k points), default conv
+  and pure-XLA conv;
 - jit compilations over 20 scans of different sizes, against the number of capacity classes used
   (a voxel bucket and a point tier, sparse/batch.py: every static shape derives from the pair).
 Last line: one JSON object. torch is optional (`pip install torch==2.13.0`); without it the torch
@@ -21,6 +24,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
 import jax
@@ -30,6 +34,7 @@ import numpy as np
 from largead_jax.data import load_source
 from largead_jax.models.minkunet import MinkUNet
 from largead_jax.sparse.batch import build_batch
+from largead_jax.sparse import native
 from largead_jax.sparse.kernel_map import CENTRE, blocks_from_pairs, submanifold_pairs
 from largead_jax.sparse.ops import sparse_conv, sparse_conv_reference
 
@@ -85,6 +90,18 @@ def torch_conv_fns(i, o, k, V):
     return fwd, fwd_bwd, torch.get_num_threads()
 
 
+def torch_dense_matmul(rows):
+    import torch
+
+    a, b = torch.randn(rows, 1024), torch.randn(1024, 1024)
+
+    def run():
+        with torch.no_grad():
+            a @ b
+
+    return run
+
+
 def torch_block_matmul(nblk, block):
     import torch
 
@@ -123,9 +140,17 @@ def main():
     full = blocks_from_pairs(i, o, k, 27, a.max_block, V, V)
     fi, fo, fk = (jnp.asarray(v) for v in (full.in_idx, full.out_idx, full.offset))
     valid = jnp.ones(V, bool)
-    fwd = jax.jit(lambda x, W: sparse_conv(x, W, mi, mo, mk, V, centre_mask=valid))
-    fb = jax.jit(jax.grad(lambda x, W: (sparse_conv(x, W, mi, mo, mk, V, centre_mask=valid) ** 2).sum(),
-                          argnums=(0, 1)))
+    impl = "native" if native.use_native(jnp.float32) else "xla"
+    res["impl"] = impl
+
+    def conv_fns(impl):
+        def conv(x, W):
+            return sparse_conv(x, W, mi, mo, mk, V, centre_mask=valid, impl=impl)
+        return jax.jit(conv), jax.jit(jax.grad(lambda x, W: (conv(x, W) ** 2).sum(), argnums=(0, 1)))
+
+    fwd, fb = conv_fns(impl)
+    xla_fwd, xla_fb = conv_fns("xla")
+    np.testing.assert_allclose(fwd(x, W), xla_fwd(x, W), rtol=1e-3, atol=1e-3)
     ref_fwd = jax.jit(lambda x, W: sparse_conv_reference(x, W, fi, fo, fk, V))
     ref_fb = jax.jit(jax.grad(lambda x, W: (sparse_conv_reference(x, W, fi, fo, fk, V) ** 2).sum(), argnums=(0, 1)))
     np.testing.assert_allclose(fwd(x, W), ref_fwd(x, W), rtol=1e-3, atol=1e-3)
@@ -141,18 +166,20 @@ def main():
     try:
         t_fwd, t_fb, threads = torch_conv_fns(i, o, k, V)
         t_mm = torch_block_matmul(nblk, a.max_block)
+        t_dense = torch_dense_matmul(V)
     except ImportError:
-        t_fwd = t_fb = t_mm = None
+        t_fwd = t_fb = t_mm = t_dense = None
         threads = None
     # Rounds of a few reps per measurement, each after a pause: torch's OpenMP threads spin for a
     # while after their last parallel region and would steal the core from whatever runs next
     # (rep-by-rep interleaving slowed JAX by a fifth); rounds still spread machine noise over both.
-    runs = {"jax_fwd": jax_timer(fwd, x, W), "jax_fb": jax_timer(fb, x, W), "xla3_fwd": jax_timer(ref_fwd, x, W),
+    runs = {"jax_fwd": jax_timer(fwd, x, W), "jax_fb": jax_timer(fb, x, W), "xla_fwd": jax_timer(xla_fwd, x, W),
+            "xla_fb": jax_timer(xla_fb, x, W), "xla3_fwd": jax_timer(ref_fwd, x, W),
             "xla3_fb": jax_timer(ref_fb, x, W), "dense": jax_timer(dense, A, B), "blk_mm": jax_timer(blk_mm, Ab, W)}
     if t_fwd is not None:
-        runs.update(torch_fwd=t_fwd, torch_fb=t_fb, torch_blk_mm=t_mm)
-    times = {n: [] for n in ("jax_fwd", "jax_fb", "xla3_fwd", "xla3_fb", "torch_fwd", "torch_fb", "dense", "blk_mm",
-                             "torch_blk_mm")}
+        runs.update(torch_fwd=t_fwd, torch_fb=t_fb, torch_blk_mm=t_mm, torch_dense=t_dense)
+    times = {n: [] for n in ("jax_fwd", "jax_fb", "xla_fwd", "xla_fb", "xla3_fwd", "xla3_fb", "torch_fwd", "torch_fb", "dense", "blk_mm",
+                             "torch_blk_mm", "torch_dense")}
     rounds = max(1, min(4, a.reps // 3))
     for rnd in range(rounds):
         for n, r in runs.items():
@@ -166,7 +193,12 @@ def main():
     flops = 2 * pairs * C * C
     dense_gflops = 2 * V * 1024 * 1024 / (med["dense"] / 1e3) / 1e9
     conv_gflops = flops / (med["jax_fwd"] / 1e3) / 1e9
-    res.update(jax_fwd_ms=med["jax_fwd"], jax_fwd_bwd_ms=med["jax_fb"], xla_whole_array_fwd_ms=med["xla3_fwd"],
+    # torch's (MKL / oneDNN) dense rate as well: a stricter yardstick than XLA's own
+    torch_dense = 2 * V * 1024 * 1024 / (med["torch_dense"] / 1e3) / 1e9 if med["torch_dense"] else None
+    res.update(torch_dense_matmul_gflops=torch_dense,
+               roofline_fraction_fwd_torch_dense=conv_gflops / torch_dense if torch_dense else None)
+    res.update(jax_fwd_ms=med["jax_fwd"], jax_fwd_bwd_ms=med["jax_fb"], xla_blocked_fwd_ms=med["xla_fwd"],
+               xla_blocked_fwd_bwd_ms=med["xla_fb"], xla_whole_array_fwd_ms=med["xla3_fwd"],
                xla_whole_array_fwd_bwd_ms=med["xla3_fb"], torch_fwd_ms=med["torch_fwd"],
                torch_fwd_bwd_ms=med["torch_fb"], torch_threads=threads, dense_matmul_gflops=dense_gflops,
                conv_fwd_useful_gflops=conv_gflops, roofline_fraction_fwd=conv_gflops / dense_gflops)
@@ -175,21 +207,25 @@ def main():
     res["torch_block_matmul_gflops"] = blk_flops / (med["torch_blk_mm"] / 1e3) / 1e9 if med["torch_blk_mm"] else None
     res["speedup_vs_torch_fwd"] = med["torch_fwd"] / med["jax_fwd"] if med["torch_fwd"] else None
     res["speedup_vs_torch_fwd_bwd"] = med["torch_fb"] / med["jax_fb"] if med["torch_fb"] else None
+    res["xla_blocked_speedup_vs_torch_fwd_bwd"] = med["torch_fb"] / med["xla_fb"] if med["torch_fb"] else None
 
     print(f"submanifold 3x3x3 conv {C}->{C}, {V} voxels, {pairs} pairs ({pairs / V:.1f}/voxel), "
           f"host map build {res['host_kernel_map_ms']:.0f} ms")
     print(f"{'':<34}{'forward ms':>12}{'fwd+bwd ms':>12}")
     print(f"{'torch gather-mm-scatter':<34}{_f(med['torch_fwd']):>12}{_f(med['torch_fb']):>12}")
     print(f"{'jax, whole-array XLA ops':<34}{_f(med['xla3_fwd']):>12}{_f(med['xla3_fb']):>12}")
-    print(f"{'jax, blocked scan (this project)':<34}{_f(med['jax_fwd']):>12}{_f(med['jax_fb']):>12}")
-    print(f"dense matmul {dense_gflops:.1f} GFLOP/s; conv forward {conv_gflops:.1f} useful GFLOP/s "
-          f"= {100 * res['roofline_fraction_fwd']:.0f}% of it")
+    print(f"{'jax, blocked fori_loop (xla)':<34}{_f(med['xla_fwd']):>12}{_f(med['xla_fb']):>12}")
+    print(f"{'jax, this project (' + impl + ')':<34}{_f(med['jax_fwd']):>12}{_f(med['jax_fb']):>12}")
+    td = "n/a" if torch_dense is None else f"{torch_dense:.1f}"
+    print(f"dense matmul ({V}x1024 @ 1024x1024) XLA {dense_gflops:.1f} GFLOP/s, torch {td} GFLOP/s; conv forward "
+          f"{conv_gflops:.1f} useful GFLOP/s = {100 * res['roofline_fraction_fwd']:.0f}% of XLA's"
+          + ("" if torch_dense is None else f", {100 * res['roofline_fraction_fwd_torch_dense']:.0f}% of torch's"))
     tb = res["torch_block_matmul_gflops"]
     print(f"one block's product ({a.max_block}x{C} @ {C}x{C}, {nblk} in a loop): XLA {res['block_matmul_gflops']:.0f} "
           f"GFLOP/s, torch {'n/a' if tb is None else f'{tb:.0f}'} GFLOP/s")
 
     if not a.no_minkunet:
-        res.update(minkunet_and_compilations(a.reps, a.max_block))
+        res.update(minkunet_and_compilations(a.reps, a.max_block, impl))
     print(json.dumps(res))
 
 
@@ -197,7 +233,7 @@ def _f(v):
     return "n/a" if v is None else f"{v:.1f}"
 
 
-def minkunet_and_compilations(reps, max_block):
+def minkunet_and_compilations(reps, max_block, impl):
     out = {}
     src = load_source("synthetic:nuscenes_like", num_scenes=4, frames_per_scene=5, cameras=False)
     frame = src[0]
@@ -212,20 +248,35 @@ def minkunet_and_compilations(reps, max_block):
     sb, f, b = inputs(frame.points, frame.features / np.array([255.0, 31.0], np.float32))
     variables = jax.jit(lambda f, b: model.init(jax.random.key(0), f, b, train=True))(f, b)
 
-    def loss(params, stats, f, b):
-        y, upd = model.apply({"params": params, "batch_stats": stats}, f, b, train=True, mutable=["batch_stats"])
-        return (y ** 2).mean(), upd
+    def time_step(name):
+        def loss(params, stats, f, b):
+            y, upd = model.apply({"params": params, "batch_stats": stats}, f, b, train=True, mutable=["batch_stats"])
+            return (y ** 2).mean(), upd
 
-    step = jax.jit(jax.value_and_grad(loss, has_aux=True))
-    t = time.perf_counter()
-    compiled = step.lower(variables["params"], variables["batch_stats"], f, b).compile()
-    out["minkunet34_compile_s"] = time.perf_counter() - t
-    run = jax_timer(compiled, variables["params"], variables["batch_stats"], f, b)
-    out["minkunet34_fwd_bwd_ms"] = median_time(run, max(3, reps // 3)) * 1e3
+        step = jax.jit(jax.value_and_grad(loss, has_aux=True))
+        t = time.perf_counter()
+        compiled = step.lower(variables["params"], variables["batch_stats"], f, b).compile()
+        out[f"{name}_compile_s"] = time.perf_counter() - t
+        run = jax_timer(compiled, variables["params"], variables["batch_stats"], f, b)
+        out[f"{name}_fwd_bwd_ms"] = median_time(run, max(3, reps // 3)) * 1e3
+
+    time_step("minkunet34")
     out["minkunet34_points"] = frame.num_points
     out["minkunet34_voxels"] = sb.num_voxels
-    print(f"MinkUNet-34 (full width) forward+backward on {frame.num_points} points: "
+    print(f"MinkUNet-34 (full width) forward+backward on {frame.num_points} points, {impl} conv: "
           f"{out['minkunet34_fwd_bwd_ms']:.0f} ms (compile {out['minkunet34_compile_s']:.1f} s)")
+    if impl != "xla":  # the same step with the pure-XLA conv, side by side
+        before = os.environ.get("LARGEAD_SPARSE_KERNEL")
+        os.environ["LARGEAD_SPARSE_KERNEL"] = "xla"  # read when the step is traced
+        try:
+            time_step("minkunet34_xla")
+        finally:
+            if before is None:
+                os.environ.pop("LARGEAD_SPARSE_KERNEL")
+            else:
+                os.environ["LARGEAD_SPARSE_KERNEL"] = before
+        print(f"MinkUNet-34 (full width) forward+backward, same scan, xla conv: "
+              f"{out['minkunet34_xla_fwd_bwd_ms']:.0f} ms (compile {out['minkunet34_xla_compile_s']:.1f} s)")
 
     # compilations over 20 scans of different sizes: random crops of the sequence's scans
     small = MinkUNet("minkunet18", 0.25)

@@ -7,6 +7,7 @@ from largead_jax.models.minkunet import MinkUNet
 from largead_jax.models.sparse_layers import MaskedBatchNorm
 from largead_jax.sparse.batch import CapacityError, build_batch
 from largead_jax.sparse.kernel_map import OFFSETS_2, OFFSETS_3, strided_map, submanifold_map
+from largead_jax.sparse import native
 from largead_jax.sparse.ops import sparse_conv, sparse_conv_reference
 from largead_jax.sparse.voxelize import grid_coords, pack, unique_voxels, unpack
 
@@ -43,6 +44,14 @@ def _sub_dense(d, W):
     return jax.lax.conv_general_dilated(d, _kernel(W, OFFSETS_3, 1), (1, 1, 1), "SAME", dimension_numbers=DN)
 
 
+@pytest.fixture(params=["xla", "native"])
+def impl(request):
+    """Both conv implementations: the pure-XLA blocked loop and the native CPU kernels."""
+    if request.param == "native" and not native.available(jnp.float32):
+        pytest.skip("native kernels unavailable (no C++ compiler?)")
+    return request.param
+
+
 def _maps(km):
     return jnp.asarray(km.in_idx), jnp.asarray(km.out_idx), jnp.asarray(km.offset)
 
@@ -73,24 +82,27 @@ def test_submanifold_pairs_match_brute_force():
     assert (km.out_idx[pad] == len(c)).all()
 
 
-@pytest.mark.parametrize("block", [4, 16, 64])
-def test_submanifold_conv_equals_dense_conv_values_and_grads(block):
+# channel counts reach every register tiling of the native kernel: 16-column panels (3), 64 (64),
+# 64 + a padded 16 (70), a padded 48 (37)
+@pytest.mark.parametrize("block,cin,cout", [(4, 5, 3), (16, 5, 3), (64, 5, 3), (16, 20, 70), (64, 64, 64),
+                                            (16, 3, 37)])
+def test_submanifold_conv_equals_dense_conv_values_and_grads(block, cin, cout, impl):
     rng = np.random.default_rng(1)
     c = _random_sparse(rng, 2)
-    x = rng.normal(size=(len(c), 5)).astype(np.float32)
-    W = rng.normal(size=(27, 5, 3)).astype(np.float32)
-    R = rng.normal(size=(len(c), 3)).astype(np.float32)
+    x = rng.normal(size=(len(c), cin)).astype(np.float32)
+    W = rng.normal(size=(27, cin, cout)).astype(np.float32)
+    R = rng.normal(size=(len(c), cout)).astype(np.float32)
     km = submanifold_map(c, block=block)
     i, o, k = _maps(km)
 
     def sparse_loss(x, W):
-        return (sparse_conv(x, W, i, o, k, len(c)) * R).sum()
+        return (sparse_conv(x, W, i, o, k, len(c), impl=impl) * R).sum()
 
     def dense_loss(x, W):
         out = _sub_dense(_dense_j(c, x, 2), W)
         return (out[c[:, 0], c[:, 1], c[:, 2], c[:, 3]] * R).sum()
 
-    out = sparse_conv(jnp.asarray(x), jnp.asarray(W), i, o, k, len(c))
+    out = sparse_conv(jnp.asarray(x), jnp.asarray(W), i, o, k, len(c), impl=impl)
     ref = _sub_dense(_dense(c, x, 2), jnp.asarray(W))[c[:, 0], c[:, 1], c[:, 2], c[:, 3]]
     np.testing.assert_allclose(out, ref, rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(sparse_conv_reference(jnp.asarray(x), jnp.asarray(W), i, o, k, len(c)), ref,
@@ -106,43 +118,63 @@ def _dense_j(coords, x, n_batch):
     return d.at[coords[:, 0], coords[:, 1], coords[:, 2], coords[:, 3]].set(x)
 
 
-def test_strided_and_transposed_conv_equal_dense_convs():
+def _assert_same_value_and_grads(sparse_fn, dense_fn, args, rng):
+    """sparse_fn and dense_fn agree in value and in the gradients of a random projection."""
+    ys, yd = sparse_fn(*args), dense_fn(*args)
+    np.testing.assert_allclose(ys, yd, rtol=1e-4, atol=1e-4)
+    R = jnp.asarray(rng.normal(size=ys.shape).astype(np.float32))
+    argnums = tuple(range(len(args)))
+    gs = jax.grad(lambda *a: (sparse_fn(*a) * R).sum(), argnums)(*args)
+    gd = jax.grad(lambda *a: (dense_fn(*a) * R).sum(), argnums)(*args)
+    for a, b in zip(gs, gd):
+        np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-4)
+
+
+def test_strided_and_transposed_conv_equal_dense_convs(impl):
     rng = np.random.default_rng(2)
     c = _random_sparse(rng, 1, 0.4)
-    x = rng.normal(size=(len(c), 4)).astype(np.float32)
-    W = rng.normal(size=(8, 4, 6)).astype(np.float32)
+    x = jnp.asarray(rng.normal(size=(len(c), 4)).astype(np.float32))
+    W = jnp.asarray(rng.normal(size=(8, 4, 6)).astype(np.float32))
     coarse, km = strided_map(c, block=8)
-    out = sparse_conv(jnp.asarray(x), jnp.asarray(W), *_maps(km), len(coarse))
-    dense = jax.lax.conv_general_dilated(_dense(c, x, 1), _kernel(W, OFFSETS_2, 0), (2, 2, 2), "VALID",
+
+    def dense_down(x, W):
+        d = jax.lax.conv_general_dilated(_dense_j(c, x, 1), _kernel(W, OFFSETS_2, 0), (2, 2, 2), "VALID",
                                          dimension_numbers=DN)
-    np.testing.assert_allclose(out, dense[coarse[:, 0], coarse[:, 1], coarse[:, 2], coarse[:, 3]], rtol=1e-4, atol=1e-4)
-    # transposed: coarse features back to the fine voxels through the same map, reversed
-    xc = rng.normal(size=(len(coarse), 6)).astype(np.float32)
-    Wt = rng.normal(size=(8, 6, 3)).astype(np.float32)
-    up = sparse_conv(jnp.asarray(xc), jnp.asarray(Wt), *_maps(km.transpose()), len(c))
-    dc = np.zeros((1, G // 2, G // 2, G // 2, 6), np.float32)
-    dc[0, coarse[:, 1], coarse[:, 2], coarse[:, 3]] = xc
-    flipped = _kernel(Wt[::-1], OFFSETS_2, 0)  # transposed conv = dilated input, flipped kernel
-    dense_up = jax.lax.conv_general_dilated(jnp.asarray(dc), flipped, (1, 1, 1), [(1, 1)] * 3, lhs_dilation=(2, 2, 2),
-                                            dimension_numbers=DN)
-    np.testing.assert_allclose(up, dense_up[0, c[:, 1], c[:, 2], c[:, 3]], rtol=1e-4, atol=1e-4)
+        return d[coarse[:, 0], coarse[:, 1], coarse[:, 2], coarse[:, 3]]
+
+    _assert_same_value_and_grads(lambda x, W: sparse_conv(x, W, *_maps(km), len(coarse), impl=impl), dense_down,
+                                 (x, W), rng)
+    # transposed: coarse features back to the fine voxels through the same map, reversed (its dx
+    # sums up to 8 fine voxels into each coarse one)
+    xc = jnp.asarray(rng.normal(size=(len(coarse), 6)).astype(np.float32))
+    Wt = jnp.asarray(rng.normal(size=(8, 6, 3)).astype(np.float32))
+
+    def dense_up(xc, Wt):
+        dc = jnp.zeros((1, G // 2, G // 2, G // 2, 6), jnp.float32).at[0, coarse[:, 1], coarse[:, 2], coarse[:, 3]].set(xc)
+        flipped = _kernel(Wt[::-1], OFFSETS_2, 0)  # transposed conv = dilated input, flipped kernel
+        up = jax.lax.conv_general_dilated(dc, flipped, (1, 1, 1), [(1, 1)] * 3, lhs_dilation=(2, 2, 2),
+                                          dimension_numbers=DN)
+        return up[0, c[:, 1], c[:, 2], c[:, 3]]
+
+    _assert_same_value_and_grads(lambda xc, Wt: sparse_conv(xc, Wt, *_maps(km.transpose()), len(c), impl=impl),
+                                 dense_up, (xc, Wt), rng)
 
 
-def test_output_does_not_depend_on_voxel_order_and_padding_is_inert():
+def test_output_does_not_depend_on_voxel_order_and_padding_is_inert(impl):
     rng = np.random.default_rng(3)
     c = _random_sparse(rng, 1)
     n = len(c)
     x = rng.normal(size=(n, 4)).astype(np.float32)
     W = jnp.asarray(rng.normal(size=(27, 4, 4)).astype(np.float32))
-    base = sparse_conv(jnp.asarray(x), W, *_maps(submanifold_map(c, 8)), n)
+    base = sparse_conv(jnp.asarray(x), W, *_maps(submanifold_map(c, 8)), n, impl=impl)
     perm = rng.permutation(n)
-    permuted = sparse_conv(jnp.asarray(x[perm]), W, *_maps(submanifold_map(c[perm], 8)), n)
+    permuted = sparse_conv(jnp.asarray(x[perm]), W, *_maps(submanifold_map(c[perm], 8)), n, impl=impl)
     np.testing.assert_allclose(permuted, base[perm], rtol=1e-5, atol=1e-5)
     # padded capacity: garbage in padding rows changes no valid output; padding outputs stay zero
     cap = n + 13
     xp = np.concatenate([x, rng.normal(size=(13, 4)).astype(np.float32) * 100])
     km = submanifold_map(c, 8, num_blocks=submanifold_map(c, 8).num_blocks + 5, n_in=cap)
-    out = sparse_conv(jnp.asarray(xp), W, *_maps(km), cap)
+    out = sparse_conv(jnp.asarray(xp), W, *_maps(km), cap, impl=impl)
     np.testing.assert_allclose(out[:n], base, rtol=1e-5, atol=1e-5)
     assert float(jnp.abs(out[n:]).max()) == 0.0
 
@@ -233,14 +265,15 @@ def test_minkunet34_runs_and_has_the_res16unet34c_plan():
     assert out.shape == (sb.capacity.points, 96)
 
 
-def test_centre_offset_done_densely_equals_full_map():
+def test_centre_offset_done_densely_equals_full_map(impl):
     rng = np.random.default_rng(9)
     c = _random_sparse(rng, 1)
     n = len(c)
     x = jnp.asarray(rng.normal(size=(n, 4)).astype(np.float32))
     W = jnp.asarray(rng.normal(size=(27, 4, 5)).astype(np.float32))
-    full = sparse_conv(x, W, *_maps(submanifold_map(c, 8)), n)
-    split = sparse_conv(x, W, *_maps(submanifold_map(c, 8, with_centre=False)), n, centre_mask=jnp.ones(n, bool))
+    full = sparse_conv(x, W, *_maps(submanifold_map(c, 8)), n, impl=impl)
+    split = sparse_conv(x, W, *_maps(submanifold_map(c, 8, with_centre=False)), n, centre_mask=jnp.ones(n, bool),
+                        impl=impl)
     np.testing.assert_allclose(split, full, rtol=1e-5, atol=1e-5)
     dense = _sub_dense(_dense(c, np.asarray(x), 1), W)[c[:, 0], c[:, 1], c[:, 2], c[:, 3]]
     np.testing.assert_allclose(split, dense, rtol=1e-4, atol=1e-4)
@@ -252,7 +285,7 @@ def test_centre_offset_done_densely_equals_full_map():
     mask = jnp.arange(n + 2) < n
 
     def split_loss(x, W):
-        return (sparse_conv(x, W, *_maps(km), n + 2, centre_mask=mask)[:n] * R).sum()
+        return (sparse_conv(x, W, *_maps(km), n + 2, centre_mask=mask, impl=impl)[:n] * R).sum()
 
     def dense_loss(x, W):
         return (_sub_dense(_dense_j(c, x, 1), W)[c[:, 0], c[:, 1], c[:, 2], c[:, 3]] * R).sum()
@@ -262,3 +295,43 @@ def test_centre_offset_done_densely_equals_full_map():
     np.testing.assert_allclose(gs[0][:n], gd[0], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(gs[0][n:], 0.0)
     np.testing.assert_allclose(gs[1], gd[1], rtol=1e-4, atol=1e-3)
+
+
+def test_conv_under_vmap_equals_one_by_one(impl):
+    # pretraining vmaps the model over shards: the native call runs once per shard there, and the
+    # weight gradient sums over them
+    rng = np.random.default_rng(11)
+    scans = [_random_sparse(rng, 1) for _ in range(2)]
+    cap = max(len(c) for c in scans) + 3
+    nb = max(submanifold_map(c, 8).num_blocks for c in scans) + 2
+    kms = [submanifold_map(c, 8, num_blocks=nb, n_in=cap) for c in scans]
+    x = jnp.asarray(rng.normal(size=(2, cap, 6)).astype(np.float32))
+    W = jnp.asarray(rng.normal(size=(27, 6, 20)).astype(np.float32))
+    maps = [jnp.stack(m) for m in zip(*(_maps(km) for km in kms))]
+
+    def loss(W, x, i, o, k):
+        return jnp.sin(sparse_conv(x, W, i, o, k, cap, impl=impl)).sum()
+
+    lv, gv = jax.vmap(jax.value_and_grad(loss), in_axes=(None, 0, 0, 0, 0))(W, x, *maps)
+    for s in range(2):
+        l1, g1 = jax.value_and_grad(loss)(W, x[s], *(m[s] for m in maps))
+        np.testing.assert_allclose(lv[s], l1, rtol=1e-5)
+        np.testing.assert_allclose(gv[s], g1, rtol=1e-5, atol=1e-5)
+
+
+def test_native_build_failure_names_the_file_and_modes_are_checked(tmp_path, monkeypatch):
+    if not native.available(jnp.float32):
+        pytest.skip("native kernels unavailable (no C++ compiler?)")
+    bad = tmp_path / "broken.cc"
+    bad.write_text("this is not C++;\n")
+    monkeypatch.setattr(native, "SOURCE", bad)
+    monkeypatch.setenv("LARGEAD_NATIVE_CACHE", str(tmp_path / "cache"))
+    with pytest.raises(native.NativeBuildError, match="broken.cc"):
+        native.build()
+    assert not list((tmp_path / "cache").glob("*.so"))  # no partial library left behind
+    monkeypatch.setenv("LARGEAD_SPARSE_KERNEL", "fast")
+    with pytest.raises(ValueError, match="LARGEAD_SPARSE_KERNEL"):
+        native.mode()
+    with pytest.raises(ValueError, match="impl"):
+        sparse_conv(jnp.zeros((2, 1)), jnp.zeros((27, 1, 1)), jnp.zeros((1, 1), jnp.int32),
+                    jnp.zeros((1, 1), jnp.int32), jnp.zeros((1,), jnp.int32), 2, impl="cuda")

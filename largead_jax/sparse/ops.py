@@ -18,6 +18,8 @@ from functools import partial
 import jax
 import jax.numpy as jnp
 
+from . import native
+
 
 # Kernel maps index rows 0..n (n = the appended zero / dump row) by construction, so the
 # gathers and scatters skip XLA's bounds handling.
@@ -35,40 +37,50 @@ def _real_blocks(offset):
     return (offset >= 0).sum()
 
 
-def _conv_fwd_impl(x, weight, in_idx, out_idx, offset, mask, num_out, centre):
-    xz = _pad_row(x)
+def _centre_init(x, weight, mask, num_out, centre):
+    """The accumulator's start: zeros, or the centre offset as one dense matmul on the valid rows."""
     if centre == _NO_CENTRE:
-        init = jnp.zeros((num_out + 1, weight.shape[-1]), x.dtype)
-    else:  # the centre offset as one dense matmul on the valid rows, the accumulator's start
-        init = _pad_row(jnp.where(mask[:, None], x, 0) @ weight[centre])
+        return jnp.zeros((num_out, weight.shape[-1]), x.dtype)
+    return jnp.where(mask[:, None], x, 0) @ weight[centre]
+
+
+def _conv_fwd_impl(x, weight, in_idx, out_idx, offset, mask, num_out, centre, use_native):
+    init = _centre_init(x, weight, mask, num_out, centre)
+    if use_native:
+        return native.gather_gemm_scatter(init, x, weight, in_idx, out_idx, offset)
+    xz = _pad_row(x)
 
     def body(j, acc):
         g = xz.at[in_idx[j]].get(mode=_IN_BOUNDS)
         return acc.at[out_idx[j]].add(g @ weight[offset[j]], mode=_IN_BOUNDS)  # (B, Cout) block product
 
-    return jax.lax.fori_loop(0, _real_blocks(offset), body, init)[:num_out]
+    return jax.lax.fori_loop(0, _real_blocks(offset), body, _pad_row(init))[:num_out]
 
 
-@partial(jax.custom_vjp, nondiff_argnums=(6, 7))
-def _conv(x, weight, in_idx, out_idx, offset, mask, num_out, centre):
-    return _conv_fwd_impl(x, weight, in_idx, out_idx, offset, mask, num_out, centre)
+@partial(jax.custom_vjp, nondiff_argnums=(6, 7, 8))
+def _conv(x, weight, in_idx, out_idx, offset, mask, num_out, centre, use_native):
+    return _conv_fwd_impl(x, weight, in_idx, out_idx, offset, mask, num_out, centre, use_native)
 
 
-def _conv_fwd(x, weight, in_idx, out_idx, offset, mask, num_out, centre):
-    out = _conv_fwd_impl(x, weight, in_idx, out_idx, offset, mask, num_out, centre)
+def _conv_fwd(x, weight, in_idx, out_idx, offset, mask, num_out, centre, use_native):
+    out = _conv_fwd_impl(x, weight, in_idx, out_idx, offset, mask, num_out, centre, use_native)
     return out, (x, weight, in_idx, out_idx, offset, mask)
 
 
-def _conv_bwd(num_out, centre, res, dy):
+def _conv_bwd(num_out, centre, use_native, res, dy):
     x, weight, in_idx, out_idx, offset, mask = res
-    xz, dyz = _pad_row(x), _pad_row(dy)
     wt = jnp.swapaxes(weight, 1, 2)  # transposed once, not per block
-    if centre == _NO_CENTRE:
-        dx0, dw0 = jnp.zeros((x.shape[0] + 1, x.shape[1]), x.dtype), jnp.zeros_like(weight)
-    else:  # the centre term's gradients start the accumulators (kept inside the vjp: done
-        # outside, XLA fused the mask into the dots and the backward grew by a fifth)
-        dym = jnp.where(mask[:, None], dy, 0)
-        dx0, dw0 = _pad_row(dym @ wt[centre]), jnp.zeros_like(weight).at[centre].set(x.T @ dym)
+    # the centre term's gradients start the accumulators (kept inside the vjp: done outside,
+    # XLA fused the mask into the dots and the backward grew by a fifth)
+    dx0 = _centre_init(dy, wt, mask, x.shape[0], centre)
+    dw0 = jnp.zeros_like(weight)
+    if centre != _NO_CENTRE:
+        dw0 = dw0.at[centre].set(x.T @ jnp.where(mask[:, None], dy, 0))
+    if use_native:  # dx is the same gather-GEMM-scatter with the pairs reversed
+        dx = native.gather_gemm_scatter(dx0, dy, wt, out_idx, in_idx, offset)
+        dw = dw0 + native.gather_outer(x, dy, in_idx, out_idx, offset, weight.shape[0])
+        return dx, dw, None, None, None, None
+    xz, dyz = _pad_row(x), _pad_row(dy)
 
     def body(j, carry):
         dx, dw = carry
@@ -77,7 +89,7 @@ def _conv_bwd(num_out, centre, res, dy):
         gw = jax.lax.dot_general(gx, gdy, (((0,), (0,)), ((), ())))
         return dx.at[in_idx[j]].add(gdy @ wt[offset[j]], mode=_IN_BOUNDS), dw.at[offset[j]].add(gw)
 
-    dx, dw = jax.lax.fori_loop(0, _real_blocks(offset), body, (dx0, dw0))
+    dx, dw = jax.lax.fori_loop(0, _real_blocks(offset), body, (_pad_row(dx0), dw0))
     return dx[:-1], dw, None, None, None, None
 
 
@@ -85,7 +97,7 @@ _conv.defvjp(_conv_fwd, _conv_bwd)
 
 
 def sparse_conv(x: jax.Array, weight: jax.Array, in_idx: jax.Array, out_idx: jax.Array, offset: jax.Array,
-                num_out: int, centre_mask: jax.Array | None = None) -> jax.Array:
+                num_out: int, centre_mask: jax.Array | None = None, impl: str | None = None) -> jax.Array:
     """Grouped gather-matmul-scatter over a blocked kernel map.
 
     x: (n_in, Cin); weight: (K, Cin, Cout); in_idx/out_idx: (nb, B) int32; offset: (nb,) int32,
@@ -95,12 +107,22 @@ def sparse_conv(x: jax.Array, weight: jax.Array, in_idx: jax.Array, out_idx: jax
     centre_mask: (n,) bool valid rows, for a submanifold map built without its centre offset
     (kernel_map.submanifold_map(with_centre=False)): the centre term x @ weight[13] is then added
     densely on the valid rows.
+    impl: "native" (the C++ kernels of sparse/native.py), "xla" (a fori_loop over the blocks), or
+    None: as LARGEAD_SPARSE_KERNEL says (default: native on CPU when it builds, else xla).
     """
+    if impl is None:
+        use_native = native.use_native(x.dtype)
+    elif impl in ("native", "xla"):
+        use_native = impl == "native"
+        if use_native and not native.available(x.dtype):
+            raise native.NativeBuildError("impl='native' needs the native kernels, float32 features and the CPU")
+    else:
+        raise ValueError(f"impl={impl!r}: expected 'native', 'xla' or None")
     if centre_mask is None:
-        return _conv(x, weight, in_idx, out_idx, offset, jnp.zeros((0,), bool), int(num_out), _NO_CENTRE)
+        return _conv(x, weight, in_idx, out_idx, offset, jnp.zeros((0,), bool), int(num_out), _NO_CENTRE, use_native)
     if x.shape[0] != num_out or weight.shape[0] != 27:
         raise ValueError("centre_mask is for 3x3x3 submanifold convs (same rows in and out)")
-    return _conv(x, weight, in_idx, out_idx, offset, centre_mask, int(num_out), 13)
+    return _conv(x, weight, in_idx, out_idx, offset, centre_mask, int(num_out), 13, use_native)
 
 
 def sparse_conv_reference(x, weight, in_idx, out_idx, offset, num_out):
