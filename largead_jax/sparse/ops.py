@@ -10,6 +10,9 @@ keeps the gathered rows in cache between the gather, the matmul and the scatter-
 are fori_loops over the real blocks only (a dynamic trip count). The backward pass is written
 by hand (custom_vjp) so that it recomputes the gathers block by block instead of storing them,
 and shares the gathered output gradient between dx and dW.
+
+On CPU the same custom_vjp calls the native kernels of native.py instead of the loops (2-3x
+faster there, see the README); the loops remain the GPU path and the fallback without a compiler.
 """
 from __future__ import annotations
 
