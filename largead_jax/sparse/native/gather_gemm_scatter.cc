@@ -1,7 +1,7 @@
 // Gather-GEMM-scatter sparse convolution for XLA's CPU backend, called through the XLA FFI.
 //
 // Why native code: on CPU, XLA runs the blocked conv's (2048 x 64) @ (64 x 64) products at about
-// half of MKL's rate and its gathers and scatter-adds on one core; here the gather, the product
+// two thirds of MKL's rate and its gathers and scatter-adds on one core; here the gather, the product
 // and the scatter are one register-tiled loop (no gathered copy in memory) spread over XLA's
 // intra-op thread pool. sparse/native.py compiles this file with the system C++ compiler at
 // first use; without one the pure-XLA conv (sparse/ops.py) runs instead.
