@@ -5,6 +5,7 @@ The record holds the step (which fixes the loader position: batches are a functi
 """
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import jax
@@ -31,6 +32,16 @@ class Checkpointer:
         out = self.mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
                                                                meta=ocp.args.JsonRestore()))
         return out["state"], out["meta"]
+
+    def resume(self, state, metrics_path: Path):
+        """(state, meta, start step): the latest checkpoint with the metric lines past it dropped
+        (they will be logged again), or (state, None, 0) with any stale metrics file removed."""
+        if self.latest_step() is None:
+            Path(metrics_path).unlink(missing_ok=True)
+            return state, None, 0
+        state, meta = self.restore(state)
+        trim_metrics(Path(metrics_path), int(meta["step"]))
+        return state, meta, int(meta["step"])
 
     def close(self):
         self.mngr.wait_until_finished()
@@ -69,3 +80,11 @@ def load_backbone(directory, step=None):
         return state["params"]["backbone"], state["batch_stats"]["backbone"], dict(out["meta"])
     except KeyError:
         raise ValueError(f"{d}/{step}: not a pretraining checkpoint (no params/backbone)") from None
+
+
+def trim_metrics(path: Path, last_step: int):
+    """Drop metric lines (JSON per line, with a "step") past last_step."""
+    if not path.exists():
+        return
+    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= last_step]
+    path.write_text("".join(ln + "\n" for ln in keep))

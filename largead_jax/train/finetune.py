@@ -28,7 +28,6 @@ from ..models.minkunet import MinkUNet
 from ..sparse.batch import build_batch, point_features
 from .checkpoint import Checkpointer
 from .loader import augment_points
-from .pretrain import trim_metrics
 
 log = logging.getLogger(__name__)
 
@@ -140,13 +139,7 @@ def finetune(config, source: PreparedSource, indices, stats, backbone, num_class
     metrics = out / "metrics.jsonl"
     total = int(fc.steps)
     with Checkpointer(out / "checkpoints", int(fc.checkpoint_every), 1) as ck:
-        start = 0
-        if ck.latest_step() is not None:
-            state, meta = ck.restore(state)
-            start = int(meta["step"])
-            trim_metrics(metrics, start)
-        elif metrics.exists():
-            metrics.unlink()
+        state, _, start = ck.resume(state, metrics)
         end = total if stop_after is None else min(total, start + int(stop_after))
         bar = tqdm(total=total, initial=start, desc=f"finetune ({name})", disable=not progress, unit="step")
         with open(metrics, "a") as mf:

@@ -239,14 +239,6 @@ class Pretraining:
         return jax.jit(self._sharded(local, (P(), P(), P())))(state, gb, self.teacher_vars, self.weights)
 
 
-def trim_metrics(path: Path, last_step: int):
-    """On resume, drop metric lines past the restored step (they will be logged again)."""
-    if not path.exists():
-        return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= last_step]
-    path.write_text("".join(ln + "\n" for ln in keep))
-
-
 _RUNS: dict = {}
 
 
@@ -290,18 +282,13 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
     first = loader.batch(0)
     state = run.init_state(first, int(config.seed))
     metrics_path = workdir / "metrics.jsonl"
-    start = 0
     with Checkpointer(workdir / "checkpoints", pc.checkpoint_every, pc.keep_checkpoints) as ckpt:
-        if ckpt.latest_step() is not None:
-            state, meta = ckpt.restore(state)
-            state = run.replicate(state)
-            start = int(meta["step"])
+        state, meta, start = ckpt.resume(state, metrics_path)
+        if meta is not None:
             if int(meta["seed"]) != int(config.seed):
                 raise ValueError(f"checkpoint in {workdir} was made with seed {meta['seed']}, config has {config.seed}")
+            state = run.replicate(state)
             log.info("resuming from step %d", start)
-            trim_metrics(metrics_path, start)
-        elif metrics_path.exists():
-            metrics_path.unlink()
         total = int(pc.steps)
         end = total if stop_after is None else min(total, start + int(stop_after))
         last = {}
