@@ -178,8 +178,7 @@ def main():
             "xla3_fb": jax_timer(ref_fb, x, W), "dense": jax_timer(dense, A, B), "blk_mm": jax_timer(blk_mm, Ab, W)}
     if t_fwd is not None:
         runs.update(torch_fwd=t_fwd, torch_fb=t_fb, torch_blk_mm=t_mm, torch_dense=t_dense)
-    times = {n: [] for n in ("jax_fwd", "jax_fb", "xla_fwd", "xla_fb", "xla3_fwd", "xla3_fb", "torch_fwd", "torch_fb", "dense", "blk_mm",
-                             "torch_blk_mm", "torch_dense")}
+    times = {n: [] for n in runs}
     rounds = max(1, min(4, a.reps // 3))
     for rnd in range(rounds):
         for n, r in runs.items():
@@ -194,25 +193,26 @@ def main():
     dense_gflops = 2 * V * 1024 * 1024 / (med["dense"] / 1e3) / 1e9
     conv_gflops = flops / (med["jax_fwd"] / 1e3) / 1e9
     # torch's (MKL / oneDNN) dense rate as well: a stricter yardstick than XLA's own
-    torch_dense = 2 * V * 1024 * 1024 / (med["torch_dense"] / 1e3) / 1e9 if med["torch_dense"] else None
+    torch_dense = 2 * V * 1024 * 1024 / (med.get("torch_dense") / 1e3) / 1e9 if med.get("torch_dense") else None
     res.update(torch_dense_matmul_gflops=torch_dense,
                roofline_fraction_fwd_torch_dense=conv_gflops / torch_dense if torch_dense else None)
     res.update(jax_fwd_ms=med["jax_fwd"], jax_fwd_bwd_ms=med["jax_fb"], xla_blocked_fwd_ms=med["xla_fwd"],
                xla_blocked_fwd_bwd_ms=med["xla_fb"], xla_whole_array_fwd_ms=med["xla3_fwd"],
-               xla_whole_array_fwd_bwd_ms=med["xla3_fb"], torch_fwd_ms=med["torch_fwd"],
-               torch_fwd_bwd_ms=med["torch_fb"], torch_threads=threads, dense_matmul_gflops=dense_gflops,
+               xla_whole_array_fwd_bwd_ms=med["xla3_fb"], torch_fwd_ms=med.get("torch_fwd"),
+               torch_fwd_bwd_ms=med.get("torch_fb"), torch_threads=threads, dense_matmul_gflops=dense_gflops,
                conv_fwd_useful_gflops=conv_gflops, roofline_fraction_fwd=conv_gflops / dense_gflops)
     blk_flops = 2 * nblk * a.max_block * C * C
     res["block_matmul_gflops"] = blk_flops / (med["blk_mm"] / 1e3) / 1e9
-    res["torch_block_matmul_gflops"] = blk_flops / (med["torch_blk_mm"] / 1e3) / 1e9 if med["torch_blk_mm"] else None
-    res["speedup_vs_torch_fwd"] = med["torch_fwd"] / med["jax_fwd"] if med["torch_fwd"] else None
-    res["speedup_vs_torch_fwd_bwd"] = med["torch_fb"] / med["jax_fb"] if med["torch_fb"] else None
-    res["xla_blocked_speedup_vs_torch_fwd_bwd"] = med["torch_fb"] / med["xla_fb"] if med["torch_fb"] else None
+    t_blk = med.get("torch_blk_mm")
+    res["torch_block_matmul_gflops"] = blk_flops / (t_blk / 1e3) / 1e9 if t_blk else None
+    res["speedup_vs_torch_fwd"] = med.get("torch_fwd") / med["jax_fwd"] if med.get("torch_fwd") else None
+    res["speedup_vs_torch_fwd_bwd"] = med.get("torch_fb") / med["jax_fb"] if med.get("torch_fb") else None
+    res["xla_blocked_speedup_vs_torch_fwd_bwd"] = med.get("torch_fb") / med["xla_fb"] if med.get("torch_fb") else None
 
     print(f"submanifold 3x3x3 conv {C}->{C}, {V} voxels, {pairs} pairs ({pairs / V:.1f}/voxel), "
           f"host map build {res['host_kernel_map_ms']:.0f} ms")
     print(f"{'':<34}{'forward ms':>12}{'fwd+bwd ms':>12}")
-    print(f"{'torch gather-mm-scatter':<34}{_f(med['torch_fwd']):>12}{_f(med['torch_fb']):>12}")
+    print(f"{'torch gather-mm-scatter':<34}{_f(med.get('torch_fwd')):>12}{_f(med.get('torch_fb')):>12}")
     print(f"{'jax, whole-array XLA ops':<34}{_f(med['xla3_fwd']):>12}{_f(med['xla3_fb']):>12}")
     print(f"{'jax, blocked fori_loop (xla)':<34}{_f(med['xla_fwd']):>12}{_f(med['xla_fb']):>12}")
     print(f"{'jax, this project (' + impl + ')':<34}{_f(med['jax_fwd']):>12}{_f(med['jax_fb']):>12}")

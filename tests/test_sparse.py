@@ -150,7 +150,8 @@ def test_strided_and_transposed_conv_equal_dense_convs(impl):
     Wt = jnp.asarray(rng.normal(size=(8, 6, 3)).astype(np.float32))
 
     def dense_up(xc, Wt):
-        dc = jnp.zeros((1, G // 2, G // 2, G // 2, 6), jnp.float32).at[0, coarse[:, 1], coarse[:, 2], coarse[:, 3]].set(xc)
+        dc = jnp.zeros((1, G // 2, G // 2, G // 2, 6), jnp.float32)
+        dc = dc.at[0, coarse[:, 1], coarse[:, 2], coarse[:, 3]].set(xc)
         flipped = _kernel(Wt[::-1], OFFSETS_2, 0)  # transposed conv = dilated input, flipped kernel
         up = jax.lax.conv_general_dilated(dc, flipped, (1, 1, 1), [(1, 1)] * 3, lhs_dilation=(2, 2, 2),
                                           dimension_numbers=DN)
@@ -335,3 +336,6 @@ def test_native_build_failure_names_the_file_and_modes_are_checked(tmp_path, mon
     with pytest.raises(ValueError, match="impl"):
         sparse_conv(jnp.zeros((2, 1)), jnp.zeros((27, 1, 1)), jnp.zeros((1, 1), jnp.int32),
                     jnp.zeros((1, 1), jnp.int32), jnp.zeros((1,), jnp.int32), 2, impl="cuda")
+    with pytest.raises(ValueError, match=r"x \(2, 3\) and weight \(27, 4, 1\)"):
+        sparse_conv(jnp.zeros((2, 3)), jnp.zeros((27, 4, 1)), jnp.zeros((1, 1), jnp.int32),
+                    jnp.zeros((1, 1), jnp.int32), jnp.zeros((1,), jnp.int32), 2, impl="native")

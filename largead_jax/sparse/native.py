@@ -119,7 +119,8 @@ def use_native(dtype) -> bool:
         return False
     ok = available(dtype)
     if m == "native" and not ok:
-        raise NativeBuildError("LARGEAD_SPARSE_KERNEL=native needs float32 features on the CPU backend")
+        raise NativeBuildError("LARGEAD_SPARSE_KERNEL=native needs the kernels built (see the warning above), "
+                               "float32 features and the CPU backend")
     return ok
 
 
@@ -128,10 +129,13 @@ def gather_gemm_scatter(init, src, weight, src_idx, dst_idx, offset):
     at row dst_idx[p]; pairs with an out-of-range row (padding) are skipped. (n_dst, Cout)."""
     call = jax.ffi.ffi_call("largead_gather_gemm_scatter", jax.ShapeDtypeStruct(init.shape, jnp.float32),
                             input_output_aliases={0: 0}, vmap_method="sequential")
-    return call(init, src, weight, src_idx, dst_idx, offset)
+    i32 = jnp.int32  # the kernels read int32 rows (a no-op for kernel_map's arrays)
+    return call(init, src, weight, src_idx.astype(i32), dst_idx.astype(i32), offset.astype(i32))
 
 
 def gather_outer(x, dy, in_idx, out_idx, offset, num_offsets: int):
     """(num_offsets, Cin, Cout): per offset k, the sum over its pairs of x[in]^T dy[out]."""
     shape = jax.ShapeDtypeStruct((num_offsets, x.shape[1], dy.shape[1]), jnp.float32)
-    return jax.ffi.ffi_call("largead_gather_outer", shape, vmap_method="sequential")(x, dy, in_idx, out_idx, offset)
+    i32 = jnp.int32
+    return jax.ffi.ffi_call("largead_gather_outer", shape, vmap_method="sequential")(
+        x, dy, in_idx.astype(i32), out_idx.astype(i32), offset.astype(i32))

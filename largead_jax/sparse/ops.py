@@ -121,6 +121,9 @@ def sparse_conv(x: jax.Array, weight: jax.Array, in_idx: jax.Array, out_idx: jax
             raise native.NativeBuildError("impl='native' needs the native kernels, float32 features and the CPU")
     else:
         raise ValueError(f"impl={impl!r}: expected 'native', 'xla' or None")
+    if x.ndim != 2 or weight.ndim != 3 or weight.shape[1] != x.shape[1]:
+        raise ValueError(f"sparse_conv: x {x.shape} and weight {weight.shape} do not fit: expected x (n, Cin) and "
+                         "weight (K, Cin, Cout)")
     if centre_mask is None:
         return _conv(x, weight, in_idx, out_idx, offset, jnp.zeros((0,), bool), int(num_out), _NO_CENTRE, use_native)
     if x.shape[0] != num_out or weight.shape[0] != 27:
