@@ -241,3 +241,36 @@ def test_cross_source_term_pools_per_source_and_class():
     np.testing.assert_allclose(got, np.mean(vals), rtol=1e-5)
     one = dict(batch, source=np.zeros(4, np.int32))  # a single source in the shard: no pair, zero
     assert float(cross_source_term(jnp.asarray(emb), one, S, C, 0.07)) == 0.0
+
+
+def test_temporal_terms_vanish_for_identical_frames():
+    """A pair whose two frames are the same scan, with well-separated segment features: L_tmp and
+    L_p2s are near their minimum, and L_p2s is the mean of the two single-frame values (Eq. 5
+    classifies a point among the prototypes of its own frame; over both frames' prototypes the
+    same object would be a negative and the loss would sit at log 2)."""
+    import jax.numpy as jnp
+
+    from largead_jax import losses
+    from largead_jax.config_defaults import base_config
+    from largead_jax.train.pretrain import loss_terms
+
+    K, per_seg, T, tau = 6, 5, 8, 0.07
+    seg = np.repeat(np.arange(K), per_seg)                      # one frame: K segments
+    emb = np.eye(16, dtype=np.float32)[seg]                     # segment i's points all = e_i
+    n = len(seg)
+    feats = np.concatenate([emb, emb])                          # frame t, then the same scan at t+1
+    t0 = np.concatenate([seg, np.full(n, -1)]).astype(np.int32)
+    t1 = np.concatenate([np.full(n, -1), seg]).astype(np.int32)
+    batch = {"point_tmp0": t0, "point_tmp1": t1, "tmp_sample": np.arange(2 * n, dtype=np.int32)}
+    c = base_config()
+    c.loss.vfm.enabled = c.loss.cdp.enabled = False
+    terms = loss_terms(jnp.asarray(feats), jnp.zeros((1, 1, 1, 16)), batch, c,
+                       {"temporal": T, "superpixels": 1, "sources": 1, "classes": 0})
+    floor = np.log1p((K - 1) * np.exp(-1 / tau))                # InfoNCE with one positive at cos 1, rest 0
+    assert float(terms["p2s"]) < 2 * floor + 1e-5 and floor < 1e-5
+    assert float(terms["tmp"]) < 4 * floor + 1e-5
+    single = [float(losses.point_to_segment_loss(jnp.asarray(feats), jnp.asarray(t), T, tau)) for t in (t0, t1)]
+    np.testing.assert_allclose(float(terms["p2s"]), np.mean(single), rtol=1e-6, atol=1e-9)
+    both = np.where(t0 >= 0, t0, np.where(t1 >= 0, t1 + T, -1))  # the wrong wiring: 2T prototypes
+    wrong = float(losses.point_to_segment_loss(jnp.asarray(feats), jnp.asarray(both), 2 * T, tau))
+    assert abs(wrong - np.log(2)) < 1e-3

@@ -113,9 +113,9 @@ def loss_terms(point_emb, pixel_emb, batch, config, sizes):
         q0, q1 = jnp.where(ok, t0[jnp.maximum(idx, 0)], -1), jnp.where(ok, t1[jnp.maximum(idx, 0)], -1)
     if lc.get("tmp", {}).get("enabled", False):  # Eq. 4 between the frames of each pair
         terms["tmp"] = losses.temporal_consistency_loss(point_emb, t0, point_emb, t1, T, tau, queries=(qe, q0, qe, q1))
-    if lc.get("p2s", {}).get("enabled", False):  # Eq. 5 within each frame: frame t+n ids shifted by T
-        shift = lambda a, b: jnp.where(a >= 0, a, jnp.where(b >= 0, b + T, -1))  # noqa: E731
-        terms["p2s"] = losses.point_to_segment_loss(point_emb, shift(t0, t1), 2 * T, tau, queries=(qe, shift(q0, q1)))
+    if lc.get("p2s", {}).get("enabled", False):  # Eq. 5 within each frame (prototypes "at timestamp t"), averaged
+        terms["p2s"] = 0.5 * (losses.point_to_segment_loss(point_emb, t0, T, tau, queries=(qe, q0))
+                              + losses.point_to_segment_loss(point_emb, t1, T, tau, queries=(qe, q1)))
     if lc.get("cdp", {}).get("enabled", False) and sizes["sources"] > 1:  # Eq. 10
         terms["cdp"] = cross_source_term(point_emb, batch, sizes["sources"], sizes["classes"], tau)
     return terms
