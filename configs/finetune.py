@@ -6,10 +6,11 @@ cross-entropy + Lovasz-Softmax, beside a random-initialised backbone trained the
 Leaving the checkpoint empty pretrains in DIR first (resuming); "random" trains only the
 random-initialised backbone.
 """
-from largead_jax.config_defaults import single_source_config
+from largead_jax.defaults import embedded_config, parse_arg
 
 
 def get_config(arg=None):
-    c = single_source_config("nuscenes_like", arg)
+    a = parse_arg(arg, smoke=False)
+    c = embedded_config(("nuscenes_like",), a.smoke)
     c.job = "finetune"
     return c

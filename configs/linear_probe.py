@@ -6,10 +6,11 @@ classifier), beside a random-initialised backbone probed the same way.
 Leaving the checkpoint empty pretrains in DIR first (resuming). Label fraction:
 --config.downstream.label_fraction=1|5|10|25|100.
 """
-from largead_jax.config_defaults import single_source_config
+from largead_jax.defaults import embedded_config, parse_arg
 
 
 def get_config(arg=None):
-    c = single_source_config("nuscenes_like", arg)
+    a = parse_arg(arg, smoke=False)
+    c = embedded_config(("nuscenes_like",), a.smoke)
     c.job = "linear_probe"
     return c

@@ -1,9 +1,10 @@
-"""Single-source pretraining on the embedded `nuscenes_like` profile.
+"""Single-source pretraining on the embedded `nuscenes_like` profile (L_cdp has no second source).
 
     python -m largead_jax.main --config configs/nuscenes_like.py[:smoke] --workdir DIR
 """
-from largead_jax.config_defaults import single_source_config
+from largead_jax.defaults import embedded_config, parse_arg
 
 
 def get_config(arg=None):
-    return single_source_config("nuscenes_like", arg)
+    a = parse_arg(arg, smoke=False)
+    return embedded_config(("nuscenes_like",), a.smoke)

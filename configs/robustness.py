@@ -6,10 +6,11 @@ split and under 8 corruptions x 3 levels (mCE / mRR vs the random-init model).
     python -m largead_jax.main --config configs/robustness.py --workdir DIR \
         --config.downstream.checkpoint=OTHER/checkpoints      # an existing pretraining run
 """
-from largead_jax.config_defaults import single_source_config
+from largead_jax.defaults import embedded_config, parse_arg
 
 
 def get_config(arg=None):
-    c = single_source_config("nuscenes_like", arg)
+    a = parse_arg(arg, smoke=False)
+    c = embedded_config(("nuscenes_like",), a.smoke)
     c.job = "robustness"
     return c

@@ -14,83 +14,118 @@
 # %% [markdown]
 # # The embedded ablation
 #
-# Which pretraining components help, on the embedded procedural scenes: each row of the paper's
-# Table "ablation" (plus random init and the misalignment rows of Table "sensors") is pretrained
-# and linear-probed on the nuScenes-like validation scenes, for several seeds; then each loss
-# weight is swept around 1 with the full model (row g).
+# The paper's Tables "ablation", "sources" and "sensors" and a loss-weight sweep on the embedded
+# procedural scenes (configs/ablation.py defines the rows, the protocol and the settings). Each
+# (table, row, seed) is pretrained and evaluated by linear probing and few-shot fine-tuning;
+# rows are compared by their paired difference to a reference row over the same seeds.
 #
 # Run as a script or open with jupytext:
 #
-#     ABLATION_SETTING=full python experiments/ablation.py       # smoke | quick | full | paper_scale
+#     ABLATION_SETTING=full python experiments/ablation.py      # smoke (CI) | full (the README's tables)
 #
-# smoke: what CI runs (one seed, a tiny model; checks that the notebook works). quick: 3 seeds,
-# MinkUNet-18 x0.25, 40 steps (about 70 min on 2 cores). full: the same with 80 steps (the
-# README's table, about 2 h on 2 cores). paper_scale: the main job's MinkUNet-34 x0.5 and data,
-# 200 steps (about 6 h on 2 cores; for a GPU).
-#     ABLATION_OUT=DIR ...                                         # default /tmp/largead_ablation_<setting>
-#
-# Rows already finished in ABLATION_OUT are read back, so a killed run resumes.
+# Environment: ABLATION_RESULTS = folder of the per-run result files and the tables (default
+# docs/ablation/<setting> for full, a temporary folder for smoke: keep them, they are the
+# evidence); ABLATION_SCRATCH = prepared data and checkpoints (default /tmp/largead_ablation_<setting>);
+# ABLATION_TABLES = comma-separated tables to run (default all).
+# A killed run resumes: finished evaluations are read back from ABLATION_RESULTS.
 
 # %%
+import importlib.util
 import json
 import os
+import tempfile
 import time
 from pathlib import Path
 
 from largead_jax import ablation
 from largead_jax.main import enable_compilation_cache
+from largead_jax.viz.curves import plot_sweep
+
+HERE = Path(__file__).resolve().parent if "__file__" in globals() else Path.cwd()
+_spec = importlib.util.spec_from_file_location("ablation_config", HERE.parent / "configs" / "ablation.py")
+configs = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(configs)  # the tables, rows and settings live in the config file
 
 SETTING = os.environ.get("ABLATION_SETTING", "smoke")
-OUT = Path(os.environ.get("ABLATION_OUT", f"/tmp/largead_ablation_{SETTING}"))
-S = ablation.SETTINGS[SETTING]
-DATA = OUT / "data"
+S = configs.SETTINGS[SETTING]
+default_results = HERE.parent / "docs" / "ablation" / SETTING if SETTING == "full" else \
+    Path(tempfile.mkdtemp(prefix="largead_ablation_results_"))
+RESULTS = Path(os.environ.get("ABLATION_RESULTS", default_results))
+SCRATCH = Path(os.environ.get("ABLATION_SCRATCH", f"/tmp/largead_ablation_{SETTING}"))
+TABLES = [t for t in os.environ.get("ABLATION_TABLES", ",".join(configs.TABLES)).split(",") if t]
+DATA = SCRATCH / "data"
+
+
+def config(table, row, seed):
+    return configs.get_config(f"setting={SETTING},table={table},row={row},seed={seed}")
+
+
 enable_compilation_cache()
-ablation.prepare_data(SETTING, DATA)  # every source, before any JAX computation (forked workers)
-print(f"setting {SETTING}: seeds {S['seeds']}, {S['steps']} pretraining steps, {S['arch']} x{S['width']}; out {OUT}")
+ablation.prepare_data(config("ablation", "g", 0), DATA)  # every source, before any JAX computation
+print(f"setting {SETTING}; results {RESULTS}; scratch {SCRATCH}; tables {TABLES}")
 
 # %% [markdown]
-# ## The component rows
+# ## The runs
+# Seed-major within a table, so that an interrupted run leaves complete pairs to compare.
 
 # %%
 t0 = time.perf_counter()
-results = {}
-for row in ablation.ROWS:
-    for seed in S["seeds"]:
-        cfg = ablation.row_config(row, SETTING, seed)
-        r = ablation.run_row(cfg, OUT / "rows" / f"{row.replace(' ', '_')}_seed{seed}", DATA,
-                             pretrained=ablation.ROWS[row][0] is not None)
-        results.setdefault(row, []).append(r["miou"])
-        print(f"{row:<22} seed {seed}: LP mIoU {r['miou']:.2f}  ({time.perf_counter() - t0:.0f} s so far)")
-summary = ablation.summarise(results)
-table = ablation.format_table(summary)
-print(table)
+per_seed = {}   # table -> row -> column -> {seed: mIoU}
+for table in TABLES:
+    for seed in S["seeds"][table]:
+        for row in configs.rows(SETTING, table):
+            path = RESULTS / table / f"{row}_seed{seed}.json"
+            r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.EVALS[table], path,
+                                 configs.FRACTION_MODE, bn_reestimate=row == "random_bn")
+            for col, ev in r["evals"].items():
+                per_seed.setdefault(table, {}).setdefault(row, {}).setdefault(col, {})[seed] = ev["miou"]
+            cols = ", ".join(f"{c} {ev['miou']:.2f}" for c, ev in r["evals"].items())
+            print(f"{table:<9} {row:<10} seed {seed}: {cols}  ({time.perf_counter() - t0:.0f} s so far)")
 
 # %% [markdown]
-# ## Loss-weight sweep (row g, one seed)
+# ## Tables
+
+# %%
+REFS = {"ablation": "a", "sources": "N", "sensors": None, "sweep": None}
+COLUMNS = {t: [f"{k}_{s}" for k, s in configs.EVALS[t]] for t in configs.TABLES}
+md, summary = [], {}
+for table in TABLES:
+    if table == "sensors":  # each method against itself without misalignment
+        cells = {}
+        for method in ("f", "ppkt"):
+            rows = {r: v for r, v in per_seed.get(table, {}).items() if r.startswith(method + "_")}
+            cells.update(ablation.table_cells(rows, f"{method}_0"))
+    else:
+        cells = ablation.table_cells(per_seed.get(table, {}), REFS[table])
+    summary[table] = cells
+    ref = REFS[table]
+    text = ablation.format_table(cells, COLUMNS[table], configs.NAMES,
+                                 configs.NAMES.get(ref, ref) if ref else ("the same method at 0%" if table == "sensors"
+                                                                          else None))
+    md.append(f"### {table}\n\n{text}\n")
+    print(md[-1])
+
+# %% [markdown]
+# ## Loss-weight sweep (row g, LP on N)
 
 # %%
 sweep = {}
-base = summary["(g) all+CDP"]["runs"][0]
-for term in S["sweep_terms"]:
-    sweep[term] = {1.0: base}
-    for w in S["sweep"]:
-        cfg = ablation.row_config("(g) all+CDP", SETTING, S["seeds"][0], {term: w})
-        r = ablation.run_row(cfg, OUT / "sweep" / f"{term}_{w:g}", DATA)
-        sweep[term][w] = r["miou"]
-        print(f"weight {term} = {w:g}: LP mIoU {r['miou']:.2f}")
+if "sweep" in per_seed:
+    base = summary.get("ablation", {}).get("g", {}).get("lp_N", {}).get("runs", [None])[0]
+    for row, cols in per_seed["sweep"].items():
+        term, w = row.split("_")
+        sweep.setdefault(term, {})[float(w)] = cols["lp_N"][S["seeds"]["sweep"][0]]
+        if base is not None:
+            sweep[term][1.0] = base
+    plot_sweep(sweep, RESULTS / "weight_sweep.png", f"embedded ablation, weight sweep ({SETTING})")
 
 # %%
-ablation.plot_sweep(sweep, OUT / "weight_sweep.png", f"embedded ablation, weight sweep ({SETTING})")
-
-# %%
-out = {"setting": SETTING, "seeds": list(S["seeds"]), "rows": summary,
+cpu = sum(json.loads(p.read_text())["cpu_s"] for p in RESULTS.glob("*/*.json"))
+wall = sum(json.loads(p.read_text())["wall_s"] for p in RESULTS.glob("*/*.json"))
+out = {"setting": SETTING, "seeds": {t: list(v) for t, v in S["seeds"].items()}, "tables": summary,
        "sweep": {t: {str(w): v for w, v in p.items()} for t, p in sweep.items()},
-       "paper_claim": "random < SLIC < VFM < VFM+STC+P2S < all",
-       "ordering_holds": bool(summary["random"]["mean"] < summary["(a) SLIC"]["mean"]
-                              < summary["(c) VFM-SAM"]["mean"] < summary["(f) VFM+STC+P2S"]["mean"]
-                              < summary["(g) all+CDP"]["mean"]),
-       "seconds": time.perf_counter() - t0}
-(OUT / "ablation.json").write_text(json.dumps(out, indent=1))
-(OUT / "ablation.md").write_text(table + "\n")
-print(f"ordering random < SLIC < VFM < VFM+STC+P2S < all holds: {out['ordering_holds']}")
-print(f"table: {OUT / 'ablation.md'}, plot: {OUT / 'weight_sweep.png'}, json: {OUT / 'ablation.json'}")
+       "cpu_s_all_runs": cpu, "wall_s_all_runs": wall, "seconds_this_sitting": time.perf_counter() - t0}
+RESULTS.mkdir(parents=True, exist_ok=True)
+(RESULTS / "ablation.json").write_text(json.dumps(out, indent=1))
+(RESULTS / "ablation.md").write_text("\n".join(md))
+print(f"all runs: {cpu / 3600:.2f} CPU-hours, {wall / 3600:.2f} h wall; tables {RESULTS / 'ablation.md'}")

@@ -17,9 +17,10 @@ import time  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from largead_jax.data import cache, load_source  # noqa: E402
+from largead_jax.data import load_source  # noqa: E402
 from largead_jax.data.projection import project_frame  # noqa: E402
-from largead_jax.data.temporal_segments import SegmentParams, purity_coverage, temporal_segments  # noqa: E402
+from largead_jax.prepared import cache  # noqa: E402
+from largead_jax.prepared.temporal_segments import SegmentParams, purity_coverage, temporal_segments  # noqa: E402
 from largead_jax.superpixels.simulated_vfm import simulated_vfm  # noqa: E402
 from largead_jax.superpixels.slic import slic_superpixels  # noqa: E402
 

@@ -16,9 +16,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from largead_jax.data.prepare import dataset_dir, prepare
+from largead_jax.models.teachers import build_teacher
+from largead_jax.prepared.prepare import dataset_dir, prepare
+from largead_jax.sparse.batch import shard
+from largead_jax.train.distributed import replicate
 from largead_jax.train.loader import PretrainLoader
-from largead_jax.train.pretrain import Pretraining, device_batch
+from largead_jax.train.objective import loss_weights
+from largead_jax.train.step import StepSpec, init_state, train_step
 
 
 def load_config(spec: str):
@@ -42,22 +46,26 @@ def main():
     t = time.perf_counter()
     batches = [loader.batch(s) for s in range(a.steps)]
     loader_s = (time.perf_counter() - t) / a.steps
-    run = Pretraining(config)
-    state = run.init_state(batches[0])
-    buckets = sorted({b["_stats"]["bucket"] for b in batches})
+    tc = config.teacher
+    teacher, tv, _, _ = build_teacher(tc.name, tc.weights, tc.endpoint)
+    spec = StepSpec.from_config(config, teacher)
+    tv = replicate(tv, spec.mesh)
+    w = replicate(loss_weights(config, spec.objective), spec.mesh)
+    state = replicate(init_state(shard(batches[0][0], 0), tv, int(config.seed), spec=spec), spec.mesh)
+    buckets = sorted({st["bucket"] for _, st in batches})
     # compile every bucket first, then time steady-state steps
     t = time.perf_counter()
     seen = set()
-    for b in batches:
-        if b["_stats"]["bucket"] not in seen:
-            state, m = run.step_fn(state, device_batch(b), run.teacher_vars)
+    for b, st in batches:
+        if st["bucket"] not in seen:
+            state, m = train_step(state, b, tv, w, spec=spec)
             jax.block_until_ready(m)
-            seen.add(b["_stats"]["bucket"])
+            seen.add(st["bucket"])
     compile_s = time.perf_counter() - t
     times = []
-    for b in batches:
+    for b, _ in batches:
         t = time.perf_counter()
-        state, m = run.step_fn(state, device_batch(b), run.teacher_vars)
+        state, m = train_step(state, b, tv, w, spec=spec)
         jax.block_until_ready(m)
         times.append(time.perf_counter() - t)
     step_s = float(np.median(times))
@@ -65,7 +73,7 @@ def main():
     res = {"config": a.config, "batch_size": bs, "step_s": step_s, "steps_per_s": 1 / step_s,
            "scans_per_s": bs / step_s, "loader_batch_s": loader_s, "loader_scans_per_s": bs / loader_s,
            "loader_keeps_up": loader_s < step_s, "compile_s_all_buckets": compile_s, "buckets": buckets,
-           "mean_points_per_batch": float(np.mean([b["_stats"]["points"] for b in batches])),
+           "mean_points_per_batch": float(np.mean([st["points"] for _, st in batches])),
            "device": str(jax.devices()[0])}
     print(f"step {step_s:.2f} s ({bs / step_s:.2f} scans/s) | loader {loader_s:.2f} s per batch "
           f"({bs / loader_s:.2f} scans/s, one thread) | compile {compile_s:.0f} s for {len(buckets)} buckets")

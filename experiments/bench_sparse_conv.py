@@ -243,7 +243,7 @@ def minkunet_and_compilations(reps, max_block, impl):
         sb = build_batch([points], max_block=max_block)
         f = np.zeros((sb.capacity.points, feats.shape[1]), np.float32)
         f[: len(feats)] = feats
-        return sb, jnp.asarray(f), {k: jnp.asarray(v) for k, v in sb.as_dict().items()}
+        return sb, jnp.asarray(f), jax.tree_util.tree_map(jnp.asarray, sb.arrays())
 
     sb, f, b = inputs(frame.points, frame.features / np.array([255.0, 31.0], np.float32))
     variables = jax.jit(lambda f, b: model.init(jax.random.key(0), f, b, train=True))(f, b)

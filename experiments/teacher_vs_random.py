@@ -18,10 +18,11 @@ import jax
 sys.path.insert(0, str(Path(__file__).parent))
 from bench_pretrain import load_config  # noqa: E402
 
-from largead_jax.data.prepare import prepare  # noqa: E402
+from largead_jax.prepared.prepare import prepare  # noqa: E402
 from largead_jax.data.synthetic.classes import CLASS_NAMES  # noqa: E402
-from largead_jax.eval.linear_probe import linear_probe, random_backbone  # noqa: E402
-from largead_jax.train.pretrain import pretrain  # noqa: E402
+from largead_jax.downstream.features import random_backbone  # noqa: E402
+from largead_jax.downstream.probe import linear_probe  # noqa: E402
+from largead_jax.train.loop import pretrain  # noqa: E402
 
 
 def main():

@@ -1,159 +1,180 @@
-"""The embedded ablation (Tables "ablation" and "sensors"): which pretraining components help,
-measured by linear probing on the embedded nuScenes-like validation scenes.
+"""Running the embedded ablation (configs/ablation.py defines its tables, rows and settings).
 
-Rows follow the paper's table: (a) SLIC superpixels (SLidR), (b) + STC, (c) VFM superpixels
-(SAM-like and SEEM-like), (d) VFM + STC, (e) VFM + P2S, (f) VFM + STC + P2S, (g) all + CDP over
-the three embedded sources; plus random init and the misalignment rows (f at 1 / 5 / 10%).
-Every row runs for each seed in its own folder (resumable: finished rows are read back), the
-probe is the same for every row. Used by experiments/ablation.py.
+Each (table, row, seed) is one run: pretraining (none for the random-init rows) in a scratch
+folder keyed by the config, then its evaluations (linear probing and few-shot fine-tuning on the
+sources a table names), each written to the run's result file as soon as it is done. A killed
+or interrupted ablation resumes where it stopped: finished evaluations are read back, a
+pretraining resumes from its checkpoint. Result files are small JSON, so they can be kept (and
+committed) while the scratch folder of checkpoints is thrown away. Used by experiments/ablation.py.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import time
 from pathlib import Path
 
+import jax
 import numpy as np
+from scipy import stats as sps
 
-from .config_defaults import embedded_config
-
-PROFILES = ("nuscenes_like", "kitti_like", "waymo_like")
-TERMS = ("tmp", "p2s", "cdp")
-
-# name -> (C2L superpixels, STC, P2S, CDP, misalignment %); None superpixels = random init
-ROWS = {
-    "random": (None, False, False, False, 0.0),
-    "(a) SLIC": ("slic", False, False, False, 0.0),
-    "(b) SLIC+STC": ("slic", True, False, False, 0.0),
-    "(c) VFM-SAM": ("sam", False, False, False, 0.0),
-    "(c) VFM-SEEM": ("seem", False, False, False, 0.0),
-    "(d) VFM+STC": ("sam", True, False, False, 0.0),
-    "(e) VFM+P2S": ("sam", False, True, False, 0.0),
-    "(f) VFM+STC+P2S": ("sam", True, True, False, 0.0),
-    "(g) all+CDP": ("sam", True, True, True, 0.0),
-    "(f) misaligned 1%": ("sam", True, True, False, 1.0),
-    "(f) misaligned 5%": ("sam", True, True, False, 5.0),
-    "(f) misaligned 10%": ("sam", True, True, False, 10.0),
-}
-
-SETTINGS = {
-    # CI: the smallest model and data, one seed, a two-point sweep of one weight
-    "smoke": dict(seeds=(0,), sweep=(0.5,), sweep_terms=("tmp",), steps=2, arch="minkunet18", width=0.125,
-                  scenes=(1, 1, 3), points=3000, image_hw=(48, 80), probe_steps=60),
-    # about 70 minutes on 2 cores: three seeds, a small MinkUNet, a three-point sweep
-    "quick": dict(seeds=(0, 1, 2), sweep=(0.25, 4.0), sweep_terms=TERMS, steps=40, arch="minkunet18", width=0.25,
-                  scenes=(4, 2, 6), points=12000, image_hw=(96, 160), probe_steps=300),
-    # the README's table, about 2 hours on 2 cores: as quick, with twice the pretraining
-    "full": dict(seeds=(0, 1, 2), sweep=(0.25, 4.0), sweep_terms=TERMS, steps=80, arch="minkunet18", width=0.25,
-                 scenes=(4, 2, 6), points=12000, image_hw=(96, 160), probe_steps=300),
-    # the main job's model and data (about 6 hours on 2 cores; for a GPU)
-    "paper_scale": dict(seeds=(0, 1, 2), sweep=(0.25, 0.5, 2.0, 4.0), sweep_terms=TERMS, steps=200,
-                        arch="minkunet34", width=0.5, scenes=(6, 2, 8), points=30000, image_hw=(160, 288),
-                        probe_steps=300),
-}
+from .common.files import atomic_write_bytes
+from .downstream.features import random_backbone, reestimate_batch_stats
+from .downstream.finetune import SegPredictor, finetune
+from .downstream.label_fraction import fraction_subset
+from .downstream.probe import evaluate_predictor, linear_probe
+from .downstream.target import probe_classes
+from .prepared.cache import PreparedSource
+from .prepared.prepare import prepare
+from .train.loop import pretrain
+from .train.objective import Objective
 
 
-def row_config(row: str, setting: str, seed: int = 0, weights: dict | None = None):
-    sp, stc, p2s, cdp, mis = ROWS[row]
-    s = SETTINGS[setting]
-    c = embedded_config(PROFILES if cdp else PROFILES[:1], "smoke" if setting == "smoke" else None)
-    tr, va, fr = s["scenes"]
-    for src in c.data.sources.values():
-        src.update(train_scenes=tr, val_scenes=va, frames_per_scene=fr)
-    c.seed = int(seed)
-    c.data.superpixels = ("slic", "sam", "seem")
-    c.model.update(arch=s["arch"], width=s["width"])
-    if setting == "smoke":
-        c.model.buckets = (16384,) if not cdp else (32768,)
-    c.pretrain.update(steps=s["steps"], image_hw=s["image_hw"], superpixels=sp or "sam", misalignment_percent=mis,
-                      max_points_per_scan=s["points"] // (2 if cdp else 1), log_every=max(1, s["steps"] // 10),
-                      checkpoint_every=max(1, s["steps"]))
-    c.probe.update(steps=s["probe_steps"], source=PROFILES[0])
-    c.loss.tmp.enabled, c.loss.p2s.enabled, c.loss.cdp.enabled = stc, p2s, cdp
-    for k, w in (weights or {}).items():
-        c.loss[k].weight = float(w)
-    return c
-
-
-def prepare_data(setting: str, dataset, progress: bool = True):
-    """Prepare every source any row reads, before the first JAX computation of the process: the
-    preparation workers are forked, and a fork of a process whose JAX threads run can deadlock."""
-    from .data.prepare import prepare
-
-    c = row_config("(g) all+CDP", setting)
+def prepare_data(config, dataset, progress: bool = True):
+    """Prepare every source the rows read (they share one data section), before the first JAX
+    computation of the process: the preparation workers are forked, and a fork of a process
+    whose JAX threads run can deadlock."""
+    c = config.copy_and_resolve_references()
     c.data.dataset_dir = str(dataset)
     return prepare(c, dataset, progress=progress)
 
 
-def run_row(config, workdir, dataset, pretrained: bool = True, progress: bool = False) -> dict:
-    """Pretrain (resuming) in `workdir` on the shared `dataset`, then probe; result cached in
-    workdir/result.json."""
-    import jax
+def run_key(config) -> str:
+    """What makes two runs the same pretraining: the config without its downstream target."""
+    c = config.to_dict()
+    c["probe"] = {k: v for k, v in c["probe"].items() if k != "source"}
+    c["downstream"] = {k: v for k, v in c["downstream"].items() if k != "fraction_mode"}
+    c["data"] = {k: v for k, v in c["data"].items() if k != "dataset_dir"}
+    return hashlib.sha256(json.dumps(c, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
-    from .data.prepare import prepare
-    from .eval.linear_probe import linear_probe, probe_classes, random_backbone
-    from .train.pretrain import pretrain
 
-    workdir = Path(workdir)
-    done = workdir / "result.json"
-    if done.exists():
-        return json.loads(done.read_text())
+def _target(config, target: str, fraction_mode: str):
+    c = config.copy_and_resolve_references()
+    c.probe.source = target
+    c.downstream.fraction_mode = fraction_mode
+    return c
+
+
+def evaluate(config, root, backbone, kind: str, target: str, fraction_mode: str, workdir, progress=False) -> dict:
+    """One evaluation of a backbone ((params, batch_stats), or None = random init for "ft"):
+    "lp" = linear probe on the target's train split, "ft" = few-shot fine-tuning on the
+    label-fraction subset; both scored on the target's val split."""
+    c = _target(config, target, fraction_mode)
+    names = probe_classes(c)[0]
+    if kind == "lp":
+        r = linear_probe(c, root, backbone[0], backbone[1], names, progress=progress, seed=int(c.seed))
+        return {"miou": 100 * r["miou"], "per_class_iou": r["per_class_iou"], "probe_steps": r["probe_history"][-1][0],
+                "probe_final_loss": r["probe_history"][-1][1]}
+    if kind == "ft":
+        src_name = c.data.sources[target].name
+        train, val = PreparedSource(root, "train", src_name), PreparedSource(root, "val", src_name)
+        idx, frac = fraction_subset(train.items, float(c.downstream.label_fraction), fraction_mode)
+        stats = train.stats()
+        model, variables = finetune(c, train, idx, stats, backbone, len(names), workdir, f"ft_{target}", progress)
+        r = evaluate_predictor(SegPredictor(c, model, variables).predict, (val[i] for i in range(len(val))), stats,
+                               tuple(c.model.in_features), names)
+        return {"miou": 100 * r["miou"], "per_class_iou": r["per_class_iou"], "label_fraction": frac}
+    raise ValueError(f"unknown evaluation {kind!r}: 'lp' or 'ft'")
+
+
+def run_row(config, scratch, dataset, evals, result_path, fraction_modes: dict, bn_reestimate: bool = False,
+            progress: bool = False) -> dict:
+    """Pretrain (unless the config enables no loss: a random-init row) and run `evals`
+    ((kind, target) pairs), resuming; the result file gains each evaluation as it finishes."""
+    result_path = Path(result_path)
+    res = json.loads(result_path.read_text()) if result_path.exists() else {"evals": {}, "cpu_s": 0.0, "wall_s": 0.0}
+    todo = [(k, t) for k, t in evals if f"{k}_{t}" not in res["evals"]]
+    if not todo:
+        return res
     config = config.copy_and_resolve_references()
     config.data.dataset_dir = str(dataset)
-    root = prepare(config, workdir, progress=progress)
-    if pretrained:
-        state, last = pretrain(config, workdir, progress=progress)
+    key = run_key(config)
+    work = Path(scratch) / "runs" / key
+    res["run_key"] = key
+
+    def save():
+        atomic_write_bytes(result_path, json.dumps(res, indent=1).encode())
+
+    t0, c0 = time.perf_counter(), time.process_time()
+    root = prepare(config, work, progress=False)
+    if Objective.from_config(config).terms:
+        state, last = pretrain(config, work, progress=progress)
         state = jax.device_get(state)
-        params, stats = state["params"]["backbone"], state["batch_stats"]["backbone"]
+        backbone = (state["params"]["backbone"], state["batch_stats"]["backbone"])
+        res.setdefault("pretrain", {"final_loss": last.get("loss"),
+                                    "terms": {k: v for k, v in last.items() if k.startswith("loss_")}})
     else:
-        params, stats = random_backbone(config, root)
-        last = {}
-    r = linear_probe(config, root, params, stats, probe_classes(config)[0], progress=progress, seed=int(config.seed))
-    out = {"miou": 100 * r["miou"], "per_class_iou": r["per_class_iou"], "final_loss": last.get("loss"),
-           "terms": {k: v for k, v in last.items() if k.startswith("loss_")}}
-    workdir.mkdir(parents=True, exist_ok=True)
-    done.write_text(json.dumps(out, indent=1))
-    return out
+        backbone = None
+    res["cpu_s"] += time.process_time() - c0
+    res["wall_s"] += time.perf_counter() - t0
+    save()
+    for kind, target in todo:
+        t0, c0 = time.perf_counter(), time.process_time()
+        bb = backbone
+        if bb is None and (kind == "lp" or bn_reestimate):
+            c = _target(config, target, fraction_modes[target])
+            bb = random_backbone(c, root)
+            if bn_reestimate:
+                bb = reestimate_batch_stats(c, *bb, root)
+        res["evals"][f"{kind}_{target}"] = evaluate(config, root, bb, kind, target, fraction_modes[target], work,
+                                                    progress)
+        res["cpu_s"] += time.process_time() - c0
+        res["wall_s"] += time.perf_counter() - t0
+        save()
+    return res
 
 
+# ------------------------------------------------------------------------------------ tables
 def summarise(results: dict) -> dict:
     """row -> {"mean", "std", "n", "runs"} from row -> [mIoU per seed]."""
     return {row: {"mean": float(np.mean(v)), "std": float(np.std(v, ddof=1)) if len(v) > 1 else 0.0, "n": len(v),
                   "runs": [float(x) for x in v]} for row, v in results.items()}
 
 
-def format_table(summary: dict) -> str:
-    """The paper's ablation layout: component check marks, then LP mIoU (mean +- std over seeds)."""
-    lines = [f"| {'row':<20} | C2L | VFM | STC | P2S | CDP | misalign | LP mIoU (mean ± std, n) |",
-             "|" + "-" * 22 + "|-----|-----|-----|-----|-----|----------|-------------------------|"]
-    for row, s in summary.items():
-        sp, stc, p2s, cdp, mis = ROWS[row]
-        mark = lambda b: " ✓ " if b else "   "  # noqa: E731
-        lines.append(f"| {row:<20} | {mark(sp is not None)} | {mark(sp in ('sam', 'seem'))} | {mark(stc)} | "
-                     f"{mark(p2s)} | {mark(cdp)} | {f'{mis:g}%' if mis else '':>8} | "
-                     f"{s['mean']:6.2f} ± {s['std']:4.2f} (n={s['n']})      |")
+def paired_difference(x: dict, ref: dict, level: float = 0.95) -> dict | None:
+    """Mean of x[seed] - ref[seed] over the seeds both have, with its two-sided `level` interval
+    (Student t with n - 1 degrees of freedom); None with fewer than two pairs."""
+    seeds = sorted(set(x) & set(ref))
+    if len(seeds) < 2:
+        return None
+    d = np.array([x[s] - ref[s] for s in seeds], np.float64)
+    half = float(sps.t.ppf(0.5 + level / 2, len(d) - 1) * d.std(ddof=1) / np.sqrt(len(d)))
+    return {"mean": float(d.mean()), "lo": float(d.mean() - half), "hi": float(d.mean() + half), "n": len(d)}
+
+
+def table_cells(per_seed: dict, ref_row: str | None) -> dict:
+    """per_seed: row -> column -> {seed: mIoU}  ->  row -> column -> summary with the paired
+    difference to `ref_row` (None for the reference itself)."""
+    out = {}
+    for row, cols in per_seed.items():
+        out[row] = {}
+        for col, by_seed in cols.items():
+            s = summarise({col: [by_seed[k] for k in sorted(by_seed)]})[col]
+            ref = per_seed.get(ref_row, {}).get(col) if ref_row and row != ref_row else None
+            s["diff"] = paired_difference(by_seed, ref) if ref else None
+            out[row][col] = s
+    return out
+
+
+def format_table(cells: dict, columns: list, names: dict, ref_name: str | None = None) -> str:
+    """Markdown: per row and column `mean ± std (n)`, and the paired difference to the reference
+    row with its 95% interval."""
+    head = "| row | " + " | ".join(columns) + " |"
+    lines = [head, "|" + "---|" * (len(columns) + 1)]
+    for row, cols in cells.items():
+        parts = []
+        for col in columns:
+            s = cols.get(col)
+            if s is None:
+                parts.append("")
+                continue
+            cell = f"{s['mean']:.2f} ± {s['std']:.2f} (n={s['n']})"
+            if s["diff"] is not None:
+                d = s["diff"]
+                cell += f"<br>Δ {d['mean']:+.2f} [{d['lo']:+.2f}, {d['hi']:+.2f}]"
+            parts.append(cell)
+        lines.append(f"| {names.get(row, row)} | " + " | ".join(parts) + " |")
+    if ref_name:
+        lines.append(f"\nΔ: paired difference to {ref_name} over the seeds both have, with its 95% interval "
+                     "(Student t).")
     return "\n".join(lines)
-
-
-def plot_sweep(sweep: dict, path, title: str) -> None:
-    """mIoU against each loss weight (term -> {weight: mIoU}), log x axis labelled at the weights."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.ticker import NullFormatter
-
-    fig, ax = plt.subplots(figsize=(6, 4))
-    weights = sorted({float(w) for pts in sweep.values() for w in pts})
-    for term, pts in sweep.items():
-        ws = sorted(pts, key=float)
-        ax.plot([float(w) for w in ws], [pts[w] for w in ws], marker="o", label=f"L_{term}")
-    ax.set_xscale("log")
-    ax.set_xticks(weights, [f"{w:g}" for w in weights])
-    ax.xaxis.set_minor_formatter(NullFormatter())  # no 3x10^-1-style minor labels
-    ax.set_xlabel("loss weight (others at 1)")
-    ax.set_ylabel("linear-probe mIoU (%)")
-    ax.set_title(title)
-    ax.legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)

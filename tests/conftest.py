@@ -29,11 +29,11 @@ def tiny_config(frames=3, steps=4):
     """A seconds-sized pretraining config on one embedded source."""
     import ml_collections as mlc
 
-    from largead_jax.config_defaults import base_config, synthetic_source
+    from largead_jax.defaults import base_config, synthetic_source
 
     c = base_config()
     c.data.sources = mlc.ConfigDict(dict(nusc=synthetic_source("nuscenes_like", 1, 1, frames)))
-    c.data.superpixels = ("sam", "seem")
+    c.data.superpixel_kinds = ("slic", "sam", "seem")
     c.data.prepare_workers = 1
     c.model.update(arch="minkunet18", width=0.125, buckets=(16384,))
     c.pretrain.update(steps=steps, batch_size=2, image_hw=(48, 80), cameras_per_scan=1, log_every=1,
@@ -43,7 +43,7 @@ def tiny_config(frames=3, steps=4):
 
 @pytest.fixture(scope="session")
 def tiny_prepared(tmp_path_factory):
-    from largead_jax.data.prepare import prepare
+    from largead_jax.prepared.prepare import prepare
 
     c = tiny_config()
     root = tmp_path_factory.mktemp("tiny_data")

@@ -1,5 +1,6 @@
-"""The ablation notebook runs end to end in its smoke setting (CI executes it here), and its
-table / summary helpers do what they say."""
+"""The ablation notebook runs end to end in its smoke setting (CI executes it here), its rows
+switch what they name (configs/ablation.py), and its table / summary helpers do what they say."""
+import importlib.util
 import json
 import os
 import subprocess
@@ -8,31 +9,68 @@ from pathlib import Path
 
 from largead_jax import ablation
 
-NOTEBOOK = Path(__file__).parents[1] / "experiments" / "ablation.py"
+ROOT = Path(__file__).parents[1]
+NOTEBOOK = ROOT / "experiments" / "ablation.py"
 
 
-def test_summary_and_table_by_hand():
+def _configs():
+    spec = importlib.util.spec_from_file_location("ablation_config", ROOT / "configs" / "ablation.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_summary_table_and_paired_interval_by_hand():
     s = ablation.summarise({"random": [10.0, 12.0, 14.0], "(a) SLIC": [20.0]})
     assert s["random"] == {"mean": 12.0, "std": 2.0, "n": 3, "runs": [10.0, 12.0, 14.0]}
     assert s["(a) SLIC"]["std"] == 0.0
-    t = ablation.format_table(s).splitlines()
-    assert "12.00 ± 2.00 (n=3)" in t[2] and t[3].count("✓") == 1     # SLIC row: C2L only
+    # differences 1, 2, 3: mean 2, sd 1, t(0.975, 2) = 4.3027 -> half width 4.3027 / sqrt(3) = 2.4841
+    d = ablation.paired_difference({0: 11.0, 1: 12.0, 2: 13.0, 3: 99.0}, {0: 10.0, 1: 10.0, 2: 10.0})
+    assert d["n"] == 3 and abs(d["mean"] - 2.0) < 1e-12 and abs(d["hi"] - 2.0 - 2.48414) < 1e-4
+    assert ablation.paired_difference({0: 1.0}, {0: 2.0}) is None
+    cells = ablation.table_cells({"a": {"lp_N": {0: 10.0, 1: 12.0}}, "f": {"lp_N": {0: 11.0, 1: 14.0}}}, "a")
+    assert cells["a"]["lp_N"]["diff"] is None and cells["f"]["lp_N"]["diff"]["mean"] == 1.5
+    t = ablation.format_table(cells, ["lp_N", "ft_N"], {"a": "(a) SLIC"}, "(a) SLIC").splitlines()
+    assert t[2].startswith("| (a) SLIC | 11.00 ± 1.41 (n=2) |") and "Δ +1.50" in t[3]
 
 
-def test_rows_switch_the_right_terms():
-    g = ablation.row_config("(g) all+CDP", "smoke")
-    assert len(g.data.sources) == 3 and all(g.loss[k].enabled for k in ("tmp", "p2s", "cdp"))
-    a = ablation.row_config("(a) SLIC", "smoke")
-    assert a.pretrain.superpixels == "slic" and not any(a.loss[k].enabled for k in ("tmp", "p2s", "cdp"))
-    m = ablation.row_config("(f) misaligned 5%", "smoke", seed=2, weights={"tmp": 0.5})
-    assert m.pretrain.misalignment_percent == 5.0 and m.seed == 2 and m.loss.tmp.weight == 0.5
+def test_rows_switch_what_they_name_and_share_the_protocol():
+    cfg = _configs()
+    g = cfg.get_config("setting=full,table=ablation,row=g")
+    assert [k for k, s in sorted(g.data.sources.items()) if s.share > 0] == ["K", "N", "W"]
+    assert all(g.loss[k].enabled for k in ("vfm", "tmp", "p2s", "cdp")) and g.pretrain.batch_size == 6
+    f = cfg.get_config("setting=full,table=ablation,row=f,seed=3")
+    a = cfg.get_config("setting=full,table=ablation,row=a")
+    assert a.pretrain.superpixel_kind == "slic" and not any(a.loss[k].enabled for k in ("tmp", "p2s", "cdp", "ppkt"))
+    assert f.seed == 3 and [k for k, s in f.data.sources.items() if s.share > 0] == ["N"]
+    # one protocol: every row draws temporal pairs, crops the same way, sees one N pair per step
+    for c in (a, f, g):
+        assert c.pretrain.temporal_pairs and c.pretrain.crop == "spatial" and c.pretrain.mixing == "fixed"
+        assert (c.pretrain.steps, c.pretrain.max_points_per_scan, c.pretrain.cameras_per_scan) == (80, 12000, 1)
+        assert c.pretrain.batch_size * c.data.sources.N.share / sum(s.share for s in c.data.sources.values()) == 2
+    p = cfg.get_config("setting=full,table=sensors,row=ppkt_5")
+    assert p.loss.ppkt.enabled and not p.loss.vfm.enabled and p.pretrain.misalignment_percent == 5.0
+    w = cfg.get_config("setting=full,table=sweep,row=p2s_0.25")
+    assert w.loss.p2s.weight == 0.25 and w.loss.tmp.weight == 1.0
+    # rows that are the same pretraining share one run
+    assert ablation.run_key(f) != ablation.run_key(cfg.get_config("setting=full,table=ablation,row=f,seed=2"))
+    assert ablation.run_key(cfg.get_config("setting=full,table=sources,row=N,seed=3")) == ablation.run_key(f)
 
 
 def test_notebook_runs_in_its_smoke_setting(tmp_path):
-    env = dict(os.environ, ABLATION_SETTING="smoke", ABLATION_OUT=str(tmp_path), LARGEAD_JAX_CACHE=str(tmp_path / "xla"))
+    env = dict(os.environ, ABLATION_SETTING="smoke", ABLATION_RESULTS=str(tmp_path / "results"),
+               ABLATION_SCRATCH=str(tmp_path / "scratch"), LARGEAD_JAX_CACHE=str(tmp_path / "xla"))
     r = subprocess.run([sys.executable, str(NOTEBOOK)], env=env, capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    out = json.loads((tmp_path / "ablation.json").read_text())
-    assert set(out["rows"]) == set(ablation.ROWS) and all(0 <= v["mean"] <= 100 for v in out["rows"].values())
-    assert set(out["sweep"]) == set(ablation.SETTINGS["smoke"]["sweep_terms"]) and (tmp_path / "weight_sweep.png").stat().st_size > 1000
-    assert "LP mIoU" in (tmp_path / "ablation.md").read_text()
+    out = json.loads((tmp_path / "results" / "ablation.json").read_text())
+    cfg = _configs()
+    assert set(out["tables"]) == set(cfg.TABLES)
+    assert set(out["tables"]["ablation"]) == set(cfg.SETTINGS["smoke"]["rows"]["ablation"])
+    assert all(0 <= v["mean"] <= 100 for cols in out["tables"]["ablation"].values() for v in cols.values())
+    assert set(out["tables"]["ablation"]["g"]) == {"lp_N", "ft_N", "ft_K", "ft_W"}
+    assert out["cpu_s_all_runs"] > 0 and (tmp_path / "results" / "weight_sweep.png").stat().st_size > 1000
+    assert "Δ: paired difference" in (tmp_path / "results" / "ablation.md").read_text()
+    # a second sitting finds every evaluation on disk and runs nothing
+    t = (tmp_path / "results" / "ablation" / "g_seed0.json").stat().st_mtime_ns
+    r = subprocess.run([sys.executable, str(NOTEBOOK)], env=env, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and (tmp_path / "results" / "ablation" / "g_seed0.json").stat().st_mtime_ns == t

@@ -4,9 +4,11 @@ import ml_collections as mlc
 import numpy as np
 import pytest
 
-from largead_jax.config_defaults import base_config, synthetic_source
-from largead_jax.data import cache, load_source
-from largead_jax.data.prepare import is_prepared, prepare
+from largead_jax.defaults import base_config, synthetic_source
+from largead_jax.data import load_source
+from largead_jax.prepared import cache
+from largead_jax.prepared.prepare import is_prepared, prepare
+from largead_jax.superpixels.kinds import image_seed
 from largead_jax.superpixels.simulated_vfm import simulated_vfm
 from largead_jax.superpixels.slic import slic_superpixels
 
@@ -46,7 +48,7 @@ def test_prepare_roundtrip_resume_and_stats(tmp_path):
     config = _config()
     root = prepare(config, tmp_path, progress=False)
     assert is_prepared(config, tmp_path)
-    src = load_source("prepared", root=root, split="train", source="synthetic:kitti_like")
+    src = cache.PreparedSource(root, "train", "synthetic:kitti_like")
     raw = load_source("synthetic:kitti_like", split="train", num_scenes=1, frames_per_scene=2)
     assert len(src) == 2
     for i in range(2):
@@ -54,7 +56,7 @@ def test_prepare_roundtrip_resume_and_stats(tmp_path):
         maps, classes = src.superpixels(i, "slic")
         np.testing.assert_array_equal(maps[0], slic_superpixels(raw[i].cameras[0].image))
         maps, classes = src.superpixels(i, "seem")
-        m, c = simulated_vfm(raw[i].cameras[0], "seem")
+        m, c = simulated_vfm(raw[i].cameras[0], "seem", image_seed(raw[i], raw[i].cameras[0]))
         np.testing.assert_array_equal(maps[0], m)
         np.testing.assert_array_equal(classes[0], c)
     stats = src.stats()
@@ -74,7 +76,7 @@ def test_prepare_roundtrip_resume_and_stats(tmp_path):
 
 def test_truncated_or_corrupted_cache_names_the_file(tmp_path):
     root = prepare(_config(1), tmp_path, progress=False, splits=("train",))
-    src = load_source("prepared", root=root, split="train", source="synthetic:kitti_like")
+    src = cache.PreparedSource(root, "train", "synthetic:kitti_like")
     d = cache.source_dir(root, "synthetic:kitti_like", "train")
     frame_file = d / "frames" / "train-0000_000000.npz"
     data = frame_file.read_bytes()
@@ -110,7 +112,7 @@ def test_atomic_write_leaves_no_partial_file(tmp_path, monkeypatch):
 
 
 def test_feature_norm_selects_named_columns_and_refuses_unknown_ones():
-    from largead_jax.data.feature_norm import FeatureNorm
+    from largead_jax.prepared.feature_stats import FeatureNorm
 
     stats = {"names": ["intensity", "ring"], "mean": [10.0, 2.0], "std": [5.0, 4.0]}
     feats = np.array([[20.0, 6.0], [0.0, 2.0]], np.float32)

@@ -14,13 +14,15 @@ def _load(name):
 
 
 @pytest.mark.parametrize("name", ["multisource", "nuscenes_like", "kitti_like", "waymo_like", "linear_probe",
-                                  "finetune", "robustness"])
+                                  "finetune", "robustness", "ablation"])
 def test_configs_build_with_and_without_smoke(name):
     mod = _load(name)
-    full, smoke = mod.get_config(), mod.get_config("smoke")
+    full, smoke = (mod.get_config("setting=full"), mod.get_config()) if name == "ablation" else \
+        (mod.get_config(), mod.get_config("smoke"))
     assert smoke.pretrain.steps < full.pretrain.steps
     assert all(s.name.startswith("synthetic:") for s in full.data.sources.values())
-    assert abs(sum(s.share for s in full.data.sources.values()) - 1.0) < 1e-9
+    shares = [s.share for s in full.data.sources.values()]
+    assert all(x >= 0 for x in shares) and (name == "ablation" or abs(sum(shares) - 1.0) < 1e-9)
     assert full.loss.vfm.enabled and full.loss.vfm.weight == 1.0
     with pytest.raises(ValueError, match="variant"):
         mod.get_config("nope")
@@ -45,10 +47,10 @@ def test_downstream_configs_name_their_job(name, job):
 def test_unknown_job_is_refused(tmp_path):
     from largead_jax.main import JOBS, run
 
-    assert set(JOBS) == {"pretrain", "linear_probe", "finetune", "robustness"}
+    assert set(JOBS) == {"prepare", "pretrain", "linear_probe", "finetune", "robustness"}
     c = _load("multisource").get_config("smoke")
     c.job = "segment_everything"
-    with pytest.raises(ValueError, match="segment_everything"):
+    with pytest.raises(ValueError, match="job: 'segment_everything'"):
         run(c, tmp_path)
     assert not (tmp_path / "data").exists()   # refused before preparing anything
 
@@ -80,8 +82,9 @@ def test_multisource_smoke_batches_fit_its_bucket():
     kw = dict(levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size))
     rng = np.random.default_rng(0)
     for sc in c.data.sources.values():
-        train = load_source(sc.name, split="train", num_scenes=sc.train_scenes, frames_per_scene=sc.frames_per_scene,
-                            seed=sc.seed, cameras=False)
+        o = sc.options
+        train = load_source(sc.name, split="train", num_scenes=o.train_scenes, frames_per_scene=o.frames_per_scene,
+                            seed=o.seed, cameras=False)
         scans = []
         for i in range(pc.batch_size):
             p = train[i % len(train)].points
@@ -89,6 +92,42 @@ def test_multisource_smoke_batches_fit_its_bucket():
                 p = p[np.sort(rng.choice(len(p), pc.max_points_per_scan, replace=False))]
             scans.append(p)
         build_batch(scans, buckets=tuple(mc.buckets), **kw)  # raises CapacityError if it does not fit
-        val = load_source(sc.name, split="val", num_scenes=sc.val_scenes, frames_per_scene=sc.frames_per_scene,
-                          seed=sc.seed, cameras=False)
+        val = load_source(sc.name, split="val", num_scenes=o.val_scenes, frames_per_scene=o.frames_per_scene,
+                          seed=o.seed, cameras=False)
         build_batch([val[0].points], buckets=tuple(mc.probe_buckets), **kw)
+
+
+def test_every_field_has_its_default_in_base_config():
+    """Config files only change fields that base_config defines (a typo or a field the code
+    does not read would otherwise pass silently), and every source entry has one schema."""
+    from largead_jax.defaults import base_config
+
+    def fields(c, prefix=""):
+        out = set()
+        for k, v in c.items():
+            if hasattr(v, "items") and k not in ("sources", "options"):
+                out |= fields(v, f"{prefix}{k}.")
+            else:
+                out.add(prefix + k)
+        return out
+
+    base = fields(base_config())
+    schema = {"name", "root", "share", "on_error", "vfm_dir", "options"}
+    for name in ("multisource", "nuscenes_like", "linear_probe", "finetune", "robustness", "ablation"):
+        c = _load(name).get_config()
+        assert fields(c) <= base, (name, fields(c) - base)
+        assert all(set(s.keys()) == schema for s in c.data.sources.values())
+
+
+def test_parse_arg_types_and_refusals():
+    from largead_jax.defaults import parse_arg
+
+    a = parse_arg("smoke,seed=3,row=f,lr=0.5", smoke=False, seed=0, row="g", lr=1.0)
+    assert (a.smoke, a.seed, a.row, a.lr) == (True, 3, "f", 0.5)
+    assert parse_arg(None, smoke=False).smoke is False and parse_arg("smoke=false", smoke=True).smoke is False
+    with pytest.raises(ValueError, match="variant 'nope'"):
+        parse_arg("nope", smoke=False)
+    with pytest.raises(ValueError, match="needs a value"):
+        parse_arg("seed", seed=0)
+    with pytest.raises(ValueError):
+        parse_arg("seed=x", seed=0)

@@ -4,8 +4,8 @@ import pytest
 
 from largead_jax.data.sources import load_source
 from largead_jax.data.synthetic.classes import VEHICLE_CLASSES
-from largead_jax.eval.corruptions import CORRUPTIONS, SourceInfo, corrupt, ring_index
-from largead_jax.eval.metrics import NUSCENES_C_MINKUNET18, mce_mrr
+from largead_jax.downstream.corruptions import CORRUPTIONS, SourceInfo, corrupt, ring_index
+from largead_jax.downstream.metrics import NUSCENES_C_MINKUNET18, mce_mrr
 
 INFO = SourceInfo(vehicle_classes=VEHICLE_CLASSES)
 

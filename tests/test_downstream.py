@@ -6,8 +6,8 @@ import jax
 import numpy as np
 import pytest
 
-from largead_jax.data.cache import PreparedSource
-from largead_jax.eval.label_fraction import fraction_subset
+from largead_jax.prepared.cache import PreparedSource
+from largead_jax.downstream.label_fraction import fraction_subset
 from largead_jax.viz.prediction import ERROR, prediction_colours
 
 
@@ -45,7 +45,7 @@ def _job(tiny_prepared, job, **down):
 
 
 def test_finetune_resumes_exactly(tiny_prepared, tmp_path):
-    from largead_jax.train.finetune import finetune
+    from largead_jax.downstream.finetune import finetune
 
     c = _job(tiny_prepared, "finetune")
     src = PreparedSource(c.data.dataset_dir, "train", c.data.sources.nusc.name)
@@ -75,13 +75,15 @@ def test_downstream_job_writes_eval_json_and_picture(tiny_prepared, tmp_path, jo
 def test_missing_checkpoint_is_a_clear_error(tiny_prepared, tmp_path):
     from largead_jax.main import run
 
+    from largead_jax.train.checkpoint import CheckpointError
+
     c = _job(tiny_prepared, "linear_probe", checkpoint=str(tmp_path / "nowhere"))
-    with pytest.raises(FileNotFoundError, match="nowhere"):
+    with pytest.raises(CheckpointError, match="nowhere: no checkpoint folder"):
         run(c, tmp_path)
 
 
 def test_robustness_job_pretrains_then_scores_both_backbones(tiny_prepared, tmp_path):
-    from largead_jax.eval.corruptions import CORRUPTIONS
+    from largead_jax.downstream.corruptions import CORRUPTIONS
     from largead_jax.main import run
 
     c = _job(tiny_prepared, "robustness")
@@ -96,3 +98,29 @@ def test_robustness_job_pretrains_then_scores_both_backbones(tiny_prepared, tmp_
         assert set(m["miou"]) == set(CORRUPTIONS) and all(len(v) == 3 for v in m["miou_per_level"].values())
         assert m["mRR"] == pytest.approx(np.mean([np.mean(v) for v in m["miou_per_level"].values()]) / m["clean"] * 100)
     assert (tmp_path / "pictures" / "corruptions.png").exists() and (tmp_path / "checkpoints").exists()
+
+
+def test_batch_norm_re_estimation_matches_the_scan_statistics(tiny_prepared):
+    """Re-estimated on one scan until converged, the running statistics are that scan's batch
+    statistics: the eval-mode backbone then computes what the train-mode one does."""
+    import jax
+
+    from largead_jax.downstream.features import apply_eval, backbone, random_backbone, reestimate_batch_stats, scan_batch
+    from largead_jax.prepared.feature_stats import normalised_features
+
+    c, root = tiny_prepared
+    c = c.copy_and_resolve_references()
+    c.probe.source = "nusc"
+    params, stats = random_backbone(c, root)
+    _, new = reestimate_batch_stats(c, params, stats, root, passes=120, max_frames=1)
+    f = PreparedSource(root, "train", c.data.sources.nusc.name)[0]
+    b = scan_batch(c.model, f.points, normalised_features(f, PreparedSource(root, "train", f.source).stats(),
+                                                          tuple(c.model.in_features)))
+    m = backbone(c)
+    train_out, _ = m.apply({"params": params, "batch_stats": stats}, b.point_feats, b.sparse, train=True,
+                           mutable=["batch_stats"])
+    before = np.asarray(apply_eval({"params": params, "batch_stats": stats}, b.point_feats, b.sparse, model=m))
+    after = np.asarray(apply_eval({"params": params, "batch_stats": new}, b.point_feats, b.sparse, model=m))
+    err = lambda x: np.abs(x - np.asarray(train_out)).max() / np.abs(np.asarray(train_out)).max()  # noqa: E731
+    assert err(after) < 1e-3 < err(before)
+    assert all(np.abs(np.asarray(v)).max() > 0 for v in jax.tree_util.tree_leaves(new) if v.ndim)

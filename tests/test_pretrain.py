@@ -4,9 +4,9 @@ import jax
 import numpy as np
 import pytest
 
-from largead_jax.train.loader import PretrainLoader, resize_camera
-from largead_jax.train.pretrain import pretrain
 from largead_jax.data.projection import project_points
+from largead_jax.train.loader import PretrainLoader, resize_camera
+from largead_jax.train.loop import pretrain
 
 
 def _cfg(tiny_prepared, **pretrain):
@@ -19,21 +19,19 @@ def _cfg(tiny_prepared, **pretrain):
 def test_loader_batches_are_static_deterministic_and_pairs_stay_right(tiny_prepared):
     c = _cfg(tiny_prepared)
     ld = PretrainLoader(c, c.data.dataset_dir)
-    a, b = ld.batch(3), ld.batch(3)
-    for k in a:
-        if not k.startswith("_"):
-            np.testing.assert_array_equal(a[k], b[k])
-    other = ld.batch(4)
-    assert {k: v.shape for k, v in a.items() if not k.startswith("_")} == \
-        {k: v.shape for k, v in other.items() if not k.startswith("_")}
-    assert a["images"].shape == (1, 2, 48, 80, 3) and a["pixel_sp"].shape == (1, 2, 48, 80)  # (shards, ...)
+    (a, _), (b, _) = ld.batch(3), ld.batch(3)
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)):
+        np.testing.assert_array_equal(x, y)
+    other, _ = ld.batch(4)
+    assert jax.tree_util.tree_map(np.shape, a) == jax.tree_util.tree_map(np.shape, other)
+    assert a.images.shape == (1, 2, 48, 80, 3) and a.pixel_sp.shape == (1, 2, 48, 80)  # (shards, ...)
     # point superpoint ids refer to superpixels of their own image slot
     S = ld.smax
     for slot in range(2):
-        pts = a["point_sp"][0][a["point_batch"][0] == slot]
+        pts = a.point_sp[0][a.sparse.point_batch[0] == slot]
         ok = pts[pts >= 0]
         assert ((ok // S) == slot).all()
-        assert set(np.unique(ok)) <= set(np.unique(a["pixel_sp"][0, slot]))
+        assert set(np.unique(ok)) <= set(np.unique(a.pixel_sp[0, slot]))
 
 
 def test_image_flip_keeps_point_pixel_pairs(tiny_prepared):
@@ -62,7 +60,7 @@ def test_image_flip_keeps_point_pixel_pairs(tiny_prepared):
 
 def test_resized_intrinsics_keep_pixels_on_the_same_surface(tiny_prepared):
     c, root = tiny_prepared
-    from largead_jax.data.cache import PreparedSource
+    from largead_jax.prepared.cache import PreparedSource
 
     src = PreparedSource(root, "train", "synthetic:nuscenes_like")
     f = src[0]
@@ -83,22 +81,27 @@ def test_pretrain_runs_logs_and_learns(tiny_prepared, tmp_path):
 
 
 def test_loss_weights_are_an_input_of_one_compiled_step(tiny_prepared):
-    """Configs differing only in loss weights share one traced step (a sweep compiles once), and
+    """Configs differing only in loss weights share one compiled step (a sweep compiles once), and
     the total is the weighted sum of the terms it reports."""
-    from largead_jax.train.pretrain import device_batch, pretraining_for
+    from largead_jax.models.teachers import build_teacher
+    from largead_jax.sparse.batch import shard
+    from largead_jax.train.objective import loss_weights
+    from largead_jax.train.step import StepSpec, init_state, train_step
 
     c = _cfg(tiny_prepared, steps=6, lr=3e-3)  # the step of the test above: already compiled
     c2 = c.copy_and_resolve_references()
     c2.loss.tmp.weight, c2.loss.p2s.weight = 3.0, 0.5
-    run = pretraining_for(c)
-    assert pretraining_for(c2) is run
-    batch = PretrainLoader(c, c.data.dataset_dir).batch(0)
-    out = {}
+    teacher, tv, _, _ = build_teacher(c.teacher.name, c.teacher.weights, c.teacher.endpoint)
+    spec, spec2 = StepSpec.from_config(c, teacher), StepSpec.from_config(c2, teacher)
+    assert spec == spec2 and hash(spec) == hash(spec2)
+    batch, _ = PretrainLoader(c, c.data.dataset_dir).batch(0)
+    out, sizes = {}, []
     for name, cfg in (("base", c), ("swept", c2)):
-        state = run.init_state(batch)  # the step donates its state: a fresh one per call
-        _, m = run.step_fn(state, device_batch(batch, run.mesh), run.teacher_vars, run.loss_weights(cfg))
+        state = init_state(shard(batch, 0), tv, 0, spec=spec)  # the step donates its state: a fresh one per call
+        _, m = train_step(state, batch, tv, loss_weights(cfg, spec.objective), spec=spec)
         out[name] = {k: float(v) for k, v in jax.device_get(m).items()}
-    assert run._jit_step._cache_size() == 1
+        sizes.append(train_step._cache_size())
+    assert sizes[0] == sizes[1]  # the second weight set compiled nothing
     for name, cfg in (("base", c), ("swept", c2)):
         m = out[name]
         expect = sum(float(cfg.loss[k].weight) * m[f"loss_{k}"] for k in ("vfm", "tmp", "p2s"))
@@ -120,9 +123,9 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tiny_prepared, tm
 
 def test_superpixel_capacity_overflow_is_counted(tiny_prepared):
     c = _cfg(tiny_prepared, max_superpixels_per_image=4)
-    b = PretrainLoader(c, c.data.dataset_dir).batch(0)
-    assert b["_stats"]["dropped_superpixels"] > 0
-    assert b["pixel_sp"].max() < 2 * 4
+    b, stats = PretrainLoader(c, c.data.dataset_dir).batch(0)
+    assert stats["dropped_superpixels"] > 0
+    assert b.pixel_sp.max() < 2 * 4
 
 
 def test_unknown_feature_is_refused(tiny_prepared):
@@ -132,19 +135,32 @@ def test_unknown_feature_is_refused(tiny_prepared):
         PretrainLoader(c, c.data.dataset_dir)
 
 
+def _step_parts(c, devices):
+    from largead_jax.models.teachers import build_teacher
+    from largead_jax.sparse.batch import shard
+    from largead_jax.train.distributed import replicate
+    from largead_jax.train.objective import loss_weights
+    from largead_jax.train.step import StepSpec, init_state
+
+    teacher, tv, _, _ = build_teacher(c.teacher.name, c.teacher.weights, c.teacher.endpoint)
+    spec = StepSpec.from_config(c, teacher, devices=devices)
+    tv = replicate(tv, spec.mesh)
+    batch, _ = PretrainLoader(c, c.data.dataset_dir).batch(0)
+    state = replicate(init_state(shard(batch, 0), tv, 0, spec=spec), spec.mesh)
+    return spec, tv, replicate(loss_weights(c, spec.objective), spec.mesh), batch, state
+
+
 def test_two_device_step_equals_one_device_step(tiny_prepared):
     """The same global batch (2 shards) on a 1-device and a 2-device mesh gives the same step."""
-    from largead_jax.train.pretrain import Pretraining, device_batch
+    from largead_jax.train.step import batch_gradients
 
     assert len(jax.devices()) >= 2, "conftest sets --xla_force_host_platform_device_count=2"
     c = _cfg(tiny_prepared, num_shards=2, batch_size=4)  # one temporal pair per shard
-    batch = PretrainLoader(c, c.data.dataset_dir).batch(0)
     outs = []
     for devs in (jax.devices()[:1], jax.devices()[:2]):
-        run = Pretraining(c, devices=devs)
-        assert run.mesh.size == len(devs)
-        state = run.init_state(batch)
-        outs.append(jax.device_get(run.gradients(state, device_batch(batch))))
+        spec, tv, w, batch, state = _step_parts(c, devs)
+        assert spec.mesh.size == len(devs)
+        outs.append(jax.device_get(batch_gradients(state, batch, tv, w, spec=spec)))
     (g1, l1, s1), (g2, l2, s2) = outs
     np.testing.assert_allclose(l1, l2, rtol=1e-5)
     # gradients (what the optimizer consumes) and synchronised batch statistics agree; the
@@ -159,18 +175,17 @@ def test_two_device_step_equals_one_device_step(tiny_prepared):
 
 def test_synchronised_batchnorm_makes_shards_see_global_statistics(tiny_prepared):
     """Two shards of one temporal pair each give the same step as one shard holding both pairs."""
-    from largead_jax.train.pretrain import Pretraining, device_batch
+    from largead_jax.train.step import train_step
 
     c1 = _cfg(tiny_prepared, num_shards=1, batch_size=4, max_points_per_scan=1500)
     c1.model.buckets = (32768,)  # four sparse scans in one shard
     c2 = _cfg(tiny_prepared, num_shards=2, batch_size=4, max_points_per_scan=1500)
-    b1 = PretrainLoader(c1, c1.data.dataset_dir).batch(0)
-    b2 = PretrainLoader(c2, c2.data.dataset_dir).batch(0)
-    r1, r2 = Pretraining(c1, devices=jax.devices()[:1]), Pretraining(c2, devices=jax.devices()[:1])
-    s1, _ = r1.step_fn(r1.init_state(b1), device_batch(b1), r1.teacher_vars)
-    s2, _ = r2.step_fn(r2.init_state(b2), device_batch(b2), r2.teacher_vars)
+    new = []
+    for c in (c1, c2):
+        spec, tv, w, batch, state = _step_parts(c, jax.devices()[:1])
+        new.append(train_step(state, batch, tv, w, spec=spec)[0])
     # batch-norm running statistics depend only on the global batch's valid voxels
-    for x, y in zip(jax.tree_util.tree_leaves(s1["batch_stats"]), jax.tree_util.tree_leaves(s2["batch_stats"])):
+    for x, y in zip(jax.tree_util.tree_leaves(new[0]["batch_stats"]), jax.tree_util.tree_leaves(new[1]["batch_stats"])):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)
 
 
@@ -187,16 +202,20 @@ def test_main_job_end_to_end_writes_its_outputs(tiny_prepared, tmp_path):
     assert (tmp_path / "metrics.jsonl").exists() and (tmp_path / "data_report.json").exists()
     assert any(p.name.endswith("_bev_labels.png") for p in (tmp_path / "pictures").iterdir())
     assert out["pretrain"]["step"] == 2
+    import cv2
+
+    curves = cv2.imread(str(tmp_path / "pictures" / "loss_curves.png"))  # drawn from metrics.jsonl
+    assert curves is not None and curves.shape[0] > 300 and curves.std() > 10
 
 
 def test_loader_yields_temporal_pairs_with_shared_ids(tiny_prepared):
-    from largead_jax.data.cache import PreparedSource
+    from largead_jax.prepared.cache import PreparedSource
 
     c = _cfg(tiny_prepared, max_points_per_scan=0)
     c.model.buckets = (65536,)  # whole scans (the loader only, nothing is compiled)
     ld = PretrainLoader(c, c.data.dataset_dir)
-    b = ld.batch(1)
-    pb, t0, t1 = b["point_batch"][0], b["point_tmp0"][0], b["point_tmp1"][0]
+    b, _ = ld.batch(1)
+    pb, t0, t1 = b.sparse.point_batch[0], b.point_tmp0[0], b.point_tmp1[0]
     assert (t0[pb != 0] == -1).all() and (t1[pb != 1] == -1).all()   # frame t in slot 0, t+n in slot 1
     src = PreparedSource(c.data.dataset_dir, "train", c.data.sources.nusc.name)
     # the anchor is whichever cached item has exactly these ids (uncropped scans keep point order)
@@ -218,28 +237,29 @@ def test_cross_source_term_pools_per_source_and_class():
     import jax.numpy as jnp
 
     from largead_jax import losses
-    from largead_jax.train.pretrain import cross_source_term
+    from largead_jax.sparse.batch import Batch, SparseInput
+    from largead_jax.train.objective import cross_source_term
 
     rng = np.random.default_rng(0)
     P, D, S, C = 300, 8, 3, 5
     emb = rng.normal(size=(P, D)).astype(np.float32)
-    batch = {"source": np.array([2, 0, 2, 1], np.int32), "point_batch": rng.integers(-1, 4, P).astype(np.int32),
-             "point_cls": rng.integers(-1, C, P).astype(np.int32)}
-    batch["point_cls"][(batch["point_batch"] == 3) & (batch["point_cls"] == 4)] = 0  # class 4 absent in source 1
-    batch["point_mask"] = batch["point_batch"] >= 0
+    pbatch, cls = rng.integers(-1, 4, P).astype(np.int32), rng.integers(-1, C, P).astype(np.int32)
+    cls[(pbatch == 3) & (cls == 4)] = 0  # class 4 absent in source 1
+    source = np.array([2, 0, 2, 1], np.int32)
+    sp = SparseInput(None, pbatch >= 0, pbatch, (), (), ())
+    batch = Batch(None, sp, point_cls=cls, source=source)
     got = float(cross_source_term(jnp.asarray(emb), batch, S, C, 0.07))
     pooled, valid = np.zeros((S, C, D), np.float32), np.zeros((S, C), bool)
     for s in range(S):
         for k in range(C):
-            sel = batch["point_mask"] & (batch["point_cls"] == k) & \
-                (batch["source"][np.clip(batch["point_batch"], 0, None)] == s)
+            sel = (pbatch >= 0) & (cls == k) & (source[np.clip(pbatch, 0, None)] == s)
             if sel.any():
                 pooled[s, k], valid[s, k] = emb[sel].mean(0), True
     vals = [float(losses.cross_source_loss(pooled[m], pooled[n], valid[m], valid[n], 0.07))
             for m in range(S) for n in range(m + 1, S) if (valid[m] & valid[n]).any()]
     assert len(vals) == 3 and not valid[1, 4]
     np.testing.assert_allclose(got, np.mean(vals), rtol=1e-5)
-    one = dict(batch, source=np.zeros(4, np.int32))  # a single source in the shard: no pair, zero
+    one = batch.replace(source=np.zeros(4, np.int32))  # a single source in the shard: no pair, zero
     assert float(cross_source_term(jnp.asarray(emb), one, S, C, 0.07)) == 0.0
 
 
@@ -251,8 +271,8 @@ def test_temporal_terms_vanish_for_identical_frames():
     import jax.numpy as jnp
 
     from largead_jax import losses
-    from largead_jax.config_defaults import base_config
-    from largead_jax.train.pretrain import loss_terms
+    from largead_jax.sparse.batch import Batch
+    from largead_jax.train.objective import Objective, loss_terms
 
     K, per_seg, T, tau = 6, 5, 8, 0.07
     seg = np.repeat(np.arange(K), per_seg)                      # one frame: K segments
@@ -261,11 +281,9 @@ def test_temporal_terms_vanish_for_identical_frames():
     feats = np.concatenate([emb, emb])                          # frame t, then the same scan at t+1
     t0 = np.concatenate([seg, np.full(n, -1)]).astype(np.int32)
     t1 = np.concatenate([np.full(n, -1), seg]).astype(np.int32)
-    batch = {"point_tmp0": t0, "point_tmp1": t1, "tmp_sample": np.arange(2 * n, dtype=np.int32)}
-    c = base_config()
-    c.loss.vfm.enabled = c.loss.cdp.enabled = False
-    terms = loss_terms(jnp.asarray(feats), jnp.zeros((1, 1, 1, 16)), batch, c,
-                       {"temporal": T, "superpixels": 1, "sources": 1, "classes": 0})
+    batch = Batch(None, None, point_tmp0=t0, point_tmp1=t1, tmp_sample=np.arange(2 * n, dtype=np.int32))
+    objective = Objective(("tmp", "p2s"), tau, 1, T, 1, 0)
+    terms = loss_terms(jnp.asarray(feats), jnp.zeros((1, 1, 1, 16)), batch, objective)
     floor = np.log1p((K - 1) * np.exp(-1 / tau))                # InfoNCE with one positive at cos 1, rest 0
     assert float(terms["p2s"]) < 2 * floor + 1e-5 and floor < 1e-5
     assert float(terms["tmp"]) < 4 * floor + 1e-5
@@ -274,3 +292,31 @@ def test_temporal_terms_vanish_for_identical_frames():
     both = np.where(t0 >= 0, t0, np.where(t1 >= 0, t1 + T, -1))  # the wrong wiring: 2T prototypes
     wrong = float(losses.point_to_segment_loss(jnp.asarray(feats), jnp.asarray(both), 2 * T, tau))
     assert abs(wrong - np.log(2)) < 1e-3
+
+
+# The loss curve of a tiny run, recorded with the code before the layout move (and with L_p2s per
+# frame): the move must not change what a config computes. Every setting it depends on is
+# spelled out, so later changes of defaults do not move it.
+PINNED_CURVE = [
+    {"step": 1, "loss": 19.095573, "loss_vfm": 5.351788, "loss_tmp": 8.979014, "loss_p2s": 4.764772, "grad_norm": 14.28784},
+    {"step": 2, "loss": 18.505259, "loss_vfm": 5.407565, "loss_tmp": 8.725625, "loss_p2s": 4.372068, "grad_norm": 10.264554},
+    {"step": 3, "loss": 17.639624, "loss_vfm": 5.175462, "loss_tmp": 8.214863, "loss_p2s": 4.249298, "grad_norm": 8.712769},
+    {"step": 4, "loss": 17.716244, "loss_vfm": 5.451982, "loss_tmp": 8.145206, "loss_p2s": 4.119056, "grad_norm": 7.712839},
+]
+
+
+def test_pinned_loss_curve_of_a_tiny_run(tiny_prepared, tmp_path):
+    c = _cfg(tiny_prepared, steps=4, lr=1e-3, checkpoint_every=4, superpixel_kind="slic", id_mode="per_image",
+             max_points_per_scan=3000, image_hw=(48, 80), cameras_per_scan=1, temperature=0.07, weight_decay=1e-4,
+             warmup_frac=0.1, clip_norm=1.0, max_superpixels_per_image=256, max_temporal_segments=256,
+             temporal_points_per_scan=2048, misalignment_percent=0.0, mixing="mixed")
+    c.pretrain.augment.update(rotate=True, flip=True, scale=(0.95, 1.05), image_flip=True)
+    c.teacher.update(name="efficientnet_lite0", weights="default", endpoint="stage5")
+    c.model.update(arch="minkunet18", width=0.125, embed_dim=64, buckets=(16384,))
+    c.loss.cdp.enabled = False
+    pretrain(c, tmp_path, progress=False)
+    got = [json.loads(ln) for ln in (tmp_path / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in got] == [r["step"] for r in PINNED_CURVE]
+    for g, want in zip(got, PINNED_CURVE):
+        for k in ("loss", "loss_vfm", "loss_tmp", "loss_p2s", "grad_norm"):
+            np.testing.assert_allclose(g[k], want[k], rtol=2e-5, err_msg=f"step {g['step']} {k}")

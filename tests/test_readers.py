@@ -272,11 +272,11 @@ def test_waymo_bad_inputs(waymo_root, tmp_path):
 def _kitti_config(root, on_error):
     import ml_collections as mlc
 
-    from largead_jax.config_defaults import base_config, dataset_source
+    from largead_jax.defaults import base_config, dataset_source
 
     c = base_config()
     c.data.sources = mlc.ConfigDict(dict(kitti=dataset_source("semantickitti", root, on_error=on_error, sequences=[0])))
-    c.data.superpixels = ("slic",)
+    c.data.superpixel_kinds = ("slic",)
     c.data.temporal.enabled = False
     c.data.prepare_workers = 1
     return c
@@ -286,8 +286,8 @@ def test_prepare_skips_bad_frames_only_when_asked(kitti_root, tmp_path, caplog):
     import logging
     import shutil
 
-    from largead_jax.data.cache import CacheError, PreparedSource
-    from largead_jax.data.prepare import is_prepared, prepare
+    from largead_jax.prepared.cache import CacheError, PreparedSource
+    from largead_jax.prepared.prepare import is_prepared, prepare
 
     root = tmp_path / "k"
     shutil.copytree(kitti_root, root)
@@ -317,8 +317,8 @@ def test_imported_vfm_masks_are_prepared_for_a_real_dataset(kitti_root, tmp_path
     superpixels of a KITTI-format dataset; a missing mask file names itself."""
     import cv2
 
-    from largead_jax.data.cache import PreparedSource
-    from largead_jax.data.prepare import prepare
+    from largead_jax.prepared.cache import PreparedSource
+    from largead_jax.prepared.prepare import prepare
     from largead_jax.superpixels.vfm_files import VFMFileError
     from largead_jax.superpixels.vfm_import import encode_rle, sam_masks_to_ids
 
@@ -339,7 +339,7 @@ def test_imported_vfm_masks_are_prepared_for_a_real_dataset(kitti_root, tmp_path
             json.dumps([{"id": 7, "category_id": 3}, {"id": 12, "category_id": 5}]))
     c = _kitti_config(kitti_root, "raise")
     c.data.sources.kitti.vfm_dir = str(vfm)
-    c.data.superpixels = ("sam", "seem")
+    c.data.superpixel_kinds = ("sam", "seem")
     data = prepare(c, tmp_path / "w", splits=("train",), progress=False)
     src = PreparedSource(data, "train", "semantickitti")
     for k in range(2):

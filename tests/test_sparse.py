@@ -223,15 +223,19 @@ def test_bucket_capacities_hold_the_batch_and_never_truncate():
     assert sb.point_mask.sum() == 5000 and sb.num_points == [3000, 2000]
     assert all(m.sum() == n for m, n in zip(sb.voxel_mask, sb.num_voxels))
     assert all(km.pairs <= km.in_idx.size for km in sb.sub + sb.down)
-    with pytest.raises(CapacityError, match="largest bucket"):
+    with pytest.raises(CapacityError, match=r"3000 points exceed the point capacity 192.*model\.buckets"):
         build_batch([_scan(rng, 3000)], levels=4, grid="cartesian", voxel_size=0.2, buckets=(64,))
+    scan = _scan(rng, 3000)
+    nvox = len(unique_voxels(grid_coords(scan, "cartesian", 0.2))[0])
+    with pytest.raises(CapacityError, match=rf"level 0 has {nvox} voxels, its capacity is 1024.*max_points_per_scan"):
+        build_batch([scan], levels=4, grid="cartesian", voxel_size=0.2, buckets=(1024,))
 
 
 def _run_unet(sbs, feats_list, variables=None):
     m = MinkUNet("minkunet18", width=0.25)
     outs = []
     for sb, feats in zip(sbs, feats_list):
-        b = {k: jnp.asarray(v) for k, v in sb.as_dict().items()}
+        b = jax.tree_util.tree_map(jnp.asarray, sb.arrays())
         f = np.zeros((sb.capacity.points, feats.shape[1]), np.float32)
         f[: len(feats)] = feats
         if variables is None:
@@ -256,7 +260,7 @@ def test_minkunet_batch_of_two_equals_one_by_one():
 def test_minkunet34_runs_and_has_the_res16unet34c_plan():
     rng = np.random.default_rng(8)
     sb = build_batch([_scan(rng, 800)], levels=5, grid="cartesian", voxel_size=0.2)
-    b = {k: jnp.asarray(v) for k, v in sb.as_dict().items()}
+    b = jax.tree_util.tree_map(jnp.asarray, sb.arrays())
     m = MinkUNet("minkunet34", width=1.0)
     f = jnp.ones((sb.capacity.points, 1))
     shapes = jax.eval_shape(lambda: m.init(jax.random.key(0), f, b, train=True))

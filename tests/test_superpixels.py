@@ -3,6 +3,7 @@ import pytest
 
 from largead_jax.data.projection import project_frame
 from largead_jax.superpixels import decode_rle, panoptic_to_ids, sam_masks_to_ids, slic_superpixels, superpoints
+from largead_jax.superpixels import simulated_vfm as sv
 from largead_jax.superpixels.simulated_vfm import simulated_vfm
 from largead_jax.superpixels.vfm_import import encode_rle
 
@@ -69,16 +70,78 @@ def test_slic_parameters_and_coverage(nusc_frames):
 
 def test_simulated_vfm_modes(nusc_frames):
     cam = nusc_frames[0].cameras[0]
-    sam, none = simulated_vfm(cam, "sam")
-    seem, cls = simulated_vfm(cam, "seem")
-    assert none is None and cls is not None
-    assert sam.max() > seem.max()  # SAM-like over-segments
-    assert ((sam < 0) == (cam.semantic < 0)).all()  # sky is uncovered in both
-    # every SEEM-like mask holds one class, the one reported for it
-    for k in range(seem.max() + 1):
-        assert set(np.unique(cam.semantic[seem == k]).tolist()) == {int(cls[k])}
+    sam, none = simulated_vfm(cam, "sam", seed=1)
+    seem, cls = simulated_vfm(cam, "seem", seed=1)
+    assert none is None and cls is not None and len(cls) == seem.max() + 1
+    assert sam.max() > seem.max()  # SAM-like is the finer of the two
+    assert set(cls.tolist()) <= set(range(len(sv.VOCABULARY)))  # SEEM's own vocabulary, not the labels
+    np.testing.assert_array_equal(simulated_vfm(cam, "sam", seed=1)[0], sam)  # seeded per image
+    assert not np.array_equal(simulated_vfm(cam, "sam", seed=2)[0], sam)
     with pytest.raises(ValueError, match="mode"):
         simulated_vfm(cam, "nope")
+
+
+def _exact(monkeypatch, **consts):
+    """Rules without boundary noise and small-mask filtering (plus overrides), to test them exactly."""
+    for k, v in dict(SAM_BOUNDARY_PX=0.0, SEEM_BOUNDARY_PX=0.0, SAM_MIN_AREA=0.0, SEEM_MIN_AREA=0.0, **consts).items():
+        monkeypatch.setattr(sv, k, v)
+
+
+def test_sam_rules_object_or_part_level(nusc_frames, monkeypatch):
+    cam = nusc_frames[0].cameras[0]
+    obj = (cam.part >= 1000) & (cam.part < 10_000_000)
+    prim = np.where(obj, (cam.part - 1000) // 8, -1)
+    _exact(monkeypatch, SAM_WHOLE_OBJECT=1.0)
+    ids, _ = simulated_vfm(cam, "sam", seed=0)
+    things = [i for i in np.unique(cam.instance) if i > 0]
+    assert things
+    for i in things:  # a whole instance is one mask, and that mask is nothing else
+        (k,) = np.unique(ids[cam.instance == i])
+        assert (cam.instance[ids == k] == i).all()
+    _exact(monkeypatch, SAM_WHOLE_OBJECT=0.0, SAM_FACE_SPLIT=0.0)
+    ids, _ = simulated_vfm(cam, "sam", seed=0)
+    for p in np.unique(prim[obj]):  # part level: one mask per primitive
+        (k,) = np.unique(ids[prim == p])
+        assert (prim[ids == k] == p).all()
+    assert ((ids < 0) == (cam.semantic < 0)).all()  # only the sky is uncovered without the area filter
+
+
+def test_seem_rules_instances_and_vocabulary(nusc_frames, monkeypatch):
+    cam = nusc_frames[0].cameras[0]
+    _exact(monkeypatch)
+    ids, cls = simulated_vfm(cam, "seem", seed=0)
+    for k in range(len(cls)):
+        m = ids == k
+        inst = np.unique(cam.instance[m])
+        true = np.unique(cam.semantic[m])
+        if inst.max() > 0 and len(inst) == 1:  # a thing mask: one instance, named by its class's table
+            names = {n for n, _ in sv.CONFUSION[int(true[0])]}
+            assert sv.VOCABULARY[cls[k]] in names
+        else:  # a stuff mask: every true class in it may be called this name
+            for t in true:
+                if t in sv.CONFUSION and not np.isin(t, sv.C.THING_CLASSES):
+                    assert sv.VOCABULARY[cls[k]] in {n for n, _ in sv.CONFUSION[int(t)]} or t in (sv.C.POLE, sv.C.SIGN)
+
+
+def test_seem_confusions_follow_the_table():
+    """Names drawn for 400 car instances (hand-made buffers) follow CONFUSION: ~92% car, ~8% truck."""
+    from largead_jax.data.frame import Camera
+
+    n = 20
+    inst = (np.arange(n * n).reshape(n, n) + 1).repeat(6, 0).repeat(6, 1).astype(np.int32)
+    sem = np.full(inst.shape, sv.C.CAR, np.int32)
+    cam = Camera("x", np.zeros(inst.shape + (3,), np.uint8), np.eye(3), np.eye(4), semantic=sem, instance=inst,
+                 part=1000 + (inst - 1) * 8)
+    monkeypatch = pytest.MonkeyPatch()
+    for k in ("SEEM_BOUNDARY_PX", "SEEM_MIN_AREA"):
+        monkeypatch.setattr(sv, k, 0.0)
+    try:
+        names = np.concatenate([simulated_vfm(cam, "seem", seed=s)[1] for s in range(2)])
+    finally:
+        monkeypatch.undo()
+    assert len(names) == 2 * n * n
+    share = np.mean(names == sv.VOCABULARY.index("car"))
+    assert abs(share - 0.92) < 0.03 and set(names.tolist()) <= {sv.VOCABULARY.index("car"), sv.VOCABULARY.index("truck")}
 
 
 def test_superpoints_per_image_ids_are_disjoint_and_stable(nusc_frames):
@@ -104,14 +167,24 @@ def test_superpoints_per_image_ids_are_disjoint_and_stable(nusc_frames):
 def test_superpoints_per_class_pools_across_cameras(nusc_frames):
     f = nusc_frames[0]
     projs = project_frame(f)
-    out = [simulated_vfm(c, "seem") for c in f.cameras]
-    sp = superpoints(f.num_points, projs, [m for m, _ in out], [c for _, c in out], id_mode="per_class")
+    maps = [simulated_vfm(c, "seem", seed=0)[0] for c in f.cameras]
+    # each mask's class: the majority true class of its pixels (an oracle naming, so the pooling is testable)
+    classes = [np.array([np.bincount(np.maximum(c.semantic[m == k], 0)).argmax() for k in range(m.max() + 1)])
+               for c, m in zip(f.cameras, maps)]
+    sp = superpoints(f.num_points, projs, maps, classes, id_mode="per_class")
     matched = sp.point_ids >= 0
     assert matched.mean() > 0.3
     # one superpoint per class: the superpoint's class is the label of (nearly) all its points;
-    # camera-LiDAR parallax puts a few points on a neighbouring surface
+    # parallax and the masks' boundary noise put a few points on a neighbouring surface
     agree = sp.classes[sp.point_ids[matched]] == f.labels[matched]
-    assert agree.mean() > 0.9
-    assert len(np.unique(sp.point_ids[matched])) == len(np.unique(f.labels[matched]))
+    assert agree.mean() > 0.85
+    assert len(np.unique(sp.point_ids[matched])) == len(np.unique(sp.classes[sp.point_ids[matched]]))
     with pytest.raises(ValueError, match="class"):
-        superpoints(f.num_points, projs, [m for m, _ in out], None, id_mode="per_class")
+        superpoints(f.num_points, projs, maps, None, id_mode="per_class")
+    # the static layout a jit step reads: a class's id is the class itself, ids >= capacity dropped and counted
+    st = superpoints(f.num_points, projs, maps, classes, id_mode="per_class", capacity=32)
+    np.testing.assert_array_equal(st.point_ids >= 0, matched)
+    np.testing.assert_array_equal(st.point_ids[matched], sp.classes[sp.point_ids[matched]])
+    small = superpoints(f.num_points, projs, maps, classes, id_mode="per_class", capacity=8)
+    assert small.dropped == sum(len({int(c) for c in cl if c >= 8}) for cl in classes) > 0
+    assert small.point_ids.max() < 8

@@ -4,12 +4,13 @@ import json
 import numpy as np
 import pytest
 
-from largead_jax.data import cache
+from largead_jax.prepared import cache
 from largead_jax.data.frame import Frame
-from largead_jax.data.prepare import is_prepared, prepare_temporal, temporal_groups
+from largead_jax.prepared.prepare import is_prepared
+from largead_jax.prepared.temporal import prepare_temporal, temporal_groups
 from largead_jax.data.sources import load_source
 from largead_jax.data.synthetic.classes import VEHICLE_CLASSES
-from largead_jax.data.temporal_segments import SegmentParams, purity_coverage, ransac_ground, temporal_segments
+from largead_jax.prepared.temporal_segments import SegmentParams, purity_coverage, ransac_ground, temporal_segments
 
 GROUND = (1, 2, 3)  # road, sidewalk, terrain
 

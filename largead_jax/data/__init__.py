@@ -1,4 +1,5 @@
-"""Frames, data sources, projection and the on-disk cache."""
+"""The frame contract and the sources that yield frames: the embedded procedural scenes and the
+readers of real datasets; the point -> pixel projection (Eq. 1)."""
 from .frame import Camera, Frame
 from .sources import load_source
 

@@ -120,11 +120,20 @@ class Frame:
     def num_points(self) -> int:
         return int(self.points.shape[0])
 
+    @property
+    def item(self) -> str:
+        """The frame's name in a prepared dataset and in VFM mask files: `<sequence>_<index:06d>`."""
+        return item_name(self.sequence, self.index)
+
     def camera(self, name: str) -> Camera:
         for cam in self.cameras:
             if cam.name == name:
                 return cam
         raise KeyError(f"frame {self.sequence}/{self.index} has no camera {name!r}")
+
+
+def item_name(sequence: str, index: int) -> str:
+    return f"{sequence}_{int(index):06d}"
 
 
 def _checked(m, shape, what) -> np.ndarray:

@@ -10,9 +10,9 @@ def load_source(name: str, root=None, split: str = "train", **options):
     name: "synthetic:<profile>" (nuscenes_like | kitti_like | waymo_like; needs no root),
         "nuscenes" (options: version, split_file, cameras, lidarseg),
         one of KITTI_FORMAT (options: label_map, sequences, cameras),
-        "waymo" (Open Dataset v2 parquet; options: cameras; needs pyarrow) or
-        "prepared" (a folder written by `python -m largead_jax.data.prepare`; root = that folder).
+        "waymo" (Open Dataset v2 parquet; options: cameras; needs pyarrow).
     options: passed to the source (synthetic: num_scenes, frames_per_scene, seed, cameras).
+    A prepared dataset (frames + superpixels on disk) is read with largead_jax.prepared.PreparedSource.
     """
     if name.startswith("synthetic:"):
         from .synthetic.source import SyntheticSource
@@ -20,15 +20,9 @@ def load_source(name: str, root=None, split: str = "train", **options):
         if root is not None:
             raise ValueError(f"{name} is generated and takes no root (got {root!r})")
         return SyntheticSource(name.split(":", 1)[1], split=split, **options)
-    if name == "prepared":
-        from .cache import PreparedSource
-
-        if root is None:
-            raise ValueError("the prepared source needs root=<dataset folder>")
-        return PreparedSource(root, split=split, **options)
     if name not in ("nuscenes", "waymo") + KITTI_FORMAT:
-        raise ValueError(f"unknown source {name!r}: use 'synthetic:<profile>', 'nuscenes', one of {KITTI_FORMAT}, "
-                         "'waymo' or 'prepared'")
+        raise ValueError(f"unknown source {name!r}: use 'synthetic:<profile>', 'nuscenes', one of {KITTI_FORMAT} "
+                         "or 'waymo'")
     if root is None:
         raise ValueError(f"source {name!r} reads a dataset on disk: set its root (config.data.sources.<key>.root)")
     if name == "nuscenes":
@@ -42,6 +36,11 @@ def load_source(name: str, root=None, split: str = "train", **options):
     from .readers.waymo import WaymoSource
 
     return WaymoSource(root, split=split, **options)
+
+
+def source_dirname(name: str) -> str:
+    """A source name as a folder / file-name part ("synthetic:kitti_like" -> "synthetic__kitti_like")."""
+    return name.replace(":", "__")
 
 
 def class_info(name: str, options: dict | None = None) -> tuple[tuple, tuple]:

@@ -23,7 +23,7 @@ def _w(c, width):
 
 
 class MinkUNet(nn.Module):
-    """batch: dict from sparse.batch.SparseBatch.as_dict(); point_feats: (P, L).
+    """point_feats: (P, L); sp: the batch's SparseInput (sparse/batch.py).
 
     Returns (P, out_channels) features per point (padding rows zero).
     """
@@ -37,30 +37,30 @@ class MinkUNet(nn.Module):
         return _w(PLANES[-1], self.width)
 
     @nn.compact
-    def __call__(self, point_feats, batch, train: bool):
+    def __call__(self, point_feats, sp, train: bool):
         if self.arch not in LAYERS:
             raise ValueError(f"unknown arch {self.arch!r}; choose from {sorted(LAYERS)}")
         layers = LAYERS[self.arch]
         planes = [_w(p, self.width) for p in PLANES]
-        nv0 = batch["vmask0"].shape[0]
-        pv = batch["point_voxel"]
+        nv0 = sp.voxel_mask[0].shape[0]
+        pv = sp.point_voxel
         # points -> voxels: mean of the point features in each voxel (padding points drop out)
-        x = segment_mean_rows(point_feats, jnp.where(batch["point_mask"], pv, nv0), nv0)
+        x = segment_mean_rows(point_feats, jnp.where(sp.point_mask, pv, nv0), nv0)
         ax = self.bn_axes
-        x = ConvBNReLU(_w(STEM, self.width), bn_axes=ax)(x, batch, 0, train)
-        x = ConvBNReLU(_w(STEM, self.width), bn_axes=ax)(x, batch, 0, train)
+        x = ConvBNReLU(_w(STEM, self.width), bn_axes=ax)(x, sp, 0, train)
+        x = ConvBNReLU(_w(STEM, self.width), bn_axes=ax)(x, sp, 0, train)
         skips = [x]
         for s in range(4):  # encoder: level s -> s+1
-            x = ConvBNReLU(x.shape[-1], kind="down", bn_axes=ax)(x, batch, s, train)
+            x = ConvBNReLU(x.shape[-1], kind="down", bn_axes=ax)(x, sp, s, train)
             for _ in range(layers[s]):
-                x = BasicBlock(planes[s], bn_axes=ax)(x, batch, s + 1, train)
+                x = BasicBlock(planes[s], bn_axes=ax)(x, sp, s + 1, train)
             skips.append(x)
         for s in range(4):  # decoder: level 4-s -> 3-s
             lvl = 3 - s
-            x = ConvBNReLU(planes[4 + s], kind="up", bn_axes=ax)(x, batch, lvl, train)
+            x = ConvBNReLU(planes[4 + s], kind="up", bn_axes=ax)(x, sp, lvl, train)
             x = jnp.concatenate([x, skips[lvl]], axis=-1)
             for _ in range(layers[4 + s]):
-                x = BasicBlock(planes[4 + s], bn_axes=ax)(x, batch, lvl, train)
+                x = BasicBlock(planes[4 + s], bn_axes=ax)(x, sp, lvl, train)
         # voxels -> points (padding points read row 0 and are zeroed)
         feats = jnp.take(x, jnp.minimum(pv, nv0 - 1), axis=0)
-        return jnp.where(batch["point_mask"][:, None], feats, 0)
+        return jnp.where(sp.point_mask[:, None], feats, 0)

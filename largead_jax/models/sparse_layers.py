@@ -4,8 +4,8 @@ Linen rather than NNX: the train step is a plain pure function of (params, batch
 is what jit with donation, NamedSharding and orbax all take directly; NNX would be split back
 into exactly that at the jit boundary anyway.
 
-A sparse level is a (capacity, C) feature array plus its voxel mask and kernel map; the batch
-dict built by sparse/batch.py carries them under the names `sub{l}_*`, `down{l}_*`, `vmask{l}`.
+A sparse level is a (capacity, C) feature array plus its voxel mask and kernel maps, all read
+from the batch's `SparseInput` (sparse/batch.py): `voxel_mask[l]`, `sub[l]`, `down[l]`.
 """
 from __future__ import annotations
 
@@ -15,12 +15,8 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
+from ..sparse.batch import SparseInput
 from ..sparse.ops import masked_moments, sparse_conv
-
-
-def kmap(batch, kind: str, level: int):
-    p = f"{kind}{level}_"
-    return batch[p + "in"], batch[p + "out"], batch[p + "off"]
 
 
 class SparseConv(nn.Module):
@@ -73,21 +69,21 @@ class ConvBNReLU(nn.Module):
     bn_axes: tuple = ()
 
     @nn.compact
-    def __call__(self, x, batch, level: int, train: bool):
+    def __call__(self, x, sp: SparseInput, level: int, train: bool):
         if self.kind == "sub":
-            i, o, k = kmap(batch, "sub", level)
-            out_level, kv = level, 27
+            m = sp.sub[level]
+            i, o, out_level, kv = m.in_idx, m.out_idx, level, 27
         elif self.kind == "down":
-            i, o, k = kmap(batch, "down", level)
-            out_level, kv = level + 1, 8
+            m = sp.down[level]
+            i, o, out_level, kv = m.in_idx, m.out_idx, level + 1, 8
         elif self.kind == "up":  # transposed conv reuses the strided map, reversed
-            o, i, k = kmap(batch, "down", level)
-            out_level, kv = level, 8
+            m = sp.down[level]
+            i, o, out_level, kv = m.out_idx, m.in_idx, level, 8
         else:
             raise ValueError(self.kind)
-        mask = batch[f"vmask{out_level}"]
+        mask = sp.voxel_mask[out_level]
         centre = mask if self.kind == "sub" else None  # batch maps leave the centre to a dense matmul
-        y = SparseConv(self.features, kv)(x, i, o, k, mask.shape[0], centre)
+        y = SparseConv(self.features, kv)(x, i, o, m.offset, mask.shape[0], centre)
         y = MaskedBatchNorm(axis_names=self.bn_axes)(y, mask, not train)
         return nn.relu(y) if self.relu else y
 
@@ -99,10 +95,10 @@ class BasicBlock(nn.Module):
     bn_axes: tuple = ()
 
     @nn.compact
-    def __call__(self, x, batch, level: int, train: bool):
-        mask = batch[f"vmask{level}"]
-        y = ConvBNReLU(self.features, bn_axes=self.bn_axes)(x, batch, level, train)
-        y = ConvBNReLU(self.features, relu=False, bn_axes=self.bn_axes)(y, batch, level, train)
+    def __call__(self, x, sp: SparseInput, level: int, train: bool):
+        mask = sp.voxel_mask[level]
+        y = ConvBNReLU(self.features, bn_axes=self.bn_axes)(x, sp, level, train)
+        y = ConvBNReLU(self.features, relu=False, bn_axes=self.bn_axes)(y, sp, level, train)
         if x.shape[-1] != self.features:  # 1x1 projection shortcut
             x = nn.Dense(self.features, use_bias=False)(x)
             x = MaskedBatchNorm(axis_names=self.bn_axes)(x, mask, not train)

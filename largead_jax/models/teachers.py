@@ -46,6 +46,16 @@ def build_teacher(name: str, weights: str = "default", endpoint: str | None = No
     raise ValueError(f"unknown teacher {name!r}; available: {', '.join(TEACHERS)}")
 
 
+def teacher_stride(name: str, endpoint: str | None = None) -> int:
+    """Output stride of a teacher's endpoint, without loading weights."""
+    if name in _CNNS:
+        _, endpoints, default_endpoint, _, _ = _CNNS[name]
+        return int(endpoints[endpoint or default_endpoint][0])
+    if name.startswith("dinov2_"):
+        return int(vit.PATCH)
+    raise ValueError(f"unknown teacher {name!r}; available: {', '.join(TEACHERS)}")
+
+
 def _local_path(name, weights):
     if weights in ("default", "", None):
         raise ValueError(f"teacher {name} has no bundled weights: set config.teacher.weights to the local path of "

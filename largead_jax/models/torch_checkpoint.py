@@ -1,10 +1,13 @@
 """Read PyTorch checkpoint files (state dicts of tensors) into numpy, without torch.
 
 Both formats torch.save writes are read: the zip archive (torch >= 1.6) and the legacy
-sequence of pickles (older releases, e.g. the EfficientNet-Lite0 .pth shipped on PyPI). The
-unpickler admits only what a weights-only checkpoint may contain (tensors, ordered dicts,
-plain containers), like `torch.load(..., weights_only=True)`; anything else is refused with the
-file named. When torch is installed it is used instead, and the tests check both agree.
+sequence of pickles (older releases, e.g. the EfficientNet-Lite0 .pth shipped on PyPI). Every
+pickle of both formats (the legacy header's magic number, protocol and system info, the state
+dict, the storage keys; the zip's data.pkl) goes through a restricted unpickler that admits only
+what a weights-only checkpoint may contain (tensors, ordered dicts, plain containers), like
+`torch.load(..., weights_only=True)`: a file that asks for anything else (a `__reduce__` to
+os.system, say) is refused with the file named, and nothing in it runs. When torch is installed
+it is used instead (with weights_only=True), and the tests check both agree.
 """
 from __future__ import annotations
 
@@ -42,6 +45,13 @@ class _StorageType:
 
 
 def _rebuild_tensor(storage, offset, size, stride, *unused):
+    # as_strided reads whatever memory the numbers point at: check they stay inside the storage
+    ok = all(isinstance(v, int) and v >= 0 for v in (offset, *size, *stride)) and len(size) == len(stride)
+    if ok and all(n > 0 for n in size):
+        ok = offset + sum((n - 1) * st for n, st in zip(size, stride)) < len(storage)
+    if not ok:
+        raise CheckpointError(f"tensor view (offset {offset}, size {size}, stride {stride}) outside its storage of "
+                              f"{len(storage)} elements")
     if len(size) == 0:
         return storage[offset].copy()
     item = storage.itemsize
@@ -61,6 +71,8 @@ class _Unpickler(pickle.Unpickler):
         self._path = path
 
     def find_class(self, module, name):
+        if self._load_storage is None:  # a header pickle holds plain values only
+            raise CheckpointError(f"{self._path}: refusing to unpickle {module}.{name} in a checkpoint header")
         if module == "collections" and name == "OrderedDict":
             return collections.OrderedDict
         if module == "torch._utils" and name == "_rebuild_tensor_v2":
@@ -72,7 +84,7 @@ class _Unpickler(pickle.Unpickler):
         raise CheckpointError(f"{self._path}: refusing to unpickle {module}.{name} (not a weights-only checkpoint)")
 
     def persistent_load(self, saved_id):
-        if not (isinstance(saved_id, tuple) and saved_id and saved_id[0] == "storage"):
+        if self._load_storage is None or not (isinstance(saved_id, tuple) and saved_id and saved_id[0] == "storage"):
             raise CheckpointError(f"{self._path}: unexpected persistent id {saved_id!r}")
         return self._load_storage(*saved_id[1:])
 
@@ -92,15 +104,23 @@ def _load_zip(path: Path) -> dict:
                 cache[key] = np.frombuffer(raw, dtype=stype.dtype)
             return cache[key]
 
-        return _Unpickler(io.BytesIO(z.read(pkl[0])), load_storage, path).load()
+        try:
+            return _Unpickler(io.BytesIO(z.read(pkl[0])), load_storage, path).load()
+        except CheckpointError as e:
+            raise e if str(path) in str(e) else CheckpointError(f"{path}: {e}") from None
+
+
+def _plain(f, path):
+    """One header pickle of a legacy file: plain values only (no class, no persistent id)."""
+    return _Unpickler(f, None, path).load()
 
 
 def _load_legacy(path: Path) -> dict:
     with open(path, "rb") as f:
-        if pickle.load(f) != _LEGACY_MAGIC:
+        if _plain(f, path) != _LEGACY_MAGIC:
             raise CheckpointError(f"{path}: not a PyTorch checkpoint (bad magic number)")
-        pickle.load(f)  # protocol version
-        pickle.load(f)  # system info
+        _plain(f, path)  # protocol version
+        _plain(f, path)  # system info
         storages = {}  # key -> (dtype, numel, views)
 
         def load_storage(stype, key, location, numel, view_metadata):
@@ -110,15 +130,27 @@ def _load_legacy(path: Path) -> dict:
             return _LazyStorage(holder)
 
         result = _Unpickler(f, load_storage, path).load()
-        keys = pickle.load(f)
+        keys = _plain(f, path)
+        if not isinstance(keys, list) or not all(isinstance(k, str) for k in keys):
+            raise CheckpointError(f"{path}: malformed storage key list")
         for key in keys:
             (n,) = struct.unpack("<q", f.read(8))
+            if key not in storages:
+                raise CheckpointError(f"{path}: storage {key!r} listed but never used by the state dict")
             h = storages[key]
+            if not 0 <= n <= (1 << 34):
+                raise CheckpointError(f"{path}: storage {key} claims {n} elements")
             raw = f.read(n * h["dtype"].itemsize)
             if len(raw) != n * h["dtype"].itemsize:
                 raise CheckpointError(f"{path}: truncated (storage {key} has {len(raw)} of {n * h['dtype'].itemsize} bytes)")
             h["array"] = np.frombuffer(raw, dtype=h["dtype"])
-    return _resolve(result)
+    missing = [k for k, h in storages.items() if h["array"] is None]
+    if missing:
+        raise CheckpointError(f"{path}: storages {missing[:5]} used by the state dict are not in the file")
+    try:
+        return _resolve(result)
+    except CheckpointError as e:
+        raise CheckpointError(f"{path}: {e}") from None
 
 
 class _LazyStorage:
@@ -162,14 +194,21 @@ def load_state_dict(path, prefer_torch: bool = True) -> dict:
         except ImportError:
             torch = None
         if torch is not None:
-            raw = torch.load(path, map_location="cpu", weights_only=True)
+            try:
+                raw = torch.load(path, map_location="cpu", weights_only=True)
+            except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError... for bad files
+                raise CheckpointError(f"{path}: unreadable or unsafe checkpoint ({type(e).__name__}: "
+                                      f"{str(e).splitlines()[0][:300]})") from None
             sd = {k: (v.float().numpy() if v.dtype == torch.bfloat16 else v.numpy()) if hasattr(v, "numpy") else v
                   for k, v in _unwrap(raw).items()}
     if sd is None:
         try:
             raw = _load_zip(path) if zipfile.is_zipfile(path) else _load_legacy(path)
-        except (pickle.UnpicklingError, EOFError, struct.error) as e:
-            raise CheckpointError(f"{path}: unreadable checkpoint ({e})") from None
+        except (pickle.UnpicklingError, EOFError, struct.error, zipfile.BadZipFile, ValueError, TypeError,
+                AttributeError, IndexError, KeyError) as e:
+            if isinstance(e, CheckpointError):
+                raise
+            raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
         sd = dict(_unwrap(raw))
     return {k: np.asarray(v) for k, v in sd.items() if hasattr(v, "shape") or np.isscalar(v)}
 

@@ -9,7 +9,9 @@ counted, if that is what you want).
 from __future__ import annotations
 
 import dataclasses
+from typing import Any
 
+import jax
 import numpy as np
 
 from .kernel_map import CENTRE, CapacityError, KernelMap, blocks_from_pairs, downsample, submanifold_pairs
@@ -58,9 +60,72 @@ class Capacity:
         return Capacity(bucket, int(bucket * POINTS_PER_VOXEL), vox, sub_block, sub, down_block, down)
 
 
+# --------------------------------------------------------------------------- the batch contract
+# One typed pytree, read by the loader (which fills it), the jitted steps and the models. Host
+# batches hold numpy arrays, device batches jax arrays; with data parallelism every leaf gains a
+# leading shard axis. P = point capacity, V_l = voxel capacity of level l, nb = blocks of a map.
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ConvMap:
+    """One kernel map as the conv reads it (kernel_map.py): pairs in blocks sharing an offset."""
+
+    in_idx: Any    # (nb, B) int32 input rows, padding -> the zero row n_in
+    out_idx: Any   # (nb, B) int32 output rows, padding -> the dropped row n_out
+    offset: Any    # (nb,) int32 kernel offset of each block; -1 = a padding block (skipped)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class SparseInput:
+    """The geometry of a batch of voxelised scans: what the sparse network needs besides features."""
+
+    point_voxel: Any   # (P,) int32 level-0 voxel of each point; padding -> V_0 (dropped)
+    point_mask: Any    # (P,) bool real points
+    point_batch: Any   # (P,) int32 scan index of each point, -1 for padding
+    voxel_mask: tuple  # per level l: (V_l,) bool real voxels
+    sub: tuple         # per level l: ConvMap of the 3x3x3 submanifold conv (centre offset done densely)
+    down: tuple        # per transition l -> l+1: ConvMap of the kernel-2 stride-2 conv (reversed: transposed)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Batch:
+    """A training or evaluation batch. Fields a job does not use are None (no leaves)."""
+
+    point_feats: Any            # (P, L + 1) float32 normalised features + occupancy channel (point_features)
+    sparse: SparseInput
+    labels: Any = None          # (P,) int32 semantic class (downstream training); 0 = ignore, also on padding
+    # pretraining: S scans of C cameras in a shard, images (H, W)
+    images: Any = None          # (S * C, H, W, 3) uint8 camera images fed to the frozen teacher
+    pixel_sp: Any = None        # (S * C, H, W) int32 superpixel id of each pixel, -1 = none
+    point_sp: Any = None        # (P,) int32 superpoint id of each point (same id space), -1 = none
+    point_tmp0: Any = None      # (P,) int32 temporal segment id of the points of frame t of each pair, else -1
+    point_tmp1: Any = None      # (P,) int32 the same for frame t+n
+    tmp_sample: Any = None      # (S * M,) int32 points whose L_tmp / L_p2s terms are averaged, -1 = none
+    point_cls: Any = None       # (P,) int32 VFM class under each point (L_cdp), -1 = none
+    point_pix: Any = None       # (P,) int32 flat index of each point's pixel in (S * C * H * W), -1 = unmatched
+    ppkt_sample: Any = None     # (S * K,) int32 matched points of PPKT's point-to-pixel loss, -1 = none
+    source: Any = None          # (S,) int32 source index of each scan
+
+    def replace(self, **fields) -> "Batch":
+        return dataclasses.replace(self, **fields)
+
+
+def shard(batch, i: int):
+    """Shard i of a batch whose leaves carry a leading shard axis."""
+    return jax.tree_util.tree_map(lambda a: a[i], batch)
+
+
+def stack(batches: list):
+    """Batches of equal shapes -> one batch with a leading shard axis (numpy)."""
+    return jax.tree_util.tree_map(lambda *xs: np.stack(xs), *batches)
+
+
 @dataclasses.dataclass
 class SparseBatch:
-    """Host arrays of one batch (see `as_dict` for what the model reads)."""
+    """Host arrays of one voxelised batch, with its capacity and counts (`arrays()`: the device part)."""
 
     capacity: Capacity
     coords: list              # per level (V_l, 4) int32 [batch, x, y, z], padded with -1
@@ -73,26 +138,31 @@ class SparseBatch:
     num_points: list          # real points per scan
     num_voxels: list          # real voxels per level
 
-    def as_dict(self) -> dict:
-        d = {"point_voxel": self.point_voxel, "point_mask": self.point_mask, "point_batch": self.point_batch}
-        for l, (m, km) in enumerate(zip(self.voxel_mask, self.sub)):
-            d[f"vmask{l}"] = m
-            d[f"sub{l}_in"], d[f"sub{l}_out"], d[f"sub{l}_off"] = km.in_idx, km.out_idx, km.offset
-        for l, km in enumerate(self.down):
-            d[f"down{l}_in"], d[f"down{l}_out"], d[f"down{l}_off"] = km.in_idx, km.out_idx, km.offset
-        return d
+    def arrays(self) -> SparseInput:
+        cm = lambda km: ConvMap(km.in_idx, km.out_idx, km.offset)  # noqa: E731
+        return SparseInput(self.point_voxel, self.point_mask, self.point_batch, tuple(self.voxel_mask),
+                           tuple(cm(k) for k in self.sub), tuple(cm(k) for k in self.down))
 
 
-def _fits(cap: Capacity, npts, nvox, sub_counts, down_counts) -> bool:
-    if npts > cap.points or any(n > v for n, v in zip(nvox, cap.voxels)):
-        return False
-    for l, counts in enumerate(sub_counts):
-        if int((-(-counts // cap.sub_block[l])).sum()) > cap.sub_blocks[l]:
-            return False
-    for l, counts in enumerate(down_counts):
-        if int((-(-counts // cap.down_block[l])).sum()) > cap.down_blocks[l]:
-            return False
-    return True
+def _over(cap: Capacity, npts, nvox, sub_counts, down_counts) -> str | None:
+    """The first capacity of `cap` the batch exceeds, in words, or None when it fits."""
+    if npts > cap.points:
+        return f"{npts} points exceed the point capacity {cap.points}"
+    for l, (n, v) in enumerate(zip(nvox, cap.voxels)):
+        if n > v:
+            return f"level {l} has {n} voxels, its capacity is {v}"
+    for kind, counts_l, block, blocks in (("3x3x3", sub_counts, cap.sub_block, cap.sub_blocks),
+                                          ("stride-2", down_counts, cap.down_block, cap.down_blocks)):
+        for l, counts in enumerate(counts_l):
+            need = int((-(-counts // block[l])).sum())
+            if need > blocks[l]:
+                return f"the {kind} kernel map of level {l} needs {need} blocks of {block[l]} pairs, its capacity is " \
+                       f"{blocks[l]}"
+    return None
+
+
+CAPACITY_KEYS = "model.buckets (training), model.probe_buckets (probe and evaluation) or the crops " \
+    "pretrain.max_points_per_scan, finetune.max_points_per_scan, probe.max_points_per_scan"
 
 
 def point_features(feats: np.ndarray, capacity: int) -> np.ndarray:
@@ -105,9 +175,11 @@ def point_features(feats: np.ndarray, capacity: int) -> np.ndarray:
 
 
 def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_size=(0.1, 1.0, 0.1),
-                buckets=DEFAULT_BUCKETS, max_block: int = 2048, min_points: int = 0) -> SparseBatch:
+                buckets=DEFAULT_BUCKETS, max_block: int = 2048, min_points: int = 0,
+                keys: str = CAPACITY_KEYS) -> SparseBatch:
     """Voxelise scans (list of (N_b, 3) arrays) into one padded sparse batch. The point capacity
-    is the smallest POINT_TIERS multiple of the bucket holding max(points, min_points)."""
+    is the smallest POINT_TIERS multiple of the bucket holding max(points, min_points). A batch
+    that fits no bucket raises CapacityError naming the limit hit and `keys` (what to change)."""
     coords0, p2v, pb, offs = [], [], [], 0
     for b, pts in enumerate(point_sets):
         c, inv = unique_voxels(grid_coords(pts, grid, voxel_size))
@@ -130,20 +202,22 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
     nvox = [len(c) for c in coords]
     sub_counts = [np.bincount(k, minlength=27) for (_, _, k) in subs]
     down_counts = [np.bincount(k, minlength=8) for (_, _, k) in downs]
-    cap = None
+    cap, why = None, None
     for bucket in buckets:
         c = Capacity.for_bucket(bucket, levels, max_block)
-        if _fits(c, npts, nvox, sub_counts, down_counts):
+        why = _over(c, npts, nvox, sub_counts, down_counts)
+        if why is None:
             cap = c
             break
     if cap is None:
-        raise CapacityError(f"batch of {len(point_sets)} scans ({npts} points, voxels per level {nvox}) exceeds "
-                            f"the largest bucket {buckets[-1]}: crop the scans or add a bucket")
+        raise CapacityError(f"a batch of {len(point_sets)} scans ({npts} points, voxels per level {nvox}) fits no "
+                            f"bucket of {tuple(buckets)}: in the largest, {why}; raise or add a bucket, or crop the "
+                            f"scans ({keys})")
     want = max(npts, int(min_points))
     tiers = [t * cap.bucket for t in POINT_TIERS if t * cap.bucket >= want]
     if not tiers:
         raise CapacityError(f"{want} points exceed the point capacity {POINT_TIERS[-1] * cap.bucket} of bucket "
-                            f"{cap.bucket}")
+                            f"{cap.bucket} ({keys})")
     cap = dataclasses.replace(cap, points=tiers[0])
     out_coords, masks, sub_maps, down_maps = [], [], [], []
     for l in range(levels):
@@ -166,4 +240,5 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
                        [len(p) for p in point_sets], nvox)
 
 
-__all__ = ["Capacity", "SparseBatch", "build_batch", "CapacityError", "KernelMap"]
+__all__ = ["Batch", "Capacity", "ConvMap", "SparseBatch", "SparseInput", "build_batch", "CapacityError", "KernelMap",
+           "point_features", "shard", "stack"]

@@ -1,23 +1,43 @@
 """Orbax checkpoints of a train state (a pytree) plus a small JSON record.
 
 The record holds the step (which fixes the loader position: batches are a function of
-(seed, step)) and the seed, so a run restarted with the same command continues exactly.
+(seed, step)), the seed, and the fingerprint of the config parts the state depends on with those
+parts themselves, so that a run restarted with the same command continues exactly, and a run
+with another config is refused with the keys that differ instead of resuming someone else's
+state. A checkpoint that cannot be restored (a file lost or truncated) is moved aside to
+`<dir>.damaged/<step>` with a warning, and the newest intact one is used.
 """
 from __future__ import annotations
 
 import json
+import logging
+import shutil
+import time
 from pathlib import Path
 
 import jax
 import orbax.checkpoint as ocp
 
+from ..common.fingerprint import differences, fingerprint
+
+logging.getLogger("absl").setLevel(logging.WARNING)  # orbax narrates every file it writes at INFO
+log = logging.getLogger(__name__)
+
+
+class CheckpointError(RuntimeError):
+    """No usable checkpoint, or one made by another config."""
+
+
+class _Restart(CheckpointError):
+    """A checkpoint of another config, with restart requested."""
+
 
 class Checkpointer:
     def __init__(self, directory, save_every: int, keep: int):
         self.dir = Path(directory).absolute()
-        opts = ocp.CheckpointManagerOptions(save_interval_steps=max(1, int(save_every)), max_to_keep=int(keep),
-                                            enable_async_checkpointing=False, create=True)
-        self.mngr = ocp.CheckpointManager(self.dir, options=opts)
+        self.opts = ocp.CheckpointManagerOptions(save_interval_steps=max(1, int(save_every)), max_to_keep=int(keep),
+                                                 enable_async_checkpointing=False, create=True)
+        self.mngr = ocp.CheckpointManager(self.dir, options=self.opts)
 
     def latest_step(self):
         return self.mngr.latest_step()
@@ -26,21 +46,94 @@ class Checkpointer:
         return self.mngr.save(int(step), args=ocp.args.Composite(state=ocp.args.StandardSave(state),
                                                                   meta=ocp.args.JsonSave(meta)), force=force)
 
-    def restore(self, like_state, step=None):
-        step = self.mngr.latest_step() if step is None else step
-        abstract = jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like_state)
+    def _restore_step(self, like_state, step):
+        abstract = None if like_state is None else jax.tree_util.tree_map(ocp.utils.to_shape_dtype_struct, like_state)
         out = self.mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract),
                                                                meta=ocp.args.JsonRestore()))
-        return out["state"], out["meta"]
+        return out["state"], dict(out["meta"])
 
-    def resume(self, state, metrics_path: Path):
-        """(state, meta, start step): the latest checkpoint with the metric lines past it dropped
-        (they will be logged again), or (state, None, 0) with any stale metrics file removed."""
+    def restore(self, like_state, meta_check=None):
+        """(state, meta) of the newest restorable checkpoint. `meta_check(meta)` runs on each
+        candidate's record first (and raises to refuse it); a damaged step is moved aside."""
+        for step in sorted(self.mngr.all_steps(), reverse=True):
+            try:
+                meta = self._meta(step)
+                if meta_check is not None:
+                    meta_check(meta)
+                return (*self._restore_step(like_state, step),)
+            except CheckpointError:
+                raise
+            except Exception as e:  # orbax / tensorstore raise many types for a damaged step
+                self._quiet_cleanup()
+                self._set_aside(step, e)
+        raise CheckpointError(f"{self.dir}: no intact checkpoint left")
+
+    def _meta(self, step) -> dict:
+        path = self.dir / str(step) / "meta" / "metadata"
+        try:
+            return json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise ValueError(f"unreadable record {path}: {e}") from None
+
+    def _quiet_cleanup(self):
+        """A failed restore leaves orbax's asyncio tasks behind; collected later, each prints
+        'Event loop is closed'. Close the manager and collect them now, silently."""
+        import gc
+        import sys
+
+        hook = sys.unraisablehook
+        sys.unraisablehook = lambda *a: None
+        try:
+            self.mngr.close()
+            gc.collect()
+        finally:
+            sys.unraisablehook = hook
+        self.mngr = ocp.CheckpointManager(self.dir, options=self.opts)
+
+    def _set_aside(self, step, err):
+        dest = self.dir.parent / f"{self.dir.name}.damaged" / str(step)
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        if dest.exists():
+            shutil.rmtree(dest)
+        shutil.move(str(self.dir / str(step)), dest)
+        log.warning("checkpoint %s/%s is damaged (%s: %s); moved to %s, trying the previous one", self.dir, step,
+                    type(err).__name__, str(err).splitlines()[0][:200] if str(err) else "", dest)
+        self.mngr.reload()
+
+    def resume(self, state, metrics_path: Path, config_parts: dict | None = None, restart: bool = False):
+        """(state, meta, start step): the latest intact checkpoint with the metric lines past it
+        dropped (they will be logged again), or (state, None, 0) with any stale metrics file
+        removed. config_parts: the flattened config the state depends on; a checkpoint made
+        from other values is refused (restart=False) or moved aside with its metrics (True)."""
+        metrics_path = Path(metrics_path)
         if self.latest_step() is None:
-            Path(metrics_path).unlink(missing_ok=True)
+            metrics_path.unlink(missing_ok=True)
             return state, None, 0
-        state, meta = self.restore(state)
-        trim_metrics(Path(metrics_path), int(meta["step"]))
+        want = None if config_parts is None else fingerprint(config_parts)
+
+        def check(meta):
+            if want is None or meta.get("fingerprint") == want:
+                return
+            diff = differences(meta.get("config", {}), config_parts) or ["(a record without its config)"]
+            if restart:
+                raise _Restart()
+            raise CheckpointError(
+                f"{self.dir} holds checkpoints of another config; these keys differ:\n    " + "\n    ".join(diff)
+                + "\n  use another --workdir, or set --config.restart=True to move them aside and start over")
+
+        try:
+            state, meta = self.restore(state, check)
+        except _Restart:
+            stamp = time.strftime("%Y%m%d-%H%M%S")
+            self.close()
+            for p in (self.dir, metrics_path):
+                if p.exists():
+                    p.rename(p.with_name(f"{p.name}.stale-{stamp}"))
+            log.warning("config changed: moved %s and %s aside (*.stale-%s); starting over", self.dir, metrics_path,
+                        stamp)
+            self.mngr = ocp.CheckpointManager(self.dir, options=self.opts)
+            return state, None, 0
+        trim_metrics(metrics_path, int(meta["step"]))
         return state, meta, int(meta["step"])
 
     def close(self):
@@ -56,30 +149,32 @@ class Checkpointer:
 
 def load_backbone(directory, step=None):
     """(params, batch_stats, meta) of the backbone in a pretraining checkpoint folder, restored
-    as saved (numpy arrays), without building the train state it came from."""
+    as saved (numpy arrays), without building the train state it came from; the newest intact
+    checkpoint unless `step` is given."""
     import warnings
 
     import numpy as np
 
     d = Path(directory).absolute()
     if not d.is_dir():
-        raise FileNotFoundError(f"{d}: no checkpoint folder (point at WORKDIR/checkpoints of a pretraining run)")
-    mngr = ocp.CheckpointManager(d, options=ocp.CheckpointManagerOptions(create=False))
+        raise CheckpointError(f"{d}: no checkpoint folder (point at WORKDIR/checkpoints of a pretraining run)")
+    ck = Checkpointer(d, 1, 1_000_000)
     try:
-        step = mngr.latest_step() if step is None else int(step)
-        if step is None:
-            raise FileNotFoundError(f"{d}: no checkpoint in this folder")
+        if ck.latest_step() is None:
+            raise CheckpointError(f"{d}: no checkpoint in this folder")
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # orbax warns when restoring without a template
-            out = mngr.restore(step, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                             meta=ocp.args.JsonRestore()))
+            if step is None:
+                state, meta = ck.restore(None)
+            else:
+                state, meta = ck._restore_step(None, int(step))
     finally:
-        mngr.close()
-    state = jax.tree_util.tree_map(np.asarray, out["state"])
+        ck.close()
+    state = jax.tree_util.tree_map(np.asarray, state)
     try:
-        return state["params"]["backbone"], state["batch_stats"]["backbone"], dict(out["meta"])
+        return state["params"]["backbone"], state["batch_stats"]["backbone"], dict(meta)
     except KeyError:
-        raise ValueError(f"{d}/{step}: not a pretraining checkpoint (no params/backbone)") from None
+        raise CheckpointError(f"{d}: not a pretraining checkpoint (no params/backbone)") from None
 
 
 def trim_metrics(path: Path, last_step: int):

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from ..data.synthetic.classes import PALETTE
-from ..eval.corruptions import CORRUPTIONS, LEVELS, SourceInfo, corrupt
+from ..downstream.corruptions import CORRUPTIONS, LEVELS, SourceInfo, corrupt
 from .draw import bev, save_png
 
 

@@ -14,9 +14,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.cache import PreparedSource, item_name
 from ..data.projection import project_frame
+from ..data.sources import source_dirname
 from ..data.synthetic.classes import PALETTE
+from ..prepared.cache import PreparedSource
 from ..superpixels.superpoints import superpoints
 from .draw import bev, camera_overlay, depth_colours, id_colours, save_png
 
@@ -24,7 +25,7 @@ from .draw import bev, camera_overlay, depth_colours, id_colours, save_png
 def frame_pictures(frame, id_maps, out_dir, classes=None, id_mode="per_image", palette=PALETTE) -> list[Path]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    item = f"{frame.source.replace(':', '__')}_{item_name(frame)}"
+    item = f"{source_dirname(frame.source)}_{frame.item}"
     projs = project_frame(frame)
     written = []
     for cam, proj, ids in zip(frame.cameras, projs, id_maps):
@@ -54,7 +55,7 @@ def temporal_pair_picture(src: PreparedSource, anchor: int, out_dir) -> Path | N
     ego1 = (rel[0, 3], rel[1, 3], np.arctan2(rel[1, 0], rel[0, 0]))  # frame t+n's sensor, in frame t
     left, right = bev(f0.points, id_colours(ids)), bev(p1, id_colours(pids), ego=ego1)
     gap = np.full((left.shape[0], 8, 3), 255, np.uint8)
-    out = Path(out_dir) / f"{f0.source.replace(':', '__')}_{item_name(f0)}_temporal_pair.png"
+    out = Path(out_dir) / f"{source_dirname(f0.source)}_{f0.item}_temporal_pair.png"
     out.parent.mkdir(parents=True, exist_ok=True)
     save_png(out, np.concatenate([left, gap, right], axis=1))
     return out

@@ -12,6 +12,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..frame import item_name
+
 
 class ReaderError(ValueError):
     """A dataset file is missing, truncated, inconsistent or undecodable."""
@@ -120,6 +122,6 @@ class ItemSource(Sequence):
         return len(self.items)
 
     def item_name(self, i) -> str:
-        """The prepared item name of frame i without reading it (cache.item_name of the frame)."""
+        """The prepared item name of frame i without reading it (Frame.item)."""
         seq, k = self.items[int(i)][:2]
-        return f"{seq}_{k:06d}"
+        return item_name(seq, k)

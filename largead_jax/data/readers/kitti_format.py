@@ -5,7 +5,7 @@ SynLiDAR, RELLIS-3D): `sequences/XX/velodyne/NNNNNN.bin` (float32 x, y, z, remis
 
 Classes come from a label-map file in semantic-kitti-api's YAML layout (`learning_map`, and
 optionally `labels` + `learning_map_inv` for names and `split` for sequences); without one the
-SemanticKITTI map and split of REFERENCE.md are used. A dataset without images (no image_2
+SemanticKITTI map and split of semantic-kitti-api's semantic-kitti.yaml are used. A dataset without images (no image_2
 folder) yields frames without cameras; a missing image inside an existing image_2 is an error.
 """
 from __future__ import annotations

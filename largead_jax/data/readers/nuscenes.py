@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cache import load_json
+from ...common.files import load_json
 from ..frame import Camera, Frame
 from .common import ItemSource, ReaderError, apply_lut, lookup_table, read_float32, read_image, read_labels, transform
 

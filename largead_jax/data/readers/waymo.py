@@ -13,8 +13,9 @@ tanh-squashed; elongation is the second feature. Cameras: intrinsics f_u, f_v, c
 Waymo camera frame (x forward, y left, z up) is turned into OpenCV's (x right, y down, z
 forward), which gives u = f_u (-y / x) + c_u as in the toolkit; lens distortion (k1, k2, p1,
 p2, k3) is not applied to the points, a known approximation (< 1 px in the image centre).
-Column names follow the v2 naming rule `[Component].field.subfield` (REFERENCE.md marks them
-unverified against a real header; a missing column is an error that names it).
+Column names follow the v2 naming rule `[Component].field.subfield` of the dataset's v2
+documentation (not checked here against a real file's header; a missing column is an error that
+names it).
 """
 from __future__ import annotations
 

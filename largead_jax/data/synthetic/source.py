@@ -11,7 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from ..frame import Camera, Frame
+from ..frame import Camera, Frame, item_name
 from .profiles import get_profile
 from .render import render, scan
 from .scene import make_scene
@@ -51,6 +51,11 @@ class SyntheticSource(Sequence):
 
     def sequence_name(self, s: int) -> str:
         return f"{self.split}-{s:04d}"
+
+    def item_name(self, i: int) -> str:
+        """Frame i's prepared item name without generating it (Frame.item)."""
+        s, k = divmod(int(i), self.frames_per_scene)
+        return item_name(self.sequence_name(s), k)
 
     def __getitem__(self, i):
         if isinstance(i, slice):

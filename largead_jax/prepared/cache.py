@@ -6,18 +6,17 @@ Layout under a dataset folder:
     <source>/<split>/superpixels/<kind>/<item>.classes.npy   class per id, when the kind has one
     <source>/<split>/done/<item>.json                        sha256 of each file of the item
     <source>/<split>/stats.json                              per-source feature statistics
-`<source>` is the source name with ':' replaced by '__'. An item is finished when its `done`
-record exists: it is written last, after every file it lists was renamed into place, so a
-killed run leaves at most orphan temporaries that nothing reads. Readers check the sha256s, so
-a truncated or corrupted file fails with an error that names it.
+    <source>/<split>/temporal/<item>.npz, .json              temporal segments of a pair (temporal.py)
+`<source>` is the source name as a folder name (data.sources.source_dirname). An item is
+finished when its `done` record exists: it is written last, after every file it lists was
+renamed into place, so a killed run leaves at most orphan temporaries that nothing reads.
+Readers check the sha256s, so a truncated or corrupted file fails with an error that names it.
 """
 from __future__ import annotations
 
 import hashlib
 import io
 import json
-import os
-import tempfile
 import zipfile
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,9 +24,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .frame import Camera, Frame
+from ..common.files import atomic_write_bytes, load_json as _load_json
+from ..data.frame import Camera, Frame
+from ..data.sources import source_dirname
 
 FORMAT_VERSION = 1
+
+__all__ = ["CacheError", "PreparedSource", "atomic_write_bytes", "source_dir", "read_frame"]
 
 
 class CacheError(RuntimeError):
@@ -35,29 +38,15 @@ class CacheError(RuntimeError):
 
 
 def source_dir(root, source: str, split: str) -> Path:
-    return Path(root) / source.replace(":", "__") / split
+    return Path(root) / source_dirname(source) / split
 
 
-def item_name(frame: Frame) -> str:
-    return f"{frame.sequence}_{frame.index:06d}"
-
-
-def atomic_write_bytes(path: Path, data: bytes) -> str:
-    """Write via a temporary file in the same folder + rename; returns the sha256."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+def file_ok(path: Path, sha: str) -> bool:
+    """Whether `path` exists with content of sha256 `sha`."""
     try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return hashlib.sha256(data).hexdigest()
+        return hashlib.sha256(Path(path).read_bytes()).hexdigest() == sha
+    except OSError:
+        return False
 
 
 def _read_verified(path: Path, sha: str | None) -> bytes:
@@ -66,7 +55,7 @@ def _read_verified(path: Path, sha: str | None) -> bytes:
     except FileNotFoundError:
         raise CacheError(f"{path}: missing cache file") from None
     if sha is not None and hashlib.sha256(data).hexdigest() != sha:
-        raise CacheError(f"{path}: checksum mismatch (truncated or corrupted cache file; delete it and re-run prepare)")
+        raise CacheError(f"{path}: checksum mismatch (truncated or corrupted cache file; re-run prepare to rebuild it)")
     return data
 
 
@@ -133,16 +122,8 @@ def ids_from_png(data: bytes, path="<bytes>") -> np.ndarray:
     return img.astype(np.int32) - 1
 
 
-def load_json(path, what: str, error=None):
-    """Parsed JSON of `path`; a missing or corrupted file raises `error` (default CacheError)
-    naming the file and `what` it should hold."""
-    error = error or CacheError
-    try:
-        return json.loads(Path(path).read_text())
-    except FileNotFoundError:
-        raise error(f"{path}: missing {what}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise error(f"{path}: corrupted {what} ({e})") from None
+def load_json(path, what: str, error=CacheError):
+    return _load_json(path, what, error)
 
 
 def read_frame(out_dir: Path, item: str) -> Frame:
@@ -161,7 +142,7 @@ class PreparedSource(Sequence):
             manifest = root / "manifest.json"
             if not manifest.exists():
                 raise CacheError(f"{manifest}: missing; name the source explicitly or run prepare")
-            names = sorted(json.loads(manifest.read_text())["sources"])
+            names = sorted(load_json(manifest, "manifest")["sources"])
             if len(names) != 1:
                 raise ValueError(f"{root} holds several sources {names}: pass source=")
             source = names[0]
@@ -219,14 +200,19 @@ class PreparedSource(Sequence):
         return ids, j, pids
 
     def temporal_anchors(self) -> list[int]:
-        """Items that have a prepared temporal partner."""
-        return [i for i, it in enumerate(self.items) if temporal_paths(self.dir, it)[1].exists()]
+        """Items that have a prepared temporal partner (among this source's items)."""
+        have = set(self.items)
+        out = []
+        for i, it in enumerate(self.items):
+            if temporal_paths(self.dir, it)[1].exists() and read_temporal_record(self.dir, it)["partner"] in have:
+                out.append(i)
+        return out
 
     def stats(self) -> dict:
         path = self.dir / "stats.json"
         if not path.exists():
             raise CacheError(f"{path}: missing feature statistics (run prepare)")
-        return json.loads(path.read_text())
+        return load_json(path, "feature statistics")
 
 
 # ----------------------------------------------------------------------------------- temporal
@@ -238,12 +224,13 @@ def temporal_paths(out_dir: Path, item: str) -> tuple[Path, Path]:
 
 
 def write_temporal(out_dir: Path, item: str, partner: str, ids: np.ndarray, partner_ids: np.ndarray,
-                   params: dict) -> None:
+                   params: dict, frames: dict) -> None:
+    """frames: sha256 of each frame the segments were computed from (a redone frame makes them stale)."""
     npz, rec = temporal_paths(out_dir, item)
     buf = io.BytesIO()
     np.savez(buf, ids=ids.astype(np.int32), partner_ids=partner_ids.astype(np.int32))
     sha = atomic_write_bytes(npz, buf.getvalue())
-    atomic_write_bytes(rec, json.dumps({"partner": partner, "params": params, "sha256": sha}).encode())
+    atomic_write_bytes(rec, json.dumps({"partner": partner, "params": params, "sha256": sha, "frames": frames}).encode())
 
 
 def read_temporal_record(out_dir: Path, item: str) -> dict | None:

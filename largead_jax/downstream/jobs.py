@@ -6,24 +6,29 @@
 
 Each backbone (the named checkpoint, and a random-initialised one when
 downstream.compare_random) is trained on the label-fraction subset of the probe source's train
-split and evaluated over the points of its val split: a printed table, DIR/eval.json (miou and
-per_class_iou of the first backbone, every backbone under "models", the label fraction) and a
-BEV of the first val scan per backbone with errors in red (DIR/pictures/prediction_<name>.png).
+split and evaluated over the points of its val split: a printed table and DIR/eval.json (miou
+and per_class_iou of the first backbone, every backbone under "models", the label fraction).
+The predictions of the first val scan come back with the scores, for the pictures main draws.
 """
 from __future__ import annotations
 
 import json
 from pathlib import Path
 
-from ..data.cache import PreparedSource
-from ..data.feature_norm import normalised_features
-from ..viz.draw import class_palette
-from ..viz.prediction import prediction_bev
+from ..prepared.cache import PreparedSource
+from ..prepared.feature_stats import normalised_features
+from .features import random_backbone
 from .label_fraction import fraction_subset
-from .linear_probe import evaluate_predictor, fit_probe, predict, probe_classes, probe_source, random_backbone
+from .probe import evaluate_predictor, fit_probe
+from .target import probe_classes, probe_source
+
+JOBS = ("linear_probe", "finetune")
 
 
-def downstream(config, root, backbones: dict, workdir, job: str, progress: bool = True) -> dict:
+def downstream(config, root, backbones: dict, workdir, job: str, progress: bool = True) -> tuple[dict, dict]:
+    """(result as written to eval.json, model name -> predicted classes of the first val scan)."""
+    if job not in JOBS:
+        raise ValueError(f"unknown downstream job {job!r}; choose from {JOBS}")
     dc = config.downstream
     src_cfg = probe_source(config)
     train, val = PreparedSource(root, "train", src_cfg.name), PreparedSource(root, "val", src_cfg.name)
@@ -33,30 +38,26 @@ def downstream(config, root, backbones: dict, workdir, job: str, progress: bool 
     backbones = dict(backbones)
     if dc.compare_random or not backbones:
         backbones.setdefault("random_init", None)
-    models = {}
+    models, first_scan = {}, {}
+    f0 = val[0]
     for name, bb in backbones.items():
         if job == "linear_probe":
             if bb is None:
                 bb = random_backbone(config, root)
-            ex, clf, _, _ = fit_probe(config, root, bb[0], bb[1], len(CLASS_NAMES), progress, int(config.seed), idx)
-            predict_fn = lambda p, f, ex=ex, clf=clf: predict(clf, ex.point_features(p, f))  # noqa: E731
-        elif job == "finetune":
-            from ..train.finetune import SegPredictor, finetune
+            predict_fn = fit_probe(config, root, bb[0], bb[1], len(CLASS_NAMES), progress, int(config.seed), idx).predict
+        else:
+            from .finetune import SegPredictor, finetune
 
             model, variables = finetune(config, train, idx, stats, bb, len(CLASS_NAMES), workdir, name, progress)
             predict_fn = SegPredictor(config, model, variables).predict
-        else:
-            raise ValueError(f"unknown downstream job {job!r}")
         models[name] = evaluate_predictor(predict_fn, (val[i] for i in range(len(val))), stats, names, CLASS_NAMES)
-        f = val[0]
-        prediction_bev(f, predict_fn(f.points, normalised_features(f, stats, names)),
-                       Path(workdir) / "pictures" / f"prediction_{name}.png", class_palette(len(CLASS_NAMES)))
+        first_scan[name] = predict_fn(f0.points, normalised_features(f0, stats, names))
     first = next(iter(models.values()))
     result = {"job": job, "source": src_cfg.name, "checkpoint": dc.checkpoint, "label_fraction": frac,
               "miou": first["miou"], "per_class_iou": first["per_class_iou"], "models": models}
     (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))
     print(format_eval(result))
-    return result
+    return result, first_scan
 
 
 def format_eval(result: dict) -> str:

@@ -7,7 +7,7 @@ On the embedded data it pretrains (or resumes) in DIR, then linear-probes the pr
 random-initialised backbone the same way and evaluates both. The CE baseline there is the
 project's own random-init model (the published MinkUNet-18 numbers belong to real nuScenes-C);
 with `robustness.baseline = "minkunet18_nuscenes_c"` the published row is used instead.
-Writes DIR/robustness.json, DIR/pictures/corruptions.png and prints the table.
+Writes DIR/robustness.json and prints the table (main draws DIR/pictures/corruptions.png).
 """
 from __future__ import annotations
 
@@ -15,12 +15,14 @@ import json
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
-from ..data.cache import PreparedSource
+from ..common.progress import progress as progress_bar
+from ..prepared.cache import PreparedSource
 from .corruptions import CORRUPTIONS, LEVELS, SourceInfo, corrupt
-from .linear_probe import evaluate_frames, fit_probe, probe_classes, probe_source, random_backbone
+from .features import random_backbone
 from .metrics import NUSCENES_C_MINKUNET18, mce_mrr
+from .probe import cropped, evaluate_frames, fit_probe
+from .target import probe_classes, probe_source
 
 
 def source_info(config) -> SourceInfo:
@@ -28,13 +30,13 @@ def source_info(config) -> SourceInfo:
     return SourceInfo(vehicle_classes=probe_classes(config)[1])
 
 
-def corrupted_scores(ex, clf, frames, stats, names, class_names, info, seed, progress, label) -> dict:
+def corrupted_scores(probe, frames, names, class_names, info, seed, progress, label) -> dict:
     """{"clean": mIoU%, corruption: [mIoU% per level]} of one probed backbone over `frames`."""
-    out = {"clean": 100 * evaluate_frames(ex, clf, frames, stats, names, class_names)["miou"]}
+    out = {"clean": 100 * evaluate_frames(probe, frames, names, class_names)["miou"]}
     jobs = [(c, lv) for c in CORRUPTIONS for lv in range(len(LEVELS))]
-    for c, lv in tqdm(jobs, desc=f"corruptions ({label})", disable=not progress, unit="set"):
+    for c, lv in progress_bar(jobs, desc=f"corruptions ({label})", unit="set", enabled=progress):
         cf = (corrupt(f, c, lv, seed=seed, info=info) for f in frames)
-        out.setdefault(c, []).append(100 * evaluate_frames(ex, clf, cf, stats, names, class_names)["miou"])
+        out.setdefault(c, []).append(100 * evaluate_frames(probe, cf, names, class_names)["miou"])
     return out
 
 
@@ -44,8 +46,8 @@ def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
     rc = config.robustness
     src_cfg = probe_source(config)
     val = PreparedSource(root, "val", src_cfg.name)
-    n_val = min(len(val), int(rc.get("max_frames", 0)) or len(val))
-    frames = [val[i] for i in range(n_val)]
+    n_val = min(len(val), int(rc.max_frames) or len(val))
+    frames = list(cropped((val[i] for i in range(n_val)), config))
     names = tuple(config.model.in_features)
     info = source_info(config)
     CLASS_NAMES = probe_classes(config)[0]
@@ -53,8 +55,8 @@ def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
         backbones = dict(backbones, random_init=random_backbone(config, root))
     raw = {}
     for model, (params, bstats) in backbones.items():
-        ex, clf, stats, _ = fit_probe(config, root, params, bstats, len(CLASS_NAMES), progress, int(config.seed))
-        raw[model] = corrupted_scores(ex, clf, frames, stats, names, CLASS_NAMES, info, int(rc.seed), progress, model)
+        probe = fit_probe(config, root, params, bstats, len(CLASS_NAMES), progress, int(config.seed))
+        raw[model] = corrupted_scores(probe, frames, names, CLASS_NAMES, info, int(rc.seed), progress, model)
     if rc.baseline == "random_init":
         base, base_name = raw["random_init"], "this project's random-init backbone (embedded data)"
     elif rc.baseline == "minkunet18_nuscenes_c":

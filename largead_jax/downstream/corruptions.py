@@ -1,9 +1,9 @@
 """The eight LiDAR corruptions of Robo3D (nuScenes-C / SemanticKITTI-C), on a `Frame`.
 
 Each corruption is a pure numpy function `(frame, level, rng, info) -> Frame` with three levels
-(0 light, 1 moderate, 2 heavy; parameters of REFERENCE.md). Labels stay aligned with the points
-that remain; a point whose position is made up by the corruption (fog / snow scatter, crosstalk)
-gets the ignore label 0. Intensities are handled relative to the frame's own range (99th
+(0 light, 1 moderate, 2 heavy; the parameters of Robo3D's released corruption scripts, in the
+tables below). Labels stay aligned with the points that remain; a point whose position is made
+up by the corruption (fog / snow scatter, crosstalk) gets the ignore label 0. Intensities are handled relative to the frame's own range (99th
 percentile), so sources with 0..255, 0..1 or tanh intensities are treated alike. Where a
 corruption needs the ring index and the source has no "ring" feature, it is derived from the
 elevation angle (`ring_index`). `corrupt(frame, name, level, seed=1205)` is the entry point.
@@ -25,7 +25,7 @@ import dataclasses
 import numpy as np
 
 from ..data.frame import Frame
-from ..data.temporal_segments import ransac_ground
+from ..prepared.temporal_segments import ransac_ground
 
 LEVELS = ("light", "moderate", "heavy")
 IGNORE = 0

@@ -19,15 +19,16 @@ def l2_normalize(x, eps=1e-6):
     return x * jax.lax.rsqrt(jnp.maximum(sq, eps * eps))
 
 
-class Pretrainer(nn.Module):
+class PretrainNet(nn.Module):
     arch: str = "minkunet34"
     width: float = 1.0
     embed_dim: int = 64
     bn_axes: tuple = ()
 
     @nn.compact
-    def __call__(self, point_feats, batch, teacher_feats, image_hw, train: bool):
-        f = MinkUNet(self.arch, self.width, self.bn_axes, name="backbone")(point_feats, batch, train)
+    def __call__(self, point_feats, sp, teacher_feats, image_hw, train: bool):
+        """(point embeddings (P, D), pixel embeddings (N, H, W, D)), both unit length."""
+        f = MinkUNet(self.arch, self.width, self.bn_axes, name="backbone")(point_feats, sp, train)
         points = l2_normalize(nn.Dense(self.embed_dim, name="point_head")(f))
         t = nn.Dense(self.embed_dim, name="image_head")(teacher_feats)     # 1x1 conv
         n = t.shape[0]

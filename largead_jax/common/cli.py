@@ -20,7 +20,6 @@ def run(fn, extra_flags=None):
         if len(argv) > 1:
             raise app.UsageError(f"unexpected arguments: {argv[1:]}")
         logging.getLogger().setLevel(logging.INFO)
-        logging.getLogger("absl").setLevel(logging.WARNING)  # orbax narrates every file at INFO
         fn(config.value, flags.FLAGS.workdir, flags.FLAGS)
 
     app.run(_main)

@@ -1,4 +1,5 @@
-"""Few-shot label fractions (REFERENCE.md): keep every k-th training scene (nuScenes style) or
+"""Few-shot label fractions as SLidR's fine-tuning splits take them: keep every k-th training
+scene (nuScenes: scenes in table order, every keyframe of a kept scene) or
 every k-th scan (KITTI style), k = 100 / percent (1% -> 100, 5% -> 20, 10% -> 10, 25% -> 4)."""
 from __future__ import annotations
 

@@ -1,0 +1,106 @@
+"""The embedded ablation: one pretraining run per config, and the tables its runs fill.
+
+    python -m largead_jax.main --config configs/ablation.py:setting=full,table=ablation,row=f,seed=1 --workdir DIR
+    ABLATION_SETTING=full python experiments/ablation.py        # every table, row and seed, resumable
+
+Tables (the paper's, on the three embedded sources N = nuscenes_like, K = kitti_like, W = waymo_like):
+- "ablation": random init (and random init with batch norm re-estimated), (a) SLIC, (b) SLIC + STC,
+  (c) VFM (SAM-like and SEEM-like), (d) VFM + STC, (e) VFM + P2S, (f) VFM + STC + P2S, all pretrained
+  on N; (g) = (f) + CDP, pretrained on N, K and W. Columns: LP and few-shot fine-tuning on N,
+  few-shot fine-tuning on K and W.
+- "sources": the full model pretrained on N, K, W, N+K, N+W, K+W, N+K+W (L_cdp when two sources
+  meet), LP and few-shot fine-tuning on each of the three.
+- "sensors": (f) and PPKT (point-wise) under 0 / 1 / 5 / 10% camera-LiDAR misalignment, LP and
+  few-shot fine-tuning on N.
+- "sweep": each loss weight of (g) at 0.25 and 4 (the others at 1), LP on N, one seed.
+
+What every row shares (the protocol, fixed before the first full run): the same per-scan
+settings (one camera of 192 x 320, spatial crops of 12k points, temporal pairs in every batch
+whatever the losses), the same steps, and one pair of the probed source N per batch; a row that
+adds sources (CDP, the sources table) adds one pair of each on top ("fixed" mixing).
+Arguments: setting (smoke | full), table, row, seed, weight_<term> (the sweep).
+"""
+from largead_jax.defaults import base_config, parse_arg, synthetic_source
+
+PROFILES = {"N": "nuscenes_like", "K": "kitti_like", "W": "waymo_like"}
+
+# row -> (superpixels or None = random init, STC, P2S, CDP, PPKT, misalignment %, pretraining sources)
+_F = ("sam", True, True, False, False, 0.0, "N")
+TABLES = {
+    "ablation": {
+        "random": (None, False, False, False, False, 0.0, "N"),
+        "random_bn": (None, False, False, False, False, 0.0, "N"),
+        "a": ("slic", False, False, False, False, 0.0, "N"),
+        "b": ("slic", True, False, False, False, 0.0, "N"),
+        "c_sam": ("sam", False, False, False, False, 0.0, "N"),
+        "c_seem": ("seem", False, False, False, False, 0.0, "N"),
+        "d": ("sam", True, False, False, False, 0.0, "N"),
+        "e": ("sam", False, True, False, False, 0.0, "N"),
+        "f": _F,
+        "g": ("sam", True, True, True, False, 0.0, "NKW"),
+    },
+    "sources": {s: ("sam", True, True, len(s) > 1, False, 0.0, s) for s in ("N", "K", "W", "NK", "NW", "KW", "NKW")},
+    "sensors": {**{f"f_{p}": _F[:5] + (float(p), "N") for p in (0, 1, 5, 10)},
+                **{f"ppkt_{p}": (None, False, False, False, True, float(p), "N") for p in (0, 1, 5, 10)}},
+    "sweep": {f"{t}_{w:g}": ("sam", True, True, True, False, 0.0, "NKW") for t in ("tmp", "p2s", "cdp")
+              for w in (0.25, 4.0)},
+}
+NAMES = {"random": "random init", "random_bn": "random init, BN re-estimated", "a": "(a) SLIC", "b": "(b) SLIC+STC",
+         "c_sam": "(c) VFM (SAM)", "c_seem": "(c) VFM (SEEM)", "d": "(d) VFM+STC", "e": "(e) VFM+P2S",
+         "f": "(f) VFM+STC+P2S", "g": "(g) all+CDP"}
+# evaluations per table: (kind, target source)
+EVALS = {"ablation": (("lp", "N"), ("ft", "N"), ("ft", "K"), ("ft", "W")),
+         "sources": tuple((k, s) for s in "NKW" for k in ("lp", "ft")),
+         "sensors": (("lp", "N"), ("ft", "N")),
+         "sweep": (("lp", "N"),)}
+FRACTION_MODE = {"N": "scenes", "K": "scans", "W": "scenes"}  # nuScenes / SemanticKITTI / Waymo protocols
+
+SETTINGS = {
+    # CI: the smallest model and data; checks that the notebook runs, its numbers mean nothing
+    "smoke": dict(seeds={"ablation": (0,), "sources": (0,), "sensors": (0,), "sweep": (0,)},
+                  rows={"ablation": ("random_bn", "g"), "sources": ("NK",), "sensors": ("ppkt_1",),
+                        "sweep": ("tmp_0.25",)},
+                  steps=2, arch="minkunet18", width=0.125, scenes=(2, 1, 3), points=3000, image_hw=(48, 80),
+                  buckets=(16384, 32768), finetune_steps=2, probe_steps=60, fraction=50.0),
+    # the README's tables: 5 seeds for "ablation", 3 for the others
+    "full": dict(seeds={"ablation": (0, 1, 2, 3, 4), "sources": (0, 1, 2), "sensors": (0, 1, 2), "sweep": (0,)},
+                 rows=None, steps=80, arch="minkunet18", width=0.25, scenes=(10, 5, 6), points=12000,
+                 image_hw=(192, 320), buckets=(16384, 32768, 65536, 131072), finetune_steps=100, probe_steps=2000,
+                 fraction=10.0),
+}
+
+
+def rows(setting: str, table: str) -> tuple:
+    """The rows of a table that a setting runs."""
+    sel = SETTINGS[setting]["rows"]
+    return tuple(TABLES[table]) if sel is None else sel[table]
+
+
+def get_config(arg=None):
+    a = parse_arg(arg, setting="smoke", table="ablation", row="g", seed=0)
+    if a.setting not in SETTINGS or a.table not in TABLES or a.row not in TABLES[a.table]:
+        raise ValueError(f"unknown config variant setting={a.setting!r} table={a.table!r} row={a.row!r}: settings "
+                         f"{sorted(SETTINGS)}, tables {sorted(TABLES)}")
+    sp, stc, p2s, cdp, ppkt, mis, pre = TABLES[a.table][a.row]
+    s = SETTINGS[a.setting]
+    c = base_config()
+    c.seed = int(a.seed)
+    tr, va, fr = s["scenes"]
+    # every source is prepared (the fine-tuning targets); a source not pretrained on has share 0
+    c.data.sources = {k: synthetic_source(p, tr, va, fr, share=float(k in pre)) for k, p in PROFILES.items()}
+    c.data.superpixel_kinds = ("slic", "sam", "seem")
+    c.model.update(arch=s["arch"], width=s["width"], buckets=s["buckets"])
+    c.pretrain.update(steps=s["steps"], batch_size=2 * len(pre), cameras_per_scan=1, image_hw=s["image_hw"],
+                      superpixel_kind=sp or "sam", misalignment_percent=mis, max_points_per_scan=s["points"],
+                      crop="spatial", temporal_pairs=True, mixing="fixed", log_every=max(1, s["steps"] // 10),
+                      checkpoint_every=max(1, s["steps"]))
+    c.loss.vfm.enabled = sp is not None
+    c.loss.tmp.enabled, c.loss.p2s.enabled, c.loss.cdp.enabled, c.loss.ppkt.enabled = stc, p2s, cdp, ppkt
+    if a.table == "sweep":
+        term, w = a.row.split("_")
+        c.loss[term].weight = float(w)
+    c.finetune.update(steps=s["finetune_steps"], max_points_per_scan=s["points"], crop="spatial",
+                      log_every=max(1, s["finetune_steps"] // 5), checkpoint_every=s["finetune_steps"])
+    c.probe.update(steps=s["probe_steps"], source="N")
+    c.downstream.update(label_fraction=s["fraction"], fraction_mode=FRACTION_MODE["N"])
+    return c

@@ -1,0 +1,215 @@
+"""Config validation, before any work: types and ranges of the numeric fields, known names, and
+the batch shapes the losses need. Every problem is collected, so one run names them all."""
+from __future__ import annotations
+
+import math
+
+from .data.sources import KITTI_FORMAT
+from .data.synthetic.profiles import PROFILES
+from .models.minkunet import LAYERS
+from .models.teachers import TEACHERS, teacher_stride
+from .superpixels.kinds import SUPERPIXEL_KINDS
+from .train.augment import CROPS
+from .train.objective import TERMS
+
+JOBS = ("prepare", "pretrain", "linear_probe", "finetune", "robustness")
+
+
+class ConfigError(ValueError):
+    """The config asks for something this code cannot do; the message lists every problem."""
+
+
+def _get(config, dotted):
+    v = config
+    for k in dotted.split("."):
+        v = v[k]
+    return v
+
+
+_INT_MIN = {  # integer fields and their smallest allowed value
+    "seed": 0, "pretrain.steps": 1, "pretrain.batch_size": 1, "pretrain.log_every": 1, "pretrain.checkpoint_every": 1,
+    "pretrain.keep_checkpoints": 1, "pretrain.prefetch": 1, "pretrain.cameras_per_scan": 1,
+    "pretrain.max_superpixels_per_image": 1, "pretrain.max_temporal_segments": 1, "pretrain.temporal_points_per_scan": 1,
+    "pretrain.max_points_per_scan": 0, "pretrain.num_shards": 1, "pretrain.num_devices": 0, "model.embed_dim": 1,
+    "model.levels": 2, "finetune.steps": 1, "finetune.batch_size": 1, "finetune.log_every": 1,
+    "finetune.checkpoint_every": 1, "finetune.max_points_per_scan": 0, "probe.steps": 1, "probe.check_every": 1,
+    "probe.patience": 1, "probe.max_train_frames": 0, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
+    "data.prepare_workers": 1, "loss.cdp.num_classes": 1, "loss.ppkt.points_per_scan": 1,
+}
+_FLOAT_RANGE = {  # float fields: (low, high, low inclusive)
+    "pretrain.lr": (0, math.inf, False), "pretrain.temperature": (0, math.inf, False),
+    "pretrain.clip_norm": (0, math.inf, False), "pretrain.weight_decay": (0, math.inf, True),
+    "pretrain.warmup_frac": (0, 1, True), "pretrain.misalignment_percent": (0, 100, True),
+    "model.width": (0, math.inf, False), "finetune.lr": (0, math.inf, False),
+    "finetune.head_lr_mult": (0, math.inf, False), "finetune.weight_decay": (0, math.inf, True),
+    "finetune.lovasz_weight": (0, math.inf, True), "probe.lr": (0, math.inf, False),
+    "probe.tolerance": (0, 1, True), "downstream.label_fraction": (0, 100, False),
+    **{f"loss.{t}.weight": (0, math.inf, True) for t in TERMS},
+}
+_CHOICES = {
+    "model.arch": tuple(LAYERS), "model.grid": ("cylindrical", "cartesian"), "teacher.name": TEACHERS,
+    "pretrain.id_mode": ("per_image", "per_class"), "pretrain.mixing": ("mixed", "per_batch", "fixed"),
+    "pretrain.crop": CROPS, "finetune.crop": CROPS, "probe.crop": CROPS,
+    "downstream.fraction_mode": ("scenes", "scans"),
+    "robustness.baseline": ("random_init", "minkunet18_nuscenes_c"), "pretrain.superpixel_kind": SUPERPIXEL_KINDS,
+    "loss.cdp.class_kind": ("seem",),  # the kind whose masks carry classes
+}
+
+
+def _number(v, integer: bool) -> bool:
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        return False
+    return float(v).is_integer() if integer else math.isfinite(v)
+
+
+def problems(config) -> list[str]:
+    """Everything wrong with `config`, as messages naming the key (empty: fine)."""
+    out = []
+    if config.job not in JOBS:
+        out.append(f"job: {config.job!r} is not one of {JOBS}")
+    for key, low in _INT_MIN.items():
+        v = _get(config, key)
+        if not _number(v, True) or v < low:
+            out.append(f"{key}: {v!r} must be an integer >= {low}")
+    for key, (lo, hi, incl) in _FLOAT_RANGE.items():
+        v = _get(config, key)
+        ok = _number(v, False) and (v >= lo if incl else v > lo) and v <= hi
+        if not ok:
+            out.append(f"{key}: {v!r} must be a finite number in {'[' if incl else '('}{lo}, {hi}]")
+    for key, choices in _CHOICES.items():
+        v = _get(config, key)
+        if v not in choices:
+            out.append(f"{key}: {v!r} is not one of {tuple(choices)}")
+    kinds = tuple(config.data.superpixel_kinds)
+    if not kinds or any(k not in SUPERPIXEL_KINDS for k in kinds):
+        out.append(f"data.superpixel_kinds: {kinds} must be a non-empty subset of {SUPERPIXEL_KINDS}")
+    pc, lc = config.pretrain, config.loss
+    if config.job != "prepare":
+        if pc.superpixel_kind not in kinds:
+            out.append(f"pretrain.superpixel_kind: {pc.superpixel_kind!r} is not prepared (data.superpixel_kinds {kinds})")
+        if lc.cdp.enabled and lc.cdp.class_kind not in kinds:
+            out.append(f"loss.cdp.class_kind: {lc.cdp.class_kind!r} is not prepared (data.superpixel_kinds {kinds})")
+        if pc.id_mode == "per_class" and pc.superpixel_kind != "seem":
+            out.append("pretrain.id_mode: 'per_class' pools masks by class; only 'seem' superpixels carry classes")
+    if config.teacher.name in TEACHERS:
+        try:
+            teacher_stride(config.teacher.name, config.teacher.endpoint)
+        except KeyError:
+            out.append(f"teacher.endpoint: {config.teacher.endpoint!r} is not an endpoint of {config.teacher.name}")
+    for key in ("pretrain.image_hw", "model.voxel_size", "model.buckets", "model.probe_buckets"):
+        v = tuple(_get(config, key))
+        if not v or not all(_number(x, key.endswith("buckets") or key.endswith("hw")) and x > 0 for x in v):
+            out.append(f"{key}: {v} must be positive {'integers' if key.endswith(('buckets', 'hw')) else 'numbers'}")
+    if len(tuple(pc.image_hw)) != 2:
+        out.append(f"pretrain.image_hw: {tuple(pc.image_hw)} must be (height, width)")
+    out += _sources(config)
+    out += _batch_shapes(config)
+    return out
+
+
+def _sources(config) -> list[str]:
+    out, srcs = [], config.data.sources
+    if not srcs:
+        return ["data.sources: no source configured"]
+    for key, s in srcs.items():
+        name = s.name
+        if name.startswith("synthetic:"):
+            if name.split(":", 1)[1] not in PROFILES:
+                out.append(f"data.sources.{key}.name: unknown profile {name!r} (synthetic:{'|'.join(PROFILES)})")
+            for f in ("train_scenes", "val_scenes", "frames_per_scene"):
+                v = s.options.get(f)
+                if not _number(v, True) or v < 1:
+                    out.append(f"data.sources.{key}.options.{f}: {v!r} must be an integer >= 1")
+        elif name not in ("nuscenes", "waymo") + KITTI_FORMAT:
+            out.append(f"data.sources.{key}.name: unknown source {name!r}")
+        elif not s.root:
+            out.append(f"data.sources.{key}.root: {name} reads a dataset on disk; set its folder")
+        if not _number(s.share, False) or s.share < 0:
+            out.append(f"data.sources.{key}.share: {s.share!r} must be a number >= 0")
+        if s.on_error not in ("raise", "skip"):
+            out.append(f"data.sources.{key}.on_error: {s.on_error!r} is not 'raise' or 'skip'")
+    if not any(_number(s.share, False) and s.share > 0 for s in srcs.values()):
+        out.append("data.sources: at least one source needs a share > 0")
+    if config.probe.source and config.probe.source not in srcs:
+        out.append(f"probe.source: {config.probe.source!r} is not a key of data.sources {sorted(srcs)}")
+    return out
+
+
+def _batch_shapes(config) -> list[str]:
+    pc, lc = config.pretrain, config.loss
+    if not all(_number(v, True) and v >= 1 for v in (pc.batch_size, pc.num_shards)):
+        return []  # reported above
+    out = []
+    if pc.batch_size % pc.num_shards:
+        out.append(f"pretrain.batch_size {pc.batch_size} does not split into num_shards {pc.num_shards} equal shards")
+    pairs = lc.tmp.enabled or lc.p2s.enabled or pc.temporal_pairs
+    per = pc.batch_size // pc.num_shards
+    if pairs and per % 2:
+        out.append(f"pretrain.batch_size / num_shards = {per}: temporal pairs (loss.tmp, loss.p2s or "
+                   "pretrain.temporal_pairs) need an even number of scans per shard")
+    if pairs and not config.data.temporal.enabled:
+        out.append("data.temporal.enabled: temporal pairs need the prepared temporal segments")
+    if pc.mixing == "fixed":
+        shares = [float(s.share) for s in config.data.sources.values()]
+        draws = pc.batch_size // (2 if pairs else 1)
+        if sum(shares) > 0 and any(abs(x / sum(shares) * draws - round(x / sum(shares) * draws)) > 1e-6 for x in shares):
+            out.append(f"pretrain.mixing 'fixed': shares {shares} of {draws} draws per batch are not whole numbers")
+    if not any(lc[t].enabled for t in TERMS) and config.job == "pretrain":
+        out.append("loss: no term enabled; nothing to pretrain (job 'linear_probe' with downstream.checkpoint='random'"
+                   " evaluates a random-initialised backbone)")
+    return out
+
+
+def validate(config) -> None:
+    """Raise ConfigError listing every problem of `config`."""
+    found = problems(config)
+    if found:
+        raise ConfigError("invalid config:\n  " + "\n  ".join(found))
+
+
+def check_capacities(config, root) -> None:
+    """Before pretraining starts, fail fast if a later stage's batches cannot fit their buckets:
+    the largest prepared scan of each source, cropped as each stage crops it, batched as each
+    stage batches it (pretraining over model.buckets, fine-tuning over model.buckets, the probe
+    over model.probe_buckets). Raises CapacityError naming the stage and the keys to change."""
+    import numpy as np
+
+    from .prepared.cache import PreparedSource, load_json
+    from .sparse.batch import build_batch
+    from .sparse.kernel_map import CapacityError
+    from .train.augment import crop_indices
+
+    mc, pc, fc, prc = config.model, config.pretrain, config.finetune, config.probe
+    kw = dict(levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size))
+    rng = np.random.default_rng(0)
+
+    def largest(src):
+        counts = [load_json(src.dir / "done" / f"{it}.json", "done record")["feature_sums"]["count"] for it in src.items]
+        return src[int(np.argmax(counts))].points
+
+    def check(stage, points, cap, mode, copies, buckets, keys):
+        keep = crop_indices(points, int(cap), rng, mode)
+        p = points if keep is None else points[keep]
+        try:
+            build_batch([p] * copies, buckets=tuple(buckets), keys=keys, **kw)
+        except CapacityError as e:
+            raise CapacityError(f"{stage}: {e}") from None
+
+    target = config.probe.source or next(iter(config.data.sources))
+    for key, s in config.data.sources.items():
+        train = PreparedSource(root, "train", s.name)
+        big = largest(train)
+        if config.job == "pretrain" and s.share > 0:
+            per = int(pc.batch_size) // int(pc.num_shards)
+            check(f"pretraining on {key}", big, pc.max_points_per_scan, pc.crop, per, mc.buckets,
+                  "model.buckets or pretrain.max_points_per_scan")
+        if key != target:
+            continue
+        if config.job in ("pretrain", "linear_probe", "robustness"):
+            val = largest(PreparedSource(root, "val", s.name))
+            for split, pts in (("train", big), ("val", val)):
+                check(f"linear probe on {key} ({split})", pts, prc.max_points_per_scan, prc.crop, 1, mc.probe_buckets,
+                      "model.probe_buckets or probe.max_points_per_scan")
+        if config.job == "finetune":
+            check(f"fine-tuning on {key}", big, fc.max_points_per_scan, fc.crop, int(fc.batch_size), mc.buckets,
+                  "model.buckets or finetune.max_points_per_scan")

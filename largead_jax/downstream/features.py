@@ -1,0 +1,76 @@
+"""Backbones on single scans: the jitted init / eval-mode apply of a model (compiled once per
+model and capacity class: the flax module is a static argument), the one-scan batch, and the
+random-initialised baseline backbone."""
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+
+from ..models.minkunet import MinkUNet
+from ..prepared.cache import PreparedSource
+from ..train.scans import collate
+from .target import probe_source
+
+
+@functools.partial(jax.jit, static_argnames="model")
+def init_variables(key, point_feats, sparse, model):
+    return model.init(key, point_feats, sparse, train=True)
+
+
+@functools.partial(jax.jit, static_argnames="model")
+def apply_eval(variables, point_feats, sparse, model):
+    """model(point_feats, sparse, train=False): frozen batch-norm statistics."""
+    return model.apply(variables, point_feats, sparse, train=False)
+
+
+def scan_batch(model_cfg, points, feats):
+    """The Batch of one scan (no augmentation), padded to a probe bucket."""
+    return collate([points], [feats], model_cfg, model_cfg.probe_buckets)[1]
+
+
+def backbone(config) -> MinkUNet:
+    return MinkUNet(config.model.arch, float(config.model.width))
+
+
+def backbone_features(config, variables, points, feats) -> np.ndarray:
+    """Per-point features (N, C) of one scan through an eval-mode backbone."""
+    b = scan_batch(config.model, points, feats)
+    return np.asarray(apply_eval(variables, b.point_feats, b.sparse, model=backbone(config)))[: len(points)]
+
+
+def random_backbone(config, root, seed: int | None = None):
+    """(params, batch_stats) of a randomly initialised backbone (the baseline), drawn with `seed`
+    (default config.seed); the downstream source's first train scan gives the input shapes."""
+    mc = config.model
+    f0 = PreparedSource(root, "train", probe_source(config).name)[0]
+    b = scan_batch(mc, f0.points, f0.features[:, :len(mc.in_features)])  # values unused: shapes only
+    v = init_variables(jax.random.key(int(config.seed if seed is None else seed)), b.point_feats, b.sparse,
+                       model=backbone(config))
+    return v["params"], v["batch_stats"]
+
+
+@functools.partial(jax.jit, static_argnames="model")
+def _batch_stats_update(variables, point_feats, sparse, model):
+    _, upd = model.apply(variables, point_feats, sparse, train=True, mutable=["batch_stats"])
+    return upd["batch_stats"]
+
+
+def reestimate_batch_stats(config, params, batch_stats, root, passes: int = 2, max_frames: int = 48):
+    """Batch-norm running statistics of a backbone re-estimated on the downstream source's train
+    scans (train-mode forward passes, the layers' own momentum): a random-initialised backbone
+    otherwise keeps the statistics of its initialisation (mean 0, variance 1), which no input
+    has, and the probe of it is a weaker baseline than it needs to be."""
+    from ..prepared.feature_stats import normalised_features
+
+    src = PreparedSource(root, "train", probe_source(config).name)
+    stats, names = src.stats(), tuple(config.model.in_features)
+    model = backbone(config)
+    for _ in range(passes):
+        for i in range(min(len(src), max_frames)):
+            f = src[i]
+            b = scan_batch(config.model, f.points, normalised_features(f, stats, names))
+            batch_stats = _batch_stats_update({"params": params, "batch_stats": batch_stats}, b.point_feats, b.sparse,
+                                              model=model)
+    return params, jax.device_get(batch_stats)

@@ -1,0 +1,164 @@
+"""Few-shot fine-tuning for LiDAR semantic segmentation (Sec. 5.2): the whole MinkUNet plus a
+linear head, cross-entropy + Lovasz-Softmax, the head at a larger learning rate.
+
+`finetune(config, source, indices, stats, backbone, num_classes, workdir, name)` trains on the
+label-fraction subset of the probe source's train split (label_fraction.py) and returns the
+model and its trained variables. Batches are a pure function of (seed, step) and the state is
+checkpointed with orbax under WORKDIR/finetune/<name>/checkpoints, so a killed run resumes
+exactly where it stopped.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import hashlib
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from .. import losses
+from ..common.fingerprint import fingerprint, flatten
+from ..common.progress import progress as progress_bar
+from ..models.segmenter import Segmenter
+from ..prepared.cache import PreparedSource
+from ..prepared.feature_stats import normalised_features
+from ..train.augment import augment_from_config, crop
+from ..train.checkpoint import Checkpointer
+from ..train.metric_log import MetricLog
+from ..train.scans import collate
+from .features import apply_eval, init_variables, scan_batch
+
+
+class SegLoader:
+    """Labelled training batches: frames drawn from `indices`, LiDAR augmentation, crop, voxels."""
+
+    def __init__(self, config, source: PreparedSource, indices, stats):
+        if not len(indices):
+            raise ValueError(f"{source.dir}: no training frames in the label-fraction subset")
+        self.cfg, self.mc, self.src, self.idx, self.stats = config.finetune, config.model, source, list(indices), stats
+        self.seed, self.names = int(config.seed), tuple(config.model.in_features)
+
+    def batch(self, step: int):
+        fc = self.cfg
+        rng = np.random.default_rng([self.seed, int(step), 17])
+        pts, feats, labels = [], [], []
+        for _ in range(int(fc.batch_size)):
+            fr = self.src[self.idx[int(rng.integers(len(self.idx)))]]
+            if fr.labels is None:
+                raise ValueError(f"{self.src.dir}: frame {fr.sequence}/{fr.index} has no labels")
+            p = augment_from_config(fr.points, rng, fc.augment)
+            scan, _ = crop(dict(p=p, f=normalised_features(fr, self.stats, self.names), y=fr.labels),
+                           int(fc.max_points_per_scan), rng, fc.crop, points=p)
+            pts.append(scan["p"])
+            feats.append(scan["f"])
+            labels.append(scan["y"])
+        return collate(pts, feats, self.mc, self.mc.buckets, {"labels": labels}, fill={"labels": 0})[1]
+
+
+@dataclasses.dataclass(frozen=True)
+class FinetuneSpec:
+    """What the compiled fine-tuning step depends on besides array shapes."""
+    model: Segmenter
+    steps: int
+    lr: float
+    head_lr_mult: float
+    weight_decay: float
+    lovasz_weight: float
+
+    @classmethod
+    def from_config(cls, config, num_classes: int) -> "FinetuneSpec":
+        fc, mc = config.finetune, config.model
+        return cls(Segmenter(mc.arch, float(mc.width), int(num_classes)), int(fc.steps), float(fc.lr),
+                   float(fc.head_lr_mult), float(fc.weight_decay), float(fc.lovasz_weight))
+
+    def optimizer(self):
+        """AdamW + cosine decay; the head's learning rate is `head_lr_mult` times the backbone's."""
+        steps = max(self.steps, 1)
+
+        def tx(lr):
+            return optax.adamw(optax.warmup_cosine_decay_schedule(0.0, lr, max(1, int(0.1 * steps)), steps),
+                               weight_decay=self.weight_decay)
+
+        labels = lambda params: {k: ("head" if k == "head" else "backbone") for k in params}  # noqa: E731
+        return optax.chain(optax.clip_by_global_norm(1.0), optax.multi_transform(
+            {"backbone": tx(self.lr), "head": tx(self.lr * self.head_lr_mult)}, labels))
+
+
+@functools.partial(jax.jit, static_argnames="spec", donate_argnums=0)
+def finetune_step(state, b, spec: FinetuneSpec):
+    def loss_fn(p):
+        logits, upd = spec.model.apply({"params": p, "batch_stats": state["batch_stats"]}, b.point_feats, b.sparse,
+                                       train=True, mutable=["batch_stats"])
+        loss = losses.segmentation_loss(logits, b.labels, b.sparse.point_mask, 0, spec.lovasz_weight)
+        return loss, upd["batch_stats"]
+
+    (loss, bs), g = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+    u, opt = spec.optimizer().update(g, state["opt_state"], state["params"])
+    return {"params": optax.apply_updates(state["params"], u), "batch_stats": bs, "opt_state": opt,
+            "step": state["step"] + 1}, loss
+
+
+def finetune_config(config, backbone, indices) -> dict:
+    """The flattened config a fine-tuning state depends on, with a digest of the starting
+    backbone and the label-fraction subset (its checkpoints' fingerprint)."""
+    flat = flatten({"model": config.model, "finetune": config.finetune, "seed": {"seed": config.seed}})
+    for k in ("finetune.log_every", "finetune.checkpoint_every", "model.probe_buckets"):
+        flat.pop(k)
+    h = hashlib.sha256()
+    for leaf in jax.tree_util.tree_leaves(backbone):
+        h.update(np.asarray(leaf).tobytes())
+    flat["backbone"] = h.hexdigest()[:16] if backbone is not None else "random_init"
+    flat["train_indices"] = hashlib.sha256(np.asarray(list(indices), np.int64).tobytes()).hexdigest()[:16]
+    return flat
+
+
+def finetune(config, source: PreparedSource, indices, stats, backbone, num_classes: int, workdir, name: str,
+             progress: bool = True, stop_after: int | None = None):
+    """Fine-tune `backbone` = (params, batch_stats) or None (random init); returns (model, variables)."""
+    fc = config.finetune
+    spec = FinetuneSpec.from_config(config, num_classes)
+    loader = SegLoader(config, source, indices, stats)
+    first = loader.batch(0)
+    v = init_variables(jax.random.key(int(config.seed)), first.point_feats, first.sparse, model=spec.model)
+    params, bstats = v["params"], v["batch_stats"]
+    if backbone is not None:  # pretrained weights in, a fresh head on top
+        params = dict(params, backbone=jax.tree_util.tree_map(jnp.asarray, backbone[0]))
+        bstats = dict(bstats, backbone=jax.tree_util.tree_map(jnp.asarray, backbone[1]))
+    state = {"params": params, "batch_stats": bstats, "opt_state": spec.optimizer().init(params),
+             "step": jnp.zeros((), jnp.int32)}
+    out = Path(workdir) / "finetune" / name
+    out.mkdir(parents=True, exist_ok=True)
+    metrics = out / "metrics.jsonl"
+    total = int(fc.steps)
+    parts = {**finetune_config(config, backbone, indices), "source": source.source, "num_classes": int(num_classes)}
+    with Checkpointer(out / "checkpoints", int(fc.checkpoint_every), 1) as ck:
+        state, _, start = ck.resume(state, metrics, parts, bool(config.restart))
+        end = total if stop_after is None else min(total, start + int(stop_after))
+        bar = progress_bar(total=total, initial=start, desc=f"finetune ({name})", unit="step", enabled=progress)
+        with MetricLog(metrics, out / "tensorboard") as mlog:
+            for s in range(start, end):
+                state, loss = finetune_step(state, loader.batch(s), spec=spec)
+                if (s + 1) % int(fc.log_every) == 0 or s + 1 == end:
+                    mlog.write({"step": s + 1, "loss": float(loss)})
+                    bar.set_postfix(loss=f"{float(loss):.3f}")
+                bar.update()
+                if (s + 1) % int(fc.checkpoint_every) == 0 or s + 1 == total:
+                    ck.save(s + 1, state, {"step": s + 1, "fingerprint": fingerprint(parts), "config": parts}, force=True)
+        bar.close()
+    return spec.model, {"params": state["params"], "batch_stats": state["batch_stats"]}
+
+
+class SegPredictor:
+    """Eval-mode fine-tuned model -> per-point class (never the ignore class 0)."""
+
+    def __init__(self, config, model, variables):
+        self.mc, self.model, self.v = config.model, model, variables
+
+    def predict(self, points, feats) -> np.ndarray:
+        b = scan_batch(self.mc, points, feats)
+        logits = np.array(apply_eval(self.v, b.point_feats, b.sparse, model=self.model))[: len(points)]
+        logits[:, 0] = -np.inf
+        return logits.argmax(1)

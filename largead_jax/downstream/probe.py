@@ -1,0 +1,178 @@
+"""Linear probing of a (pretrained or random) backbone for LiDAR semantic segmentation.
+
+The protocol freezes everything but the final 1x1 classifier, batch-norm statistics included.
+With the backbone frozen, its per-point features are a fixed function of each scan, so they are
+extracted once (eval-mode MinkUNet) and the classifier is a softmax regression trained on them;
+that is the same model as a 1x1 conv head on a frozen network, at a fraction of the cost.
+The ignore class (0) is neither trained nor predicted; mIoU is over points (metrics.py).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from ..common.progress import progress as progress_bar
+from ..prepared.cache import PreparedSource
+from ..prepared.feature_stats import normalised_features
+from .features import backbone_features
+from .metrics import confusion_matrix, miou
+from .target import probe_source
+
+
+class FeatureExtractor:
+    """Frozen backbone -> per-point features of one scan (jit, one compile per bucket)."""
+
+    def __init__(self, config, params, batch_stats):
+        self.config = config
+        self.variables = {"params": params, "batch_stats": batch_stats}
+
+    def point_features(self, points, feats) -> np.ndarray:
+        return backbone_features(self.config, self.variables, points, feats)
+
+
+def cropped(frames, config):
+    """The probe's scans cropped to probe.max_points_per_scan (0: whole scans), deterministically
+    per scan; the scores are then over the points kept."""
+    from ..train.augment import crop_indices
+
+    cap, mode = int(config.probe.max_points_per_scan), config.probe.crop
+    for k, fr in enumerate(frames):
+        keep = crop_indices(fr.points, cap, np.random.default_rng([int(config.seed), k, 23]), mode)
+        if keep is None:
+            yield fr
+        else:
+            yield dataclasses.replace(fr, points=fr.points[keep], features=fr.features[keep],
+                                      labels=None if fr.labels is None else fr.labels[keep],
+                                      instances=None if fr.instances is None else fr.instances[keep])
+
+
+def collect(extractor, source: PreparedSource, stats, names, indices=None, progress=False, desc="features"):
+    feats, labels = [], []
+    indices = range(len(source)) if indices is None else indices
+    frames = cropped((source[i] for i in progress_bar(indices, desc=desc, unit="scan", enabled=progress)),
+                     extractor.config)
+    for i, fr in zip(indices, frames):
+        if fr.labels is None:
+            raise ValueError(f"{source.dir}: frame {i} has no labels; the probe needs labelled scans")
+        feats.append(extractor.point_features(fr.points, normalised_features(fr, stats, names)))
+        labels.append(fr.labels)
+    return feats, labels
+
+
+def train_classifier(feats, labels, num_classes, steps=2000, lr=1e-2, batch=8192, seed=0, ignore_index=0,
+                     check_every=100, tolerance=1e-3, patience=2):
+    """Softmax regression on frozen features (the probe's only trainable layer), Adam on random
+    minibatches until the loss over all training points stops improving: checked every
+    `check_every` steps, stopped after `patience` checks without a relative gain of `tolerance`
+    over the best, or after `steps`. Returns (params, history of (step, full training loss))."""
+    x = np.concatenate(feats)
+    y = np.concatenate(labels)
+    keep = y != ignore_index
+    x, y = x[keep], y[keep]
+    if len(y) == 0:
+        raise ValueError("no labelled points to train the probe on")
+    d = x.shape[1]
+    params = {"w": jnp.zeros((d, num_classes)), "b": jnp.zeros((num_classes,))}
+    tx = optax.adam(lr)
+    opt = tx.init(params)
+    valid = jnp.arange(num_classes) != ignore_index
+
+    def loss_fn(p, xb, yb):
+        logits = jnp.where(valid, xb @ p["w"] + p["b"], -1e9)
+        return optax.softmax_cross_entropy_with_integer_labels(logits, yb).mean()
+
+    @jax.jit
+    def step(p, o, xb, yb):
+        loss, g = jax.value_and_grad(loss_fn)(p, xb, yb)
+        u, o = tx.update(g, o, p)
+        return optax.apply_updates(p, u), o, loss
+
+    full = jax.jit(loss_fn)
+    xa, ya = jnp.asarray(x), jnp.asarray(y)
+    rng = np.random.default_rng(seed)
+    history, best, stale = [], np.inf, 0
+    for s in range(1, steps + 1):
+        idx = rng.integers(0, len(y), size=min(batch, len(y)))
+        params, opt, _ = step(params, opt, jnp.asarray(x[idx]), jnp.asarray(y[idx]))
+        if s % check_every == 0 or s == steps:
+            cur = float(full(params, xa, ya))
+            history.append((s, cur))
+            stale = 0 if cur < best * (1 - tolerance) else stale + 1
+            best = min(best, cur)
+            if stale >= patience:
+                break
+    return params, history
+
+
+def predict(params, feats, ignore_index=0):
+    logits = feats @ np.asarray(params["w"]) + np.asarray(params["b"])
+    logits[:, ignore_index] = -np.inf  # the ignore class is never predicted
+    return logits.argmax(1)
+
+
+@dataclasses.dataclass
+class Probe:
+    """A trained linear probe: the frozen backbone's extractor, the classifier, the train split's
+    feature statistics, the number of train scans and the classifier's training-loss history."""
+    extractor: FeatureExtractor
+    classifier: dict
+    stats: dict
+    train_frames: int
+    history: list
+
+    def predict(self, points, feats) -> np.ndarray:
+        return predict(self.classifier, self.extractor.point_features(points, feats))
+
+
+def fit_probe(config, root, params, batch_stats, num_classes, progress=True, seed=0, indices=None) -> Probe:
+    """The probe of one backbone, trained on the train split of the probe source (the frames
+    `indices`, default all, or the first probe.max_train_frames)."""
+    pc = config.probe
+    train = PreparedSource(root, "train", probe_source(config).name)
+    stats = train.stats()
+    ex = FeatureExtractor(config, params, batch_stats)
+    names = tuple(config.model.in_features)
+    if indices is None:
+        indices = range(min(len(train), int(pc.max_train_frames) or len(train)))
+    ftr, ltr = collect(ex, train, stats, names, indices, progress, "probe features (train)")
+    clf, history = train_classifier(ftr, ltr, num_classes, int(pc.steps), float(pc.lr), seed=seed,
+                                    check_every=int(pc.check_every), tolerance=float(pc.tolerance),
+                                    patience=int(pc.patience))
+    return Probe(ex, clf, stats, len(ftr), history)
+
+
+def evaluate_frames(probe: Probe, frames, names, class_names) -> dict:
+    """Scores of a probe over `frames`; see evaluate_predictor."""
+    return evaluate_predictor(probe.predict, frames, probe.stats, names, class_names)
+
+
+def evaluate_predictor(predict_fn, frames, stats, names, class_names) -> dict:
+    """Confusion matrix over the points of `frames` (an iterable of labelled Frames) -> scores.
+    predict_fn(points, normalised features) -> class per point."""
+    conf = np.zeros((len(class_names),) * 2, np.int64)
+    n = 0
+    for fr in frames:
+        if fr.labels is None:
+            raise ValueError(f"frame {fr.sequence}/{fr.index} has no labels; evaluation needs labelled scans")
+        if fr.num_points:
+            conf += confusion_matrix(predict_fn(fr.points, normalised_features(fr, stats, names)), fr.labels,
+                                     len(class_names))
+        n += 1
+    m, iou = miou(conf, ignore_index=0)
+    return {"miou": m, "per_class_iou": {c: (None if np.isnan(v) else float(v)) for c, v in zip(class_names[1:], iou)},
+            "val_frames": n, "val_points": int(conf.sum())}
+
+
+def linear_probe(config, root, params, batch_stats, class_names, progress=True, seed=0) -> dict:
+    """Probe one backbone: train on the train split of the probe source, evaluate on its val split."""
+    src_cfg = probe_source(config)
+    probe = fit_probe(config, root, params, batch_stats, len(class_names), progress, seed)
+    val = PreparedSource(root, "val", src_cfg.name)
+    frames = cropped((val[i] for i in progress_bar(range(len(val)), desc="probe (val)", unit="scan", enabled=progress)),
+                     config)
+    out = evaluate_frames(probe, frames, tuple(config.model.in_features), class_names)
+    return {**out, "source": src_cfg.name, "train_frames": probe.train_frames, "probe_history": probe.history}

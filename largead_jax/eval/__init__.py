@@ -1,1 +1,0 @@
-"""Evaluation: segmentation metrics and the linear probe."""

@@ -1,0 +1,17 @@
+"""The segmentation network of fine-tuning: MinkUNet backbone + a linear (1x1) classifier per point."""
+from __future__ import annotations
+
+import flax.linen as nn
+
+from .minkunet import MinkUNet
+
+
+class Segmenter(nn.Module):
+    arch: str
+    width: float
+    num_classes: int
+
+    @nn.compact
+    def __call__(self, point_feats, sp, train: bool):
+        f = MinkUNet(self.arch, self.width, name="backbone")(point_feats, sp, train)
+        return nn.Dense(self.num_classes, name="head")(f)

@@ -1,0 +1,93 @@
+"""One prepared item: a frame and its superpixel maps of every kind, then its done record."""
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..common.fingerprint import fingerprint, flatten
+from ..data.readers.common import ReaderError
+from ..data.sources import load_source
+from ..superpixels.kinds import superpixel_maps
+from ..superpixels.simulated_vfm import RULES_VERSION
+from . import cache
+from .feature_stats import feature_sums
+
+
+def open_source(src_cfg, split: str):
+    """The raw source named by one entry of config.data.sources."""
+    name, options = src_cfg.name, dict(src_cfg.options)
+    if name.startswith("synthetic:"):
+        return load_source(name, split=split, num_scenes=options[f"{split}_scenes"],
+                           frames_per_scene=options["frames_per_scene"], seed=options["seed"])
+    return load_source(name, root=src_cfg.root or None, split=split, **options)
+
+
+def item_fingerprint(src_cfg, kinds, slic_cfg) -> str:
+    """What an item's files depend on: the source entry (not its share or on_error), the
+    superpixel kinds and SLIC's parameters, the cache format, the simulated VFM's rules."""
+    return fingerprint(flatten({"source": {k: src_cfg[k] for k in ("name", "root", "vfm_dir", "options")},
+                                "kinds": {"kinds": list(kinds)}, "slic": dict(slic_cfg or {}),
+                                "versions": {"cache": cache.FORMAT_VERSION, "simulated_vfm": RULES_VERSION}}))
+
+
+def record_ok(out_dir: Path, item: str, fp: str) -> bool:
+    """Whether item's done record exists, parses, was made with fingerprint `fp`, and every file
+    it lists is there with its sha256 (a damaged or deleted file makes the item be redone)."""
+    path = Path(out_dir) / "done" / f"{item}.json"
+    if not path.exists():
+        return False
+    try:
+        rec = cache.load_json(path, "done record")
+        if rec.get("fingerprint") != fp:
+            return False
+        return all(cache.file_ok(Path(out_dir) / f, sha) for f, sha in rec["sha256"].items())
+    except (cache.CacheError, KeyError, TypeError, AttributeError):
+        return False
+
+
+def prepare_item(out_dir: Path, frame, kinds, slic_cfg=None, vfm_dir=None, fp: str = "") -> dict:
+    """Write one frame and its superpixels; the done record goes last."""
+    item = frame.item
+    shas, rec = {}, {"frame": f"frames/{item}.npz", "superpixels": {}, "fingerprint": fp}
+    shas[rec["frame"]] = cache.atomic_write_bytes(out_dir / rec["frame"], cache.frame_to_bytes(frame))
+    for kind in kinds:
+        maps, classes = superpixel_maps(frame, kind, slic_cfg, vfm_dir)
+        entry = {"maps": [], "counts": [int(m.max()) + 1 if (m >= 0).any() else 0 for m in maps]}
+        for cam, m in zip(frame.cameras, maps):
+            rel = f"superpixels/{kind}/{item}_{cam.name}.png"
+            shas[rel] = cache.atomic_write_bytes(out_dir / rel, cache.ids_to_png(m))
+            entry["maps"].append(rel)
+        if classes is not None:
+            rel = f"superpixels/{kind}/{item}.classes.npy"
+            buf = io.BytesIO()
+            np.save(buf, np.concatenate([np.asarray(c, np.int32) for c in classes]))
+            shas[rel] = cache.atomic_write_bytes(out_dir / rel, buf.getvalue())
+            entry["classes"] = rel
+        rec["superpixels"][kind] = entry
+    rec["feature_sums"] = feature_sums(frame)
+    rec["sha256"] = shas
+    cache.atomic_write_bytes(out_dir / "done" / f"{item}.json", json.dumps(rec).encode())
+    return rec
+
+
+_OPEN: dict = {}
+
+
+def item_job(args):
+    """Worker body: prepare item i of a source (opened once per worker process), or report it
+    skipped when the source says on_error="skip"."""
+    src_cfg, split, i, out_dir, kinds, slic_cfg, fp = args
+    key = (src_cfg.to_json(), split)
+    if key not in _OPEN:  # one open source per worker process, not one per item
+        _OPEN[key] = open_source(src_cfg, split)
+    try:
+        frame = _OPEN[key][i]
+    except ReaderError as e:
+        if src_cfg.on_error != "skip":
+            raise
+        return {"skipped": i, "error": str(e)}
+    return prepare_item(out_dir, frame, kinds, slic_cfg, src_cfg.vfm_dir or None, fp)
+

@@ -1,0 +1,116 @@
+"""Offline preparation: frames and superpixel maps of every configured source, cached on disk.
+
+    python -m largead_jax.main --config configs/multisource.py --workdir DIR --config.job=prepare [--shard i/n]
+
+Writes to `config.data.dataset_dir` (default DIR/data). Finished items are skipped, so a killed
+run resumes where it stopped; `--shard i/n` takes every n-th item (deterministic), so a job array
+can spread a real dataset over machines (a last `--shard 0/1` run completes the pairs across
+shards and writes the statistics). The main job calls `prepare()` when its data are missing.
+"""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+from ..common.progress import progress as progress_bar
+from ..superpixels.kinds import SUPERPIXEL_KINDS
+from . import cache
+from .feature_stats import combine
+from .items import item_fingerprint, item_job, open_source, record_ok
+from .pool import run_jobs
+from .skips import record_skips, skipped_count
+from .temporal import prepare_temporal, temporal_params, temporal_todo
+
+log = logging.getLogger(__name__)
+
+
+def dataset_dir(config, workdir) -> Path:
+    d = config.data.dataset_dir
+    return Path(d) if d else Path(workdir) / "data"
+
+
+def _items_todo(src, out_dir: Path, shard, fp: str) -> tuple[list, int]:
+    """(indices of the shard's items to (re)do, number already done): an item is done when its
+    done record was made with fingerprint `fp` and every file it lists is intact."""
+    mine = range(shard[0], len(src), shard[1])
+    todo = [i for i in mine if not record_ok(out_dir, src.item_name(i), fp)]
+    return todo, len(mine) - len(todo)
+
+
+def _write_stats(out_dir: Path) -> None:
+    sums = [cache.load_json(p, "done record")["feature_sums"] for p in sorted((out_dir / "done").glob("*.json"))]
+    cache.atomic_write_bytes(out_dir / "stats.json", json.dumps(combine(sums), indent=1).encode())
+
+
+def prepare(config, workdir, shard: tuple[int, int] = (0, 1), workers: int | None = None,
+            splits=("train", "val"), progress: bool = True) -> Path:
+    """Prepare every source of config.data.sources; returns the dataset folder."""
+    root = dataset_dir(config, workdir)
+    kinds = tuple(config.data.superpixel_kinds)
+    for k in kinds:
+        if k not in SUPERPIXEL_KINDS:
+            raise ValueError(f"config.data.superpixel_kinds: unknown kind {k!r}; choose from {SUPERPIXEL_KINDS}")
+    slic_cfg = dict(config.data.slic)
+    si, sn = shard
+    if not 0 <= si < sn:
+        raise ValueError(f"shard {si}/{sn}: need 0 <= i < n")
+    workers = workers or int(config.data.prepare_workers)
+    tparams = temporal_params(config)
+    manifest = {"version": cache.FORMAT_VERSION, "sources": {}, "superpixel_kinds": list(kinds)}
+    for key, src_cfg in sorted(config.data.sources.items()):
+        fp = item_fingerprint(src_cfg, kinds, slic_cfg)
+        for split in splits:
+            out_dir = cache.source_dir(root, src_cfg.name, split)
+            src = open_source(src_cfg, split)
+            todo, done = _items_todo(src, out_dir, shard, fp)
+            if done:
+                log.info("%s/%s: %d items already prepared, skipped", src_cfg.name, split, done)
+            names = {src.item_name(i) for i in range(len(src))}
+            extra = sorted(p for p in (out_dir / "done").glob("*.json") if p.stem not in names)
+            if extra:  # items of another config (more scenes, other sequences) must not be read as ours
+                log.warning("%s/%s: %d prepared items are not in this source: dropped", src_cfg.name, split, len(extra))
+                for p in extra:
+                    p.unlink()
+            stale = [i for i in todo if (out_dir / "done" / f"{src.item_name(i)}.json").exists()]
+            if stale:
+                log.warning("%s/%s: %d prepared items are damaged or were made by another config: redoing them",
+                            src_cfg.name, split, len(stale))
+                for i in stale:  # the record goes first: a killed redo leaves the item undone, not stale
+                    (out_dir / "done" / f"{src.item_name(i)}.json").unlink()
+            jobs = [(src_cfg, split, i, out_dir, kinds, slic_cfg, fp) for i in todo]
+            bar = progress_bar(total=len(jobs), desc=f"prepare {src_cfg.name} {split}", unit="frame",
+                               enabled=progress and bool(jobs))
+            skips = []
+            for r in run_jobs(item_job, jobs, workers):
+                if "skipped" in r:
+                    skips.append(r)
+                bar.update()
+            bar.close()
+            record_skips(out_dir, skips, f"{src_cfg.name}/{split}")
+            if tparams is not None and split == "train":  # temporal pairs serve pretraining only
+                prepare_temporal(out_dir, tparams, shard, workers, progress, f"{src_cfg.name} {split}")
+            if sn == 1:
+                _write_stats(out_dir)
+            manifest["sources"].setdefault(src_cfg.name, {"key": key, "splits": []})["splits"].append(split)
+    if sn == 1:
+        cache.atomic_write_bytes(root / "manifest.json", json.dumps(manifest, indent=1).encode())
+    return root
+
+
+def is_prepared(config, workdir, splits=("train", "val")) -> bool:
+    """Whether prepare() would find nothing to do."""
+    root = dataset_dir(config, workdir)
+    if not (root / "manifest.json").exists():
+        return False
+    tparams = temporal_params(config)
+    for src_cfg in config.data.sources.values():
+        fp = item_fingerprint(src_cfg, tuple(config.data.superpixel_kinds), dict(config.data.slic))
+        for split in splits:
+            d = cache.source_dir(root, src_cfg.name, split)
+            todo, _ = _items_todo(open_source(src_cfg, split), d, (0, 1), fp)
+            if not (d / "stats.json").exists() or len(todo) > skipped_count(d):
+                return False
+            if tparams is not None and split == "train" and temporal_todo(d, tparams):
+                return False
+    return True

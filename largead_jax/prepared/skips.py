@@ -1,0 +1,28 @@
+"""Frames skipped on request (a source with on_error="skip"): counted, logged, and listed in
+<source>/<split>/skipped.json."""
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+from . import cache
+
+log = logging.getLogger(__name__)
+
+
+def record_skips(out_dir: Path, skips: list, label: str) -> None:
+    path = Path(out_dir) / "skipped.json"
+    old = cache.load_json(path, "skip list") if path.exists() else []
+    merged = {r["skipped"]: r for r in old + skips}
+    if merged:
+        cache.atomic_write_bytes(path, json.dumps(sorted(merged.values(), key=lambda r: r["skipped"]), indent=1).encode())
+    for r in skips:
+        log.warning("%s: skipped item %d: %s", label, r["skipped"], r["error"])
+    if skips:
+        log.warning("%s: %d bad frames skipped (listed in %s)", label, len(skips), path)
+
+
+def skipped_count(out_dir: Path) -> int:
+    path = Path(out_dir) / "skipped.json"
+    return len(cache.load_json(path, "skip list")) if path.exists() else 0

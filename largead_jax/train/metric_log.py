@@ -1,0 +1,55 @@
+"""Training metrics: one JSON object per logged step in `metrics.jsonl` (the record that resumed
+runs trim and the loss-curve picture reads) and, when the optional `tensorboard` extra is
+installed (tensorboardX), the same scalars as TensorBoard event files beside it, as the flax
+examples write them."""
+from __future__ import annotations
+
+import json
+import logging
+import numbers
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+
+class MetricLog:
+    def __init__(self, path, tensorboard_dir=None):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.f = open(self.path, "a")
+        self.tb = None
+        if tensorboard_dir is not None:
+            try:
+                from tensorboardX import SummaryWriter
+            except ImportError:
+                log.info("tensorboardX not installed: metrics go to %s only (pip install 'largead_jax[tensorboard]')",
+                         self.path)
+            else:
+                self.tb = SummaryWriter(str(tensorboard_dir))
+
+    def write(self, record: dict) -> None:
+        """record: {"step": int, name: value, ...}; numbers also go to TensorBoard."""
+        self.f.write(json.dumps(record) + "\n")
+        self.f.flush()
+        if self.tb is not None:
+            for k, v in record.items():
+                if k != "step" and isinstance(v, numbers.Real) and not isinstance(v, bool):
+                    self.tb.add_scalar(k, float(v), int(record["step"]))
+            self.tb.flush()
+
+    def close(self):
+        self.f.close()
+        if self.tb is not None:
+            self.tb.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+def read_metrics(path) -> list[dict]:
+    """The records of a metrics.jsonl, in order."""
+    p = Path(path)
+    return [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []

@@ -1,0 +1,35 @@
+"""Scans -> one padded batch: the single path from per-scan host arrays to the `Batch` the
+jitted steps read (pretraining, fine-tuning, probing and evaluation all go through `collate`).
+
+Per scan the caller provides the points as the network sees them (augmented, cropped), their
+normalised features and any per-point integer arrays (superpoint ids, temporal ids, labels);
+`collate` voxelises the scans together (sparse/batch.py picks the smallest bucket that holds
+them), pads every per-point array to the point capacity and adds the occupancy channel.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..sparse.batch import Batch, build_batch, point_features
+
+
+def collate(points: list, feats: list, model_cfg, buckets, per_point: dict | None = None, fill: dict | None = None,
+            min_points: int = 0) -> tuple:
+    """(SparseBatch, Batch) of the scans. per_point: name -> list of (N_b,) int arrays, padded
+    with `fill[name]` (default -1) and placed in the Batch field of that name."""
+    mc = model_cfg
+    sb = build_batch(points, levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size), buckets=tuple(buckets),
+                     min_points=min_points)
+    return sb, batch_of(sb, feats, per_point, fill)
+
+
+def batch_of(sb, feats: list, per_point: dict | None = None, fill: dict | None = None) -> Batch:
+    """The Batch of an already voxelised SparseBatch (see collate)."""
+    P = sb.capacity.points
+    fields = {}
+    for name, arrays in (per_point or {}).items():
+        a = np.full(P, (fill or {}).get(name, -1), np.int32)
+        flat = np.concatenate(arrays) if arrays else np.zeros(0, np.int32)
+        a[:len(flat)] = flat
+        fields[name] = a
+    return Batch(point_feats=point_features(np.concatenate(feats), P), sparse=sb.arrays(), **fields)

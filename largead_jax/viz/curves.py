@@ -1,0 +1,66 @@
+"""Line plots (matplotlib, drawn off-screen): the training curves of a run and the ablation's
+weight sweep."""
+from __future__ import annotations
+
+from pathlib import Path
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def loss_curves(records: list[dict], path, title: str = "pretraining") -> Path:
+    """Every loss term (the `loss*` keys of metrics.jsonl records) against the step; the total
+    on its own axis above the terms."""
+    plt = _pyplot()
+    if not records:
+        raise ValueError("no metric records to plot")
+    steps = [r["step"] for r in records]
+    terms = sorted({k for r in records for k in r if k.startswith("loss_")})
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    top.plot(steps, [r.get("loss") for r in records], marker="o", ms=3, color="black", label="total (Eq. 12)")
+    top.set_ylabel("weighted total")
+    top.set_title(title)
+    top.legend()
+    for t in terms:
+        bottom.plot(steps, [r.get(t) for r in records], marker="o", ms=3, label=t.replace("loss_", "L_"))
+    bottom.set_xlabel("step")
+    bottom.set_ylabel("loss term (unweighted)")
+    if terms:
+        bottom.legend()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_sweep(sweep: dict, path, title: str) -> Path:
+    """mIoU against each loss weight (term -> {weight: mIoU}), log x axis labelled at the weights."""
+    plt = _pyplot()
+    from matplotlib.ticker import NullFormatter
+
+    fig, ax = plt.subplots(figsize=(6, 4))
+    weights = sorted({float(w) for pts in sweep.values() for w in pts})
+    for term, pts in sweep.items():
+        ws = sorted(pts, key=float)
+        ax.plot([float(w) for w in ws], [pts[w] for w in ws], marker="o", label=f"L_{term}")
+    ax.set_xscale("log")
+    ax.set_xticks(weights, [f"{w:g}" for w in weights])
+    ax.xaxis.set_minor_formatter(NullFormatter())  # no 3x10^-1-style minor labels
+    ax.set_xlabel("loss weight (others at 1)")
+    ax.set_ylabel("linear-probe mIoU (%)")
+    ax.set_title(title)
+    ax.legend()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,54 @@
+"""Progress bars off a terminal and the metric log's TensorBoard events."""
+import io
+import struct
+
+import pytest
+
+from largead_jax.common.progress import LineProgress
+from largead_jax.train.metric_log import MetricLog, read_metrics
+
+
+def test_line_progress_writes_whole_lines_at_most_every_interval():
+    out = io.StringIO()
+    bar = LineProgress(total=5, desc="pretrain", unit="step", interval=3600, stream=out)
+    for k in range(5):
+        bar.set_postfix(loss=f"{k:.1f}")
+        bar.update()
+    bar.close()
+    lines = out.getvalue().splitlines()
+    assert "\r" not in out.getvalue()
+    # the first update, then nothing within the hour, then the last (at the total); close adds none
+    assert len(lines) == 2 and lines[0].startswith("pretrain: 1/5 step (20%)") and "loss=0.0" in lines[0]
+    assert lines[1].startswith("pretrain: 5/5 step (100%)") and lines[1].endswith("loss=4.0")
+    every = io.StringIO()
+    bar = LineProgress(total=None, desc="x", interval=0.0, stream=every)
+    for _ in range(3):
+        bar.update()
+    bar.close()
+    assert [ln.split(",")[0] for ln in every.getvalue().splitlines()] == ["x: 1 it", "x: 2 it", "x: 3 it"]
+
+
+def _events(path):
+    """The (tag, step, value) scalars of a TensorBoard event file, parsed from its TFRecord framing
+    (u64 length, u32 crc, payload, u32 crc) with the Event protobuf tensorboardX ships."""
+    from tensorboardX.proto import event_pb2
+
+    data, pos, out = path.read_bytes(), 0, []
+    while pos < len(data):
+        (n,) = struct.unpack("<Q", data[pos:pos + 8])
+        ev = event_pb2.Event.FromString(data[pos + 12:pos + 12 + n])
+        pos += 12 + n + 4
+        for v in ev.summary.value:
+            out.append((v.tag, ev.step, v.simple_value))
+    return out
+
+
+def test_metric_log_writes_jsonl_and_tensorboard_scalars(tmp_path):
+    pytest.importorskip("tensorboardX")  # a test extra; the optional 'tensorboard' extra for users
+    with MetricLog(tmp_path / "metrics.jsonl", tmp_path / "tb") as log:
+        log.write({"step": 1, "loss": 2.5, "loss_vfm": 1.5, "sources": ["a"]})
+        log.write({"step": 2, "loss": 2.0, "loss_vfm": 1.25, "ok": True})
+    assert read_metrics(tmp_path / "metrics.jsonl")[1] == {"step": 2, "loss": 2.0, "loss_vfm": 1.25, "ok": True}
+    (ev,) = list((tmp_path / "tb").glob("events.out.tfevents.*"))
+    scalars = _events(ev)
+    assert sorted(scalars) == [("loss", 1, 2.5), ("loss", 2, 2.0), ("loss_vfm", 1, 1.5), ("loss_vfm", 2, 1.25)]
