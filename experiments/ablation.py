@@ -66,14 +66,16 @@ print(f"setting {SETTING}; results {RESULTS}; scratch {SCRATCH}; tables {TABLES}
 
 # %% [markdown]
 # ## The runs
-# Seed-major within a table, so that an interrupted run leaves complete pairs to compare.
+# Seed-major across the tables (seed 0 of every table, then seed 1, ...), so that an
+# interrupted ablation leaves complete pairs to compare in every table.
 
 # %%
 t0 = time.perf_counter()
 per_seed = {}   # table -> row -> column -> {seed: mIoU}
-for table in TABLES:
-    for seed in S["seeds"][table]:
-        for row in configs.rows(SETTING, table):
+order = [(seed, table) for seed in sorted({s for t in TABLES for s in S["seeds"][t]}) for table in TABLES
+         if seed in S["seeds"][table]]  # seed 0 of every table first: complete pairs across tables early
+for seed, table in order:
+    for row in configs.rows(SETTING, table):
             path = RESULTS / table / f"{row}_seed{seed}.json"
             r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.EVALS[table], path,
                                  configs.FRACTION_MODE, bn_reestimate=row == "random_bn")

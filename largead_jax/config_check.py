@@ -53,6 +53,7 @@ _CHOICES = {
     "downstream.fraction_mode": ("scenes", "scans"),
     "robustness.baseline": ("random_init", "minkunet18_nuscenes_c"), "pretrain.superpixel_kind": SUPERPIXEL_KINDS,
     "loss.cdp.class_kind": ("seem",),  # the kind whose masks carry classes
+    "model.compute_dtype": ("float32", "bfloat16"),
 }
 
 

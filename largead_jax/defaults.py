@@ -75,7 +75,10 @@ def base_config() -> mlc.ConfigDict:
                                   grid="cylindrical", voxel_size=(0.1, 1.0, 0.1), levels=5,
                                   # level-0 voxel capacities a batch may take: one compile each
                                   buckets=(16384, 32768, 65536, 131072),
-                                  probe_buckets=(8192, 16384, 32768, 65536, 131072)))
+                                  probe_buckets=(8192, 16384, 32768, 65536, 131072),
+                                  # "bfloat16": bf16 products, fp32 accumulation and batch norm, in
+                                  # the accelerator convs (sparse/table.py); the CPU kernels are fp32
+                                  compute_dtype="float32"))
     c.teacher = mlc.ConfigDict(dict(name="efficientnet_lite0", weights="default", endpoint="stage5"))
     c.pretrain = mlc.ConfigDict(dict(
         steps=200, batch_size=2, lr=1e-3, weight_decay=1e-4, warmup_frac=0.1, clip_norm=1.0,

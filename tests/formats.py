@@ -1,4 +1,6 @@
-"""Writers of tiny datasets in the real on-disk formats (REFERENCE.md), from embedded frames.
+"""Writers of tiny datasets in the real on-disk formats (the datasets' own documentation:
+nuScenes' schema, semantic-kitti-api's layout, Waymo Open Dataset v2's parquet components), from
+embedded frames.
 
 Only the tests use these: each writes what the dataset's own tools would, so the readers are
 tested against the format, and a frame written out reads back as the same frame.
@@ -18,7 +20,7 @@ from largead_jax.data.readers.common import matrix_quaternion, transform
 TO_NUSC_RAW = {0: 0, 1: 24, 2: 26, 3: 27, 4: 28, 5: 30, 6: 28, 7: 28, 8: 17, 9: 23, 10: 2, 11: 14}
 TO_KITTI_RAW = {0: 0, 1: 40, 2: 48, 3: 72, 4: 50, 5: 70, 6: 80, 7: 81, 8: 10, 9: 18, 10: 30, 11: 31}
 TO_WAYMO = {0: 0, 1: 18, 2: 22, 3: 20, 4: 14, 5: 15, 6: 10, 7: 8, 8: 1, 9: 2, 10: 7, 11: 6}
-# REFERENCE.md's n015 LIDAR_TOP calibration
+# the LIDAR_TOP calibration of nuScenes' n015 vehicle
 NUSC_LIDAR_T = [0.943713, 0.0, 1.84023]
 NUSC_LIDAR_Q = [0.70780, -0.00649, 0.01065, -0.70631]
 
@@ -205,10 +207,12 @@ def write_waymo(root, split_dir: str, ctx: str, frames, profile, labelled=True, 
                        f"{W.CCAL}.intrinsic.c_u": cam.K[0, 2], f"{W.CCAL}.intrinsic.c_v": cam.K[1, 2],
                        **{f"{W.CCAL}.intrinsic.{k}": 0.0 for k in ("k1", "k2", "p1", "p2", "k3")}})
         tables["camera_calibration"] = cc
+    per_frame = {"lidar": 1, "lidar_segmentation": 1, "camera_image": max(1, len(frames[0].cameras))}
     for comp, recs in tables.items():
-        if recs:
+        if recs:  # per-frame components in row groups of one frame
             (root / comp).mkdir(parents=True, exist_ok=True)
-            pq.write_table(pa.Table.from_pylist(recs), root / comp / f"{ctx}.parquet")
+            pq.write_table(pa.Table.from_pylist(recs), root / comp / f"{ctx}.parquet",
+                           row_group_size=per_frame.get(comp, len(recs)))
     (root / "lidar_calibration").mkdir(parents=True, exist_ok=True)
     pq.write_table(pa.Table.from_pydict(cal), root / "lidar_calibration" / f"{ctx}.parquet")
     return E

@@ -31,7 +31,7 @@ def scan_batch(model_cfg, points, feats):
 
 
 def backbone(config) -> MinkUNet:
-    return MinkUNet(config.model.arch, float(config.model.width))
+    return MinkUNet(config.model.arch, float(config.model.width), compute_dtype=str(config.model.compute_dtype))
 
 
 def backbone_features(config, variables, points, feats) -> np.ndarray:

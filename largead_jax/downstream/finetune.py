@@ -71,7 +71,8 @@ class FinetuneSpec:
     @classmethod
     def from_config(cls, config, num_classes: int) -> "FinetuneSpec":
         fc, mc = config.finetune, config.model
-        return cls(Segmenter(mc.arch, float(mc.width), int(num_classes)), int(fc.steps), float(fc.lr),
+        return cls(Segmenter(mc.arch, float(mc.width), int(num_classes), str(mc.compute_dtype)), int(fc.steps),
+                   float(fc.lr),
                    float(fc.head_lr_mult), float(fc.weight_decay), float(fc.lovasz_weight))
 
     def optimizer(self):

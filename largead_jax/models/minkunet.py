@@ -31,6 +31,7 @@ class MinkUNet(nn.Module):
     arch: str = "minkunet34"
     width: float = 1.0
     bn_axes: tuple = ()   # synchronised batch norm over these mapped axes (data parallelism)
+    compute_dtype: str = "float32"  # "bfloat16": bf16 conv products, fp32 accumulation (accelerator convs)
 
     @property
     def out_channels(self) -> int:
@@ -46,21 +47,21 @@ class MinkUNet(nn.Module):
         pv = sp.point_voxel
         # points -> voxels: mean of the point features in each voxel (padding points drop out)
         x = segment_mean_rows(point_feats, jnp.where(sp.point_mask, pv, nv0), nv0)
-        ax = self.bn_axes
-        x = ConvBNReLU(_w(STEM, self.width), bn_axes=ax)(x, sp, 0, train)
-        x = ConvBNReLU(_w(STEM, self.width), bn_axes=ax)(x, sp, 0, train)
+        kw = dict(bn_axes=self.bn_axes, compute_dtype=self.compute_dtype)
+        x = ConvBNReLU(_w(STEM, self.width), **kw)(x, sp, 0, train)
+        x = ConvBNReLU(_w(STEM, self.width), **kw)(x, sp, 0, train)
         skips = [x]
         for s in range(4):  # encoder: level s -> s+1
-            x = ConvBNReLU(x.shape[-1], kind="down", bn_axes=ax)(x, sp, s, train)
+            x = ConvBNReLU(x.shape[-1], kind="down", **kw)(x, sp, s, train)
             for _ in range(layers[s]):
-                x = BasicBlock(planes[s], bn_axes=ax)(x, sp, s + 1, train)
+                x = BasicBlock(planes[s], **kw)(x, sp, s + 1, train)
             skips.append(x)
         for s in range(4):  # decoder: level 4-s -> 3-s
             lvl = 3 - s
-            x = ConvBNReLU(planes[4 + s], kind="up", bn_axes=ax)(x, sp, lvl, train)
+            x = ConvBNReLU(planes[4 + s], kind="up", **kw)(x, sp, lvl, train)
             x = jnp.concatenate([x, skips[lvl]], axis=-1)
             for _ in range(layers[4 + s]):
-                x = BasicBlock(planes[4 + s], bn_axes=ax)(x, sp, lvl, train)
+                x = BasicBlock(planes[4 + s], **kw)(x, sp, lvl, train)
         # voxels -> points (padding points read row 0 and are zeroed)
         feats = jnp.take(x, jnp.minimum(pv, nv0 - 1), axis=0)
         return jnp.where(sp.point_mask[:, None], feats, 0)

@@ -24,11 +24,12 @@ class PretrainNet(nn.Module):
     width: float = 1.0
     embed_dim: int = 64
     bn_axes: tuple = ()
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, point_feats, sp, teacher_feats, image_hw, train: bool):
         """(point embeddings (P, D), pixel embeddings (N, H, W, D)), both unit length."""
-        f = MinkUNet(self.arch, self.width, self.bn_axes, name="backbone")(point_feats, sp, train)
+        f = MinkUNet(self.arch, self.width, self.bn_axes, self.compute_dtype, name="backbone")(point_feats, sp, train)
         points = l2_normalize(nn.Dense(self.embed_dim, name="point_head")(f))
         t = nn.Dense(self.embed_dim, name="image_head")(teacher_feats)     # 1x1 conv
         n = t.shape[0]

@@ -10,8 +10,9 @@ class Segmenter(nn.Module):
     arch: str
     width: float
     num_classes: int
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, point_feats, sp, train: bool):
-        f = MinkUNet(self.arch, self.width, name="backbone")(point_feats, sp, train)
+        f = MinkUNet(self.arch, self.width, compute_dtype=self.compute_dtype, name="backbone")(point_feats, sp, train)
         return nn.Dense(self.num_classes, name="head")(f)

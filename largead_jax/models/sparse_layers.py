@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 
 from ..sparse.batch import SparseInput
-from ..sparse.ops import masked_moments, sparse_conv
+from ..sparse.ops import conv, masked_moments
 
 
 class SparseConv(nn.Module):
@@ -24,13 +24,14 @@ class SparseConv(nn.Module):
 
     features: int
     kernel_volume: int = 27
+    compute_dtype: str = "float32"
 
     @nn.compact
-    def __call__(self, x, in_idx, out_idx, offset, num_out: int, centre_mask=None):
+    def __call__(self, x, m, num_out: int, transposed: bool = False, centre_mask=None):
         cin = x.shape[-1]
         std = math.sqrt(2.0 / (self.kernel_volume * cin))  # He init over the true fan-in
         w = self.param("kernel", lambda k, s: std * jax.random.normal(k, s), (self.kernel_volume, cin, self.features))
-        return sparse_conv(x, w.astype(x.dtype), in_idx, out_idx, offset, num_out, centre_mask=centre_mask)
+        return conv(x, w.astype(x.dtype), m, num_out, transposed, centre_mask, compute_dtype=self.compute_dtype)
 
 
 class MaskedBatchNorm(nn.Module):
@@ -67,23 +68,21 @@ class ConvBNReLU(nn.Module):
     kind: str = "sub"     # "sub" (3x3x3 at `level`), "down" (level -> level+1), "up" (level+1 -> level)
     relu: bool = True
     bn_axes: tuple = ()
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x, sp: SparseInput, level: int, train: bool):
         if self.kind == "sub":
-            m = sp.sub[level]
-            i, o, out_level, kv = m.in_idx, m.out_idx, level, 27
+            m, out_level, kv = sp.sub[level], level, 27
         elif self.kind == "down":
-            m = sp.down[level]
-            i, o, out_level, kv = m.in_idx, m.out_idx, level + 1, 8
+            m, out_level, kv = sp.down[level], level + 1, 8
         elif self.kind == "up":  # transposed conv reuses the strided map, reversed
-            m = sp.down[level]
-            i, o, out_level, kv = m.out_idx, m.in_idx, level, 8
+            m, out_level, kv = sp.down[level], level, 8
         else:
             raise ValueError(self.kind)
         mask = sp.voxel_mask[out_level]
-        centre = mask if self.kind == "sub" else None  # batch maps leave the centre to a dense matmul
-        y = SparseConv(self.features, kv)(x, i, o, m.offset, mask.shape[0], centre)
+        centre = mask if self.kind == "sub" else None  # blocked maps leave the centre to a dense matmul
+        y = SparseConv(self.features, kv, self.compute_dtype)(x, m, mask.shape[0], self.kind == "up", centre)
         y = MaskedBatchNorm(axis_names=self.bn_axes)(y, mask, not train)
         return nn.relu(y) if self.relu else y
 
@@ -93,12 +92,14 @@ class BasicBlock(nn.Module):
 
     features: int
     bn_axes: tuple = ()
+    compute_dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x, sp: SparseInput, level: int, train: bool):
         mask = sp.voxel_mask[level]
-        y = ConvBNReLU(self.features, bn_axes=self.bn_axes)(x, sp, level, train)
-        y = ConvBNReLU(self.features, relu=False, bn_axes=self.bn_axes)(y, sp, level, train)
+        cd = self.compute_dtype
+        y = ConvBNReLU(self.features, bn_axes=self.bn_axes, compute_dtype=cd)(x, sp, level, train)
+        y = ConvBNReLU(self.features, relu=False, bn_axes=self.bn_axes, compute_dtype=cd)(y, sp, level, train)
         if x.shape[-1] != self.features:  # 1x1 projection shortcut
             x = nn.Dense(self.features, use_bias=False)(x)
             x = MaskedBatchNorm(axis_names=self.bn_axes)(x, mask, not train)

@@ -48,13 +48,28 @@ def record_ok(out_dir: Path, item: str, fp: str) -> bool:
         return False
 
 
-def prepare_item(out_dir: Path, frame, kinds, slic_cfg=None, vfm_dir=None, fp: str = "") -> dict:
-    """Write one frame and its superpixels; the done record goes last."""
+def item_superpixels(frame, kinds, slic_cfg=None, vfm_dir=None, num_classes: int | None = None) -> dict:
+    """kind -> (id maps, classes) of one frame; VFM classes are checked against `num_classes`
+    (the L_cdp class count) here, at preparation time, not minutes into training."""
+    out = {}
+    for kind in kinds:
+        maps, classes = superpixel_maps(frame, kind, slic_cfg, vfm_dir)
+        for cam, cl in zip(frame.cameras, classes or []):
+            cl = np.asarray(cl)
+            if num_classes is not None and len(cl) and (cl.min() < 0 or cl.max() >= num_classes):
+                raise ReaderError(f"{kind} masks of {frame.item} / {cam.name}: class {int(cl.max())} outside "
+                                  f"0..{num_classes - 1} (loss.cdp.num_classes; remap the VFM's category ids or "
+                                  "raise it)")
+        out[kind] = (maps, classes)
+    return out
+
+
+def prepare_item(out_dir: Path, frame, superpixels: dict, fp: str = "") -> dict:
+    """Write one frame and its superpixels (kind -> (maps, classes)); the done record goes last."""
     item = frame.item
     shas, rec = {}, {"frame": f"frames/{item}.npz", "superpixels": {}, "fingerprint": fp}
     shas[rec["frame"]] = cache.atomic_write_bytes(out_dir / rec["frame"], cache.frame_to_bytes(frame))
-    for kind in kinds:
-        maps, classes = superpixel_maps(frame, kind, slic_cfg, vfm_dir)
+    for kind, (maps, classes) in superpixels.items():
         entry = {"maps": [], "counts": [int(m.max()) + 1 if (m >= 0).any() else 0 for m in maps]}
         for cam, m in zip(frame.cameras, maps):
             rel = f"superpixels/{kind}/{item}_{cam.name}.png"
@@ -77,17 +92,22 @@ _OPEN: dict = {}
 
 
 def item_job(args):
-    """Worker body: prepare item i of a source (opened once per worker process), or report it
-    skipped when the source says on_error="skip"."""
-    src_cfg, split, i, out_dir, kinds, slic_cfg, fp = args
+    """Worker body: prepare item i of a source (opened once per worker process). Any failure of
+    the frame itself (reading it, its checks, its superpixels) is a ReaderError naming the file
+    or record, or, when the source says on_error="skip", a reported skip; writing is not skipped
+    (a full disk is not a bad frame)."""
+    src_cfg, split, i, out_dir, kinds, slic_cfg, fp, num_classes = args
     key = (src_cfg.to_json(), split)
     if key not in _OPEN:  # one open source per worker process, not one per item
         _OPEN[key] = open_source(src_cfg, split)
+    src = _OPEN[key]
     try:
-        frame = _OPEN[key][i]
-    except ReaderError as e:
+        frame = src[i]
+        sp = item_superpixels(frame, kinds, slic_cfg, src_cfg.vfm_dir or None, num_classes)
+    except Exception as e:  # noqa: BLE001 - every failure of one frame, whatever raised it
+        err = e if isinstance(e, ReaderError) else ReaderError(f"{src.describe(i)}: {type(e).__name__}: {e}")
         if src_cfg.on_error != "skip":
-            raise
-        return {"skipped": i, "error": str(e)}
-    return prepare_item(out_dir, frame, kinds, slic_cfg, src_cfg.vfm_dir or None, fp)
+            raise err from (None if err is e else e)
+        return {"skipped": i, "item": src.item_name(i), "error": str(err)}
+    return prepare_item(out_dir, frame, sp, fp)
 

@@ -14,6 +14,7 @@ import logging
 from pathlib import Path
 
 from ..common.progress import progress as progress_bar
+from ..data.readers.common import ReaderError
 from ..superpixels.kinds import SUPERPIXEL_KINDS
 from . import cache
 from .feature_stats import combine
@@ -78,7 +79,8 @@ def prepare(config, workdir, shard: tuple[int, int] = (0, 1), workers: int | Non
                             src_cfg.name, split, len(stale))
                 for i in stale:  # the record goes first: a killed redo leaves the item undone, not stale
                     (out_dir / "done" / f"{src.item_name(i)}.json").unlink()
-            jobs = [(src_cfg, split, i, out_dir, kinds, slic_cfg, fp) for i in todo]
+            classes = int(config.loss.cdp.num_classes) if config.loss.cdp.enabled else None
+            jobs = [(src_cfg, split, i, out_dir, kinds, slic_cfg, fp, classes) for i in todo]
             bar = progress_bar(total=len(jobs), desc=f"prepare {src_cfg.name} {split}", unit="frame",
                                enabled=progress and bool(jobs))
             skips = []
@@ -87,7 +89,10 @@ def prepare(config, workdir, shard: tuple[int, int] = (0, 1), workers: int | Non
                     skips.append(r)
                 bar.update()
             bar.close()
-            record_skips(out_dir, skips, f"{src_cfg.name}/{split}")
+            record_skips(out_dir, skips, todo, f"{src_cfg.name}/{split}")
+            if skips and not any((out_dir / "done").glob("*.json")):
+                raise ReaderError(f"{src_cfg.name}/{split}: every frame was skipped ({len(skips)}; the first: "
+                                  f"{skips[0]['error']}); see {out_dir / 'skipped.json'}")
             if tparams is not None and split == "train":  # temporal pairs serve pretraining only
                 prepare_temporal(out_dir, tparams, shard, workers, progress, f"{src_cfg.name} {split}")
             if sn == 1:

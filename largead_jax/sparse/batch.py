@@ -14,7 +14,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from .kernel_map import CENTRE, CapacityError, KernelMap, blocks_from_pairs, downsample, submanifold_pairs
+from .kernel_map import CENTRE, CapacityError, KernelMap, blocks_from_pairs, downsample, neighbour_table, submanifold_pairs
 from .voxelize import grid_coords, unique_voxels
 
 DEFAULT_BUCKETS = (2048, 4096, 6144, 8192, 12288, 16384, 24576, 32768, 49152, 65536, 98304, 131072, 196608, 262144)
@@ -74,6 +74,10 @@ class ConvMap:
     in_idx: Any    # (nb, B) int32 input rows, padding -> the zero row n_in
     out_idx: Any   # (nb, B) int32 output rows, padding -> the dropped row n_out
     offset: Any    # (nb,) int32 kernel offset of each block; -1 = a padding block (skipped)
+    table: Any     # (n_out, K) int32 input row of each output at each offset (absent -> n_in); the
+                   # 3x3x3 map's includes the centre
+    table_t: Any = None  # (n_in, K) int32 the transposed table (stride-2 maps: each fine voxel's parent);
+                         # None for the 3x3x3 map, whose transpose is its mirror table[:, ::-1]
 
 
 @jax.tree_util.register_dataclass
@@ -139,7 +143,7 @@ class SparseBatch:
     num_voxels: list          # real voxels per level
 
     def arrays(self) -> SparseInput:
-        cm = lambda km: ConvMap(km.in_idx, km.out_idx, km.offset)  # noqa: E731
+        cm = lambda km: ConvMap(km.in_idx, km.out_idx, km.offset, km.table, km.table_t)  # noqa: E731
         return SparseInput(self.point_voxel, self.point_mask, self.point_batch, tuple(self.voxel_mask),
                            tuple(cm(k) for k in self.sub), tuple(cm(k) for k in self.down))
 
@@ -193,11 +197,12 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
         coarse, pairs = downsample(coords[-1])
         downs.append(pairs)
         coords.append(coarse)
-    subs = []
-    for c in coords:  # the centre offset is done densely by the conv (see submanifold_map)
+    subs, full = [], []
+    for c in coords:  # the blocked maps leave the centre offset to a dense matmul (see submanifold_map)
         i, o, k = submanifold_pairs(c)
         keep = k != CENTRE
         subs.append((i[keep], o[keep], k[keep]))
+        full.append((i, o, k))
     npts = int(sum(len(p) for p in point_sets))
     nvox = [len(c) for c in coords]
     sub_counts = [np.bincount(k, minlength=27) for (_, _, k) in subs]
@@ -227,11 +232,15 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
         out_coords.append(pad)
         masks.append(np.arange(v) < nvox[l])
         i, o, k = subs[l]
-        sub_maps.append(blocks_from_pairs(i, o, k, 27, cap.sub_block[l], v, v, cap.sub_blocks[l]))
+        km = blocks_from_pairs(i, o, k, 27, cap.sub_block[l], v, v, cap.sub_blocks[l])
+        km.table = neighbour_table(*full[l], 27, v, v)
+        sub_maps.append(km)
     for l in range(levels - 1):
         i, o, k = downs[l]
-        down_maps.append(blocks_from_pairs(i, o, k, 8, cap.down_block[l], cap.voxels[l], cap.voxels[l + 1],
-                                           cap.down_blocks[l]))
+        vi, vo = cap.voxels[l], cap.voxels[l + 1]
+        km = blocks_from_pairs(i, o, k, 8, cap.down_block[l], vi, vo, cap.down_blocks[l])
+        km.table, km.table_t = neighbour_table(i, o, k, 8, vi, vo), neighbour_table(o, i, k, 8, vo, vi)
+        down_maps.append(km)
     pv = np.full(cap.points, cap.voxels[0], np.int32)
     pv[:npts] = np.concatenate(p2v)
     pbatch = np.full(cap.points, -1, np.int32)

@@ -32,6 +32,8 @@ class KernelMap:
     out_idx: np.ndarray   # (nb, block) int32
     offset: np.ndarray    # (nb,) int32 kernel offset of each block, -1 for all-padding blocks
     pairs: int            # real pairs (the rest is padding)
+    table: np.ndarray | None = None    # (n_out, K) int32 neighbour table (table.py), absent -> n_in
+    table_t: np.ndarray | None = None  # (n_in, K) int32 its transpose; None where mirroring gives it
 
     @property
     def num_blocks(self) -> int:
@@ -39,7 +41,7 @@ class KernelMap:
 
     def transpose(self) -> "KernelMap":
         """The same pairs with input and output swapped (transposed conv from a strided map)."""
-        return KernelMap(self.out_idx, self.in_idx, self.offset, self.pairs)
+        return KernelMap(self.out_idx, self.in_idx, self.offset, self.pairs, self.table_t, self.table)
 
 
 class CapacityError(ValueError):
@@ -69,6 +71,15 @@ def blocks_from_pairs(in_idx, out_idx, offset, num_offsets, block, n_in, n_out, 
     bo.reshape(-1)[flat] = out_idx
     boff[:total] = np.repeat(np.arange(num_offsets), nb_per)
     return KernelMap(bi, bo, boff, int(len(offset)))
+
+
+def neighbour_table(in_idx, out_idx, offset, num_offsets: int, n_in: int, n_out: int) -> np.ndarray:
+    """(n_out, K) int32: table[o, k] = the input row of output o at offset k, n_in (the zero row
+    the conv appends) where there is none. The accelerator formulation of a conv (table.py) is
+    one gather through it and one matmul; each (o, k) has at most one input, so no reduction."""
+    t = np.full((n_out, num_offsets), n_in, np.int32)
+    t[np.asarray(out_idx, np.int64), np.asarray(offset, np.int64)] = in_idx
+    return t
 
 
 def submanifold_pairs(coords4: np.ndarray):

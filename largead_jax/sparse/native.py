@@ -6,9 +6,10 @@ against the XLA FFI headers that jaxlib ships, cached under ~/.cache/largead_jax
 flags (the build uses -march=native, so a cache shared between different CPUs never runs code
 built for another), and registered as XLA custom-call targets for the CPU platform.
 
-`LARGEAD_SPARSE_KERNEL` picks the conv implementation: `auto` (default: native on CPU when it
-builds, the pure-XLA blocked loop otherwise and on GPU), `native` (fail loudly if it cannot be
-built) or `xla`. A failed build under `auto` is logged once, with the compiler's message.
+`LARGEAD_SPARSE_KERNEL` picks the conv implementation (sparse/ops.conv): `auto` (default: on CPU
+the native kernel when it builds, else the pure-XLA blocked loop; on GPU / TPU the neighbour
+table), `native` (fail loudly if it cannot be built), `xla`, `table` or `pallas`. A failed
+build under `auto` is logged once, with the compiler's message.
 """
 from __future__ import annotations
 
@@ -30,7 +31,7 @@ log = logging.getLogger(__name__)
 SOURCE = Path(__file__).with_name("native") / "gather_gemm_scatter.cc"
 FLAGS = ("-O3", "-march=native", "-std=c++17", "-shared", "-fPIC")
 _TARGETS = {"largead_gather_gemm_scatter": "LargeadGatherGemmScatter", "largead_gather_outer": "LargeadGatherOuter"}
-MODES = ("auto", "native", "xla")
+MODES = ("auto", "native", "xla", "table", "pallas")
 
 
 class NativeBuildError(RuntimeError):
@@ -115,7 +116,7 @@ def available(dtype) -> bool:
 def use_native(dtype) -> bool:
     """Whether sparse_conv runs the native kernels by default (LARGEAD_SPARSE_KERNEL; trace time)."""
     m = mode()
-    if m == "xla":
+    if m in ("xla", "table", "pallas"):
         return False
     ok = available(dtype)
     if m == "native" and not ok:

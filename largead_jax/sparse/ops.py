@@ -12,7 +12,13 @@ by hand (custom_vjp) so that it recomputes the gathers block by block instead of
 and shares the gathered output gradient between dx and dW.
 
 On CPU the same custom_vjp calls the native kernels of native.py instead of the loops (2-3x
-faster there, see the README); the loops remain the GPU path and the fallback without a compiler.
+faster there, see the README); the loops remain the fallback without a compiler.
+
+`conv` is what the layers call: one kernel map, every implementation. With
+LARGEAD_SPARSE_KERNEL=auto (the default) it chooses per platform inside the traced program
+(jax.lax.platform_dependent): the CPU runs the blocked map (native kernel, else the loop), GPUs
+and TPUs the neighbour table (table.py: no loop, no scatter), so a program lowered for cuda on
+a CPU machine already is the GPU program. native | xla | table | pallas force one everywhere.
 """
 from __future__ import annotations
 
@@ -22,6 +28,8 @@ import jax
 import jax.numpy as jnp
 
 from . import native
+from .pallas_conv import pallas_conv
+from .table import mirror, table_conv
 
 
 # Kernel maps index rows 0..n (n = the appended zero / dump row) by construction, so the
@@ -162,3 +170,35 @@ def segment_mean_rows(values: jax.Array, ids: jax.Array, num: int) -> jax.Array:
     s = jax.ops.segment_sum(jnp.where(ok[:, None], values, 0), safe, num_segments=num + 1)[:num]
     c = jax.ops.segment_sum(ok.astype(values.dtype), safe, num_segments=num + 1)[:num]
     return s / jnp.maximum(c, 1.0)[:, None]
+
+
+IMPLS = ("auto", "native", "xla", "table", "pallas")
+
+
+def conv(x: jax.Array, weight: jax.Array, m, num_out: int, transposed: bool = False, centre_mask=None,
+         impl: str | None = None, compute_dtype: str = "float32") -> jax.Array:
+    """x through the ConvMap m (sparse/batch.py): a 3x3x3 map (centre_mask = the valid rows: the
+    blocked map leaves the centre offset to a dense matmul), a stride-2 map, or (transposed) a
+    stride-2 map reversed. impl: None = LARGEAD_SPARSE_KERNEL. compute_dtype "bfloat16" applies
+    to the table and Pallas formulations (the CPU kernels are fp32)."""
+    choice = native.mode() if impl is None else impl
+    if choice not in IMPLS:
+        raise ValueError(f"impl={choice!r}: expected one of {IMPLS}")
+    i, o = (m.out_idx, m.in_idx) if transposed else (m.in_idx, m.out_idx)
+    if m.table_t is None:  # a 3x3x3 map: its transpose is its mirror
+        t, tt = m.table, mirror(m.table)
+    else:
+        t, tt = (m.table_t, m.table) if transposed else (m.table, m.table_t)
+
+    def blocked(name):
+        return sparse_conv(x, weight, i, o, m.offset, num_out, centre_mask, impl=name)
+
+    if choice in ("native", "xla"):
+        return blocked(choice)
+    if choice == "table":
+        return table_conv(x, weight, t, tt, compute_dtype)
+    if choice == "pallas":
+        return pallas_conv(x, weight, t, tt, jax.default_backend() == "cpu")
+    cpu = "native" if native.available(x.dtype) else "xla"
+    return jax.lax.platform_dependent(x, weight, cpu=lambda x, w: blocked(cpu),
+                                      default=lambda x, w: table_conv(x, w, t, tt, compute_dtype))

@@ -19,11 +19,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .vfm_import import panoptic_to_ids, sam_masks_to_ids
+from ..data.readers.common import ReaderError, image_size, regular_file
+from .vfm_import import MAX_PIXELS, panoptic_to_ids, sam_masks_to_ids
 
 
-class VFMFileError(ValueError):
-    """An imported VFM mask file is missing or unreadable."""
+class VFMFileError(ReaderError):
+    """An imported VFM mask file is missing, unreadable or inconsistent with its image."""
 
 
 def vfm_paths(vfm_dir, kind: str, item: str, camera: str) -> tuple[Path, Path]:
@@ -35,10 +36,12 @@ def load_vfm_masks(vfm_dir, kind: str, item: str, camera: str, hw) -> tuple[np.n
     """(ids (H, W) int32 with -1 = none, class per id or None) of one camera image."""
     js, png = vfm_paths(vfm_dir, kind, item, camera)
     if kind == "sam":
+        if not js.exists():
+            raise VFMFileError(f"{js}: missing SAM masks for {item} / {camera}")
         try:
-            masks = json.loads(js.read_text())
-        except FileNotFoundError:
-            raise VFMFileError(f"{js}: missing SAM masks for {item} / {camera}") from None
+            masks = json.loads(regular_file(js, "SAM mask list").read_text())
+        except ReaderError as e:
+            raise VFMFileError(str(e)) from None
         except (json.JSONDecodeError, UnicodeDecodeError) as e:
             raise VFMFileError(f"{js}: not a SAM mask list ({e})") from None
         try:
@@ -49,17 +52,25 @@ def load_vfm_masks(vfm_dir, kind: str, item: str, camera: str, hw) -> tuple[np.n
     if kind == "seem":
         if not png.exists():
             raise VFMFileError(f"{png}: missing panoptic id map for {item} / {camera}")
-        id_map = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+        data = regular_file(png, "panoptic id map").read_bytes()
+        size = image_size(data)  # checked before the PNG is decoded
+        if size is None:
+            raise VFMFileError(f"{png}: not a PNG")
+        if size != tuple(hw) or size[0] * size[1] > MAX_PIXELS:
+            raise VFMFileError(f"{png}: id map {size} differs from the image {tuple(hw)}")
+        id_map = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
         if id_map is None or id_map.ndim != 2:
             raise VFMFileError(f"{png}: not a single-channel panoptic id map")
         if id_map.shape != tuple(hw):
             raise VFMFileError(f"{png}: id map {id_map.shape} differs from the image {tuple(hw)}")
+        if not js.exists():
+            raise VFMFileError(f"{js}: missing segments_info of {png.name}")
         try:
             info = json.loads(js.read_text())
-        except FileNotFoundError:
-            raise VFMFileError(f"{js}: missing segments_info of {png.name}") from None
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise VFMFileError(f"{js}: not a segments_info list ({e})") from None
         try:
             return panoptic_to_ids(id_map, info)
-        except ValueError as e:
+        except (ValueError, KeyError, TypeError) as e:
             raise VFMFileError(f"{png}: {e}") from None
     raise ValueError(f"no imported-mask format for superpixel kind {kind!r} ('sam' or 'seem')")

@@ -28,16 +28,25 @@ def _counts_from_string(s: str) -> list[int]:
     return counts
 
 
-def decode_rle(rle: dict) -> np.ndarray:
+MAX_MASKS = 65534          # ids are stored as 16-bit id + 1
+MAX_PIXELS = 50_000_000
+
+
+def decode_rle(rle: dict, hw: tuple[int, int] | None = None) -> np.ndarray:
     """A COCO / SAM RLE ({"size": [h, w], "counts": list or compressed str}) -> (h, w) bool.
 
-    Counts run over the column-major (Fortran) flattening and start with a run of zeros.
+    Counts run over the column-major (Fortran) flattening and start with a run of zeros. The
+    size is checked (against `hw`, the image's, and MAX_PIXELS) before anything is allocated.
     """
     try:
         h, w = (int(v) for v in rle["size"])
         counts = rle["counts"]
     except (KeyError, TypeError, ValueError) as e:
         raise ValueError(f"RLE must have 'size' [h, w] and 'counts': {e}") from None
+    if h <= 0 or w <= 0 or h * w > MAX_PIXELS:
+        raise ValueError(f"RLE size {h}x{w} is not a plausible image")
+    if hw is not None and (h, w) != tuple(hw):
+        raise ValueError(f"RLE size {h}x{w} differs from the image {tuple(hw)}")
     if isinstance(counts, bytes):
         counts = counts.decode("ascii")
     if isinstance(counts, str):
@@ -69,10 +78,14 @@ def sam_masks_to_ids(masks: list, hw: tuple[int, int] | None = None) -> np.ndarr
     Masks are painted largest first so smaller (finer) masks overwrite larger ones; the ids of
     the masks that stay visible are then renumbered 0..M-1 in painting order.
     """
+    if not isinstance(masks, list):
+        raise ValueError(f"a SAM mask list is a JSON list, got {type(masks).__name__}")
+    if len(masks) > MAX_MASKS:
+        raise ValueError(f"{len(masks)} masks do not fit 16-bit superpixel ids (at most {MAX_MASKS})")
     decoded = []
     for k, m in enumerate(masks):
         seg = m["segmentation"] if isinstance(m, dict) else m
-        mask = decode_rle(seg) if isinstance(seg, dict) else np.asarray(seg, bool)
+        mask = decode_rle(seg, hw) if isinstance(seg, dict) else np.asarray(seg, bool)
         if mask.ndim != 2:
             raise ValueError(f"mask {k}: segmentation must be 2-D, got {mask.shape}")
         if hw is None:

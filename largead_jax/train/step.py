@@ -49,6 +49,7 @@ class StepSpec:
     arch: str
     width: float
     embed_dim: int
+    compute_dtype: str
     teacher: Any              # the frozen teacher's flax module (its variables are an input)
     image_hw: tuple
     objective: Objective
@@ -61,7 +62,8 @@ class StepSpec:
         mc, pc = config.model, config.pretrain
         shards = int(pc.num_shards)
         mesh = data_mesh(shards, int(pc.num_devices), devices)
-        return cls(mc.arch, float(mc.width), int(mc.embed_dim), teacher, tuple(int(v) for v in pc.image_hw),
+        return cls(mc.arch, float(mc.width), int(mc.embed_dim), str(mc.compute_dtype), teacher,
+                   tuple(int(v) for v in pc.image_hw),
                    Objective.from_config(config),
                    OptimizerSpec(int(pc.steps), float(pc.lr), float(pc.weight_decay), float(pc.warmup_frac),
                                  float(pc.clip_norm)), mesh, shards // mesh.size)
@@ -69,7 +71,7 @@ class StepSpec:
     def net(self, synchronised: bool = True) -> PretrainNet:
         """The network; batch norm synchronised over the shard axes (none for initialisation)."""
         axes = (("shard", "data") if self.local_shards > 1 else ("data",)) if synchronised else ()
-        return PretrainNet(self.arch, self.width, self.embed_dim, bn_axes=axes)
+        return PretrainNet(self.arch, self.width, self.embed_dim, bn_axes=axes, compute_dtype=self.compute_dtype)
 
 
 def _teacher_features(spec: StepSpec, teacher_vars, images):

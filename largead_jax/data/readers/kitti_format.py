@@ -16,7 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from ..frame import Camera, Frame
-from .common import ItemSource, ReaderError, apply_lut, lookup_table, read_float32, read_image, read_labels
+from .common import (ItemSource, ReaderError, apply_lut, check_frame, lookup_table, read_float32, read_image, read_labels,
+                     rigid_problem)
 
 CLASS_NAMES = ("ignore", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",
                "motorcyclist", "road", "parking", "sidewalk", "other-ground", "building", "fence", "vegetation",
@@ -74,6 +75,9 @@ def parse_calib(path) -> dict:
             raise ReaderError(f"{path}: missing or malformed {k} (12 floats expected)")
     Tr = np.eye(4)
     Tr[:3] = rec["Tr"].reshape(3, 4)
+    why = rigid_problem(Tr)
+    if why or not np.isfinite(rec["P2"]).all():
+        raise ReaderError(f"{path}: Tr is not rigid ({why})" if why else f"{path}: P2 has NaN or infinite entries")
     return {"P2": rec["P2"].reshape(3, 4), "Tr": Tr}
 
 
@@ -89,14 +93,21 @@ def parse_poses(path, count: int) -> np.ndarray:
         raise ReaderError(f"{path}: {len(vals)} poses of {vals.shape[1]} values for {count} scans (12 per scan)")
     P = np.tile(np.eye(4), (len(vals), 1, 1))
     P[:, :3] = vals.reshape(-1, 3, 4)
+    for k, T in enumerate(P[:count]):
+        why = rigid_problem(T)
+        if why:
+            raise ReaderError(f"{path}: pose of scan {k} (line {k + 1}) is not rigid: {why}")
     return P
 
 
-def camera_from_p2(P2: np.ndarray, Tr: np.ndarray):
+def camera_from_p2(P2: np.ndarray, Tr: np.ndarray, path=""):
     """(K, T_cam_lidar) of image_2: P2 = K [I | t], so T = [I | t] Tr (rectified camera 2)."""
     K = P2[:, :3].copy()
     shift = np.eye(4)
-    shift[:3, 3] = np.linalg.solve(K, P2[:, 3])
+    try:
+        shift[:3, 3] = np.linalg.solve(K, P2[:, 3])
+    except np.linalg.LinAlgError:
+        raise ReaderError(f"{path}: P2's intrinsics {K.tolist()} are singular (no point projects)") from None
     return K, shift @ Tr
 
 
@@ -134,6 +145,9 @@ class KittiFormatSource(ItemSource):
             self._seq[seq] = (calib, np.einsum("ij,njk,kl->nil", Tr_inv, poses, Tr))
         return self._seq[seq]
 
+    def describe(self, i) -> str:
+        return str(self.items[int(i)][2])
+
     def __getitem__(self, i) -> Frame:
         seq, k, path = self.items[int(i)]
         raw = read_float32(path, 4)
@@ -147,8 +161,9 @@ class KittiFormatSource(ItemSource):
             instances = (lab >> 16).astype(np.int32)
         cams = []
         if self.with_cameras and (d / "image_2").is_dir():
-            K, T = camera_from_p2(calib["P2"], calib["Tr"])
+            K, T = camera_from_p2(calib["P2"], calib["Tr"], d / "calib.txt")
             cams.append(Camera("image_2", read_image(d / "image_2" / f"{path.stem}.png"), K, T))
-        return Frame(points=raw[:, :3], features=raw[:, 3:4], cameras=cams, pose=poses[k], timestamp=0.1 * k,
-                     source=self.name, labels=labels, instances=instances, sequence=seq, index=k,
-                     feature_names=("intensity",))
+        frame = Frame(points=raw[:, :3], features=raw[:, 3:4], cameras=cams, pose=poses[k], timestamp=0.1 * k,
+                      source=self.name, labels=labels, instances=instances, sequence=seq, index=k,
+                      feature_names=("intensity",))
+        return check_frame(frame, path, num_classes=len(self.class_names))

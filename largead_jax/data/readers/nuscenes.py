@@ -9,6 +9,11 @@ camera time, inverted), ego -> camera (camera's calibrated_sensor, inverted); qu
 key frames. Splits by scene: v1.0-mini's are built in; for v1.0-trainval pass `split_file`, a
 JSON {"train": [scene names], "val": [...]} (e.g. dumped from the devkit's
 create_splits_scenes()).
+
+The tables are checked when the source opens: unique tokens in every table and unique scene
+names, each scene's `next` chain acyclic and inside its scene. File names in the tables must
+stay inside the dataset folder and name regular files; images must have the size their
+sample_data record gives (checked from the header, before decoding).
 """
 from __future__ import annotations
 
@@ -18,7 +23,8 @@ import numpy as np
 
 from ...common.files import load_json
 from ..frame import Camera, Frame
-from .common import ItemSource, ReaderError, apply_lut, lookup_table, read_float32, read_image, read_labels, transform
+from .common import (ItemSource, ReaderError, apply_lut, check_frame, confined, lookup_table, read_float32, read_image,
+                     read_labels, transform)
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
 CLASS_NAMES = ("ignore", "barrier", "bicycle", "bus", "car", "construction_vehicle", "motorcycle", "pedestrian",
@@ -37,40 +43,70 @@ TABLES = ("sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "s
 
 def _load_table(path: Path) -> list:
     data = load_json(path, "nuScenes table", ReaderError)
-    if not isinstance(data, list):
-        raise ReaderError(f"{path}: a nuScenes table is a JSON list, got {type(data).__name__}")
+    if not isinstance(data, list) or not all(isinstance(r, dict) for r in data):
+        raise ReaderError(f"{path}: a nuScenes table is a JSON list of records")
     return data
+
+
+def _index(path: Path, rows: list, key: str = "token") -> dict:
+    """key -> record, refusing records without the key and duplicates (one would silently win)."""
+    out = {}
+    for r in rows:
+        if key not in r:
+            raise ReaderError(f"{path}: a record has no {key!r}")
+        if r[key] in out:
+            raise ReaderError(f"{path}: duplicate {key} {r[key]!r}")
+        out[r[key]] = r
+    return out
 
 
 class NuScenesSource(ItemSource):
     def __init__(self, root, split: str = "train", version: str = "v1.0-mini", split_file=None, cameras: bool = True,
                  lidarseg: bool = True):
         self.root, self.version, self.with_cameras = Path(root), version, cameras
-        tdir = self.root / version
+        self.tdir = tdir = self.root / version
         names = self._split_scenes(split, split_file)
-        self.t = {name: {r["token"]: r for r in _load_table(tdir / f"{name}.json")} for name in TABLES}
+        self.t = {name: _index(tdir / f"{name}.json", _load_table(tdir / f"{name}.json")) for name in TABLES}
+        _index(tdir / "scene.json", list(self.t["scene"].values()), "name")  # scene names name the items
         self.seg = {}
         if lidarseg:
-            self.seg = {r["sample_data_token"]: r["filename"] for r in _load_table(tdir / "lidarseg.json")}
-        channel = {}
-        for tok, cs in self.t["calibrated_sensor"].items():
-            channel[tok] = self._get("sensor", cs["sensor_token"], f"sensor of calibrated_sensor {tok}")["channel"]
-        self.keyframes = {}
-        for sd in self.t["sample_data"].values():
-            if sd.get("is_key_frame"):
-                self.keyframes[(sd["sample_token"], channel[self._get_cs(sd)["token"]])] = sd
-        self.items = []
-        for scene in self.t["scene"].values():  # table order
-            if scene["name"] not in names:
-                continue
-            tok, k = scene["first_sample_token"], 0
-            while tok:
-                self.items.append((scene["name"], k, tok))
-                tok = self._get("sample", tok, "scene walk")["next"]
-                k += 1
+            self.seg = {t: r["filename"] for t, r in
+                        _index(tdir / "lidarseg.json", _load_table(tdir / "lidarseg.json"), "sample_data_token").items()}
+        try:
+            channel = {tok: self._get("sensor", cs["sensor_token"], f"sensor of calibrated_sensor {tok}")["channel"]
+                       for tok, cs in self.t["calibrated_sensor"].items()}
+            self.keyframes = {}
+            for sd in self.t["sample_data"].values():
+                if sd.get("is_key_frame"):
+                    key = (sd["sample_token"], channel[self._get_cs(sd)["token"]])
+                    if key in self.keyframes:
+                        raise ReaderError(f"{tdir}/sample_data.json: sample {key[0]} has two {key[1]} key frames")
+                    self.keyframes[key] = sd
+            self.items = []
+            for scene in self.t["scene"].values():  # table order
+                if scene["name"] in names:
+                    self.items += [(scene["name"], k, tok) for k, tok in enumerate(self._walk(scene))]
+        except KeyError as e:
+            raise ReaderError(f"{tdir}: a record lacks the field {e}") from None
         missing = set(names) - {s["name"] for s in self.t["scene"].values()}
         if missing and split_file is not None:
             raise ReaderError(f"{split_file}: scenes {sorted(missing)[:5]} of split {split!r} are not in {tdir}/scene.json")
+
+    def _walk(self, scene) -> list:
+        """The sample tokens of a scene along its `next` chain: no cycle, no step into another scene."""
+        tok, seen, out = scene["first_sample_token"], set(), []
+        while tok:
+            if tok in seen:
+                raise ReaderError(f"{self.tdir}/sample.json: the next chain of scene {scene['name']} loops at sample "
+                                  f"{tok}")
+            seen.add(tok)
+            s = self._get("sample", tok, f"scene walk of {scene['name']}")
+            if s.get("scene_token") != scene["token"]:
+                raise ReaderError(f"{self.tdir}/sample.json: sample {tok} in the chain of scene {scene['name']} "
+                                  f"belongs to scene {s.get('scene_token')}")
+            out.append(tok)
+            tok = s["next"]
+        return out
 
     def _split_scenes(self, split, split_file):
         if split_file is not None:
@@ -82,47 +118,67 @@ class NuScenesSource(ItemSource):
             if split not in MINI_SPLITS:
                 raise ReaderError(f"nuScenes mini has splits {sorted(MINI_SPLITS)}, not {split!r}")
             return set(MINI_SPLITS[split])
-        raise ReaderError(f"{self.root / self.version}: pass split_file= (JSON of scene names per split) for "
+        raise ReaderError(f"{self.tdir}: pass split_file= (JSON of scene names per split) for "
                           f"{self.version}; only v1.0-mini's splits are built in")
 
     def _get(self, table, token, what):
         try:
             return self.t[table][token]
         except KeyError:
-            raise ReaderError(f"{self.root / self.version / table}.json: no record {token!r} ({what})") from None
+            raise ReaderError(f"{self.tdir / table}.json: no record {token!r} ({what})") from None
 
     def _get_cs(self, sd):
         return self._get("calibrated_sensor", sd["calibrated_sensor_token"], f"calibration of {sd['filename']}")
 
+    def _transform(self, table, rec):
+        try:
+            return transform(rec["translation"], rec["rotation"])
+        except (ReaderError, KeyError) as e:
+            raise ReaderError(f"{self.tdir / table}.json: record {rec.get('token')}: {e}") from None
+
+    def describe(self, i) -> str:
+        scene, k, sample_tok = self.items[int(i)]
+        return f"{self.tdir}/sample.json: sample {sample_tok} ({scene} frame {k})"
+
     def __getitem__(self, i) -> Frame:
+        try:
+            return self._frame(i)
+        except KeyError as e:
+            raise ReaderError(f"{self.describe(i)}: a record lacks the field {e}") from None
+
+    def _frame(self, i) -> Frame:
         scene, k, sample_tok = self.items[int(i)]
         lid = self.keyframes.get((sample_tok, "LIDAR_TOP"))
         if lid is None:
-            raise ReaderError(f"{self.root / self.version}/sample_data.json: sample {sample_tok} has no LIDAR_TOP key frame")
-        path = self.root / lid["filename"]
+            raise ReaderError(f"{self.tdir}/sample_data.json: sample {sample_tok} has no LIDAR_TOP key frame")
+        path = confined(self.root, lid["filename"], "point file")
         raw = read_float32(path, 5)
-        lidar_ego = transform(self._get_cs(lid)["translation"], self._get_cs(lid)["rotation"])
+        lidar_ego = self._transform("calibrated_sensor", self._get_cs(lid))
         ep = self._get("ego_pose", lid["ego_pose_token"], f"ego pose of {lid['filename']}")
-        ego_global = transform(ep["translation"], ep["rotation"])
+        ego_global = self._transform("ego_pose", ep)
         labels = None
         if self.seg:
             if lid["token"] not in self.seg:
-                raise ReaderError(f"{self.root / self.version}/lidarseg.json: no labels for {lid['filename']}")
-            lpath = self.root / self.seg[lid["token"]]
+                raise ReaderError(f"{self.tdir}/lidarseg.json: no labels for {lid['filename']}")
+            lpath = confined(self.root, self.seg[lid["token"]], "label file")
             labels = apply_lut(LUT, read_labels(lpath, np.uint8, len(raw)), lpath)
         cams = []
         for ch in CAMERAS if self.with_cameras else ():
             sd = self.keyframes.get((sample_tok, ch))
             if sd is None:
-                raise ReaderError(f"{self.root / self.version}/sample_data.json: sample {sample_tok} has no {ch} key frame")
+                raise ReaderError(f"{self.tdir}/sample_data.json: sample {sample_tok} has no {ch} key frame")
             cs = self._get_cs(sd)
-            if not cs.get("camera_intrinsic"):
-                raise ReaderError(f"{self.root / self.version}/calibrated_sensor.json: {cs['token']} ({ch}) has no "
+            K = np.asarray(cs.get("camera_intrinsic") or [], np.float64)
+            if K.shape != (3, 3) or not np.isfinite(K).all():
+                raise ReaderError(f"{self.tdir}/calibrated_sensor.json: {cs['token']} ({ch}) has no 3x3 "
                                   f"camera_intrinsic")
             epc = self._get("ego_pose", sd["ego_pose_token"], f"ego pose of {sd['filename']}")
-            T = (np.linalg.inv(transform(cs["translation"], cs["rotation"]))
-                 @ np.linalg.inv(transform(epc["translation"], epc["rotation"])) @ ego_global @ lidar_ego)
-            cams.append(Camera(ch, read_image(self.root / sd["filename"]), np.asarray(cs["camera_intrinsic"]), T))
-        return Frame(points=raw[:, :3], features=raw[:, 3:5], cameras=cams, pose=ego_global @ lidar_ego,
-                     timestamp=lid["timestamp"] / 1e6, source="nuscenes", labels=labels, sequence=scene, index=k,
-                     feature_names=("intensity", "ring"))
+            T = (np.linalg.inv(self._transform("calibrated_sensor", cs))
+                 @ np.linalg.inv(self._transform("ego_pose", epc)) @ ego_global @ lidar_ego)
+            hw = (int(sd["height"]), int(sd["width"])) if sd.get("height") and sd.get("width") else None
+            img = read_image(confined(self.root, sd["filename"], "image"), hw)
+            cams.append(Camera(ch, img, K, T))
+        frame = Frame(points=raw[:, :3], features=raw[:, 3:5], cameras=cams, pose=ego_global @ lidar_ego,
+                      timestamp=lid["timestamp"] / 1e6, source="nuscenes", labels=labels, sequence=scene, index=k,
+                      feature_names=("intensity", "ring"))
+        return check_frame(frame, path, num_classes=len(CLASS_NAMES))

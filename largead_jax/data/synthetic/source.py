@@ -52,6 +52,9 @@ class SyntheticSource(Sequence):
     def sequence_name(self, s: int) -> str:
         return f"{self.split}-{s:04d}"
 
+    def describe(self, i: int) -> str:
+        return f"{self.name} {self.split}: frame {self.item_name(i)}"
+
     def item_name(self, i: int) -> str:
         """Frame i's prepared item name without generating it (Frame.item)."""
         s, k = divmod(int(i), self.frames_per_scene)

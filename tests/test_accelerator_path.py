@@ -1,0 +1,149 @@
+"""The accelerator formulations of the sparse conv (neighbour table, Pallas kernel in interpret
+mode) against the dense conv, values and gradients; the per-platform choice inside one traced
+program (a program lowered for cuda on this CPU machine has no while loop and no CPU kernel)."""
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from largead_jax.sparse import native
+from largead_jax.sparse.batch import ConvMap
+from largead_jax.sparse.kernel_map import (CENTRE, OFFSETS_2, blocks_from_pairs, downsample, neighbour_table,
+                                           submanifold_pairs)
+from largead_jax.sparse.ops import conv
+from test_sparse import DN, G, _assert_same_value_and_grads, _dense_j, _kernel, _random_sparse, _sub_dense
+
+IMPLS = ["table", "pallas", "xla"] + (["native"] if native.available(jnp.float32) else [])
+
+
+def _sub_map(c, block=16):
+    i, o, k = submanifold_pairs(c)
+    keep = k != CENTRE
+    km = blocks_from_pairs(i[keep], o[keep], k[keep], 27, block, len(c), len(c))
+    return ConvMap(*(jnp.asarray(a) for a in (km.in_idx, km.out_idx, km.offset, neighbour_table(i, o, k, 27, len(c),
+                                                                                               len(c)))))
+
+
+def _down_map(c, block=8):
+    coarse, (i, o, k) = downsample(c)
+    km = blocks_from_pairs(i, o, k, 8, block, len(c), len(coarse))
+    t, tt = neighbour_table(i, o, k, 8, len(c), len(coarse)), neighbour_table(o, i, k, 8, len(coarse), len(c))
+    return coarse, ConvMap(*(jnp.asarray(a) for a in (km.in_idx, km.out_idx, km.offset, t, tt)))
+
+
+def test_neighbour_table_by_hand():
+    # three voxels in a row along z: the middle one sees both, each end one the middle
+    c = np.array([[0, 0, 0, 0], [0, 0, 0, 1], [0, 0, 0, 2]])
+    t = neighbour_table(*submanifold_pairs(c), 27, 3, 3)
+    up, down = 14, 12  # offsets (0, 0, +1) and (0, 0, -1)
+    assert t[1, up] == 2 and t[1, down] == 0 and t[0, up] == 1 and t[2, down] == 1
+    assert (t[:, CENTRE] == [0, 1, 2]).all() and (t == 3).sum() == 27 * 3 - 7
+    np.testing.assert_array_equal(t[:, ::-1][0, down], t[0, up])  # the mirror is the transpose
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+@pytest.mark.parametrize("cin,cout", [(5, 3), (16, 40)])
+def test_submanifold_conv_every_implementation_equals_dense(impl, cin, cout):
+    rng = np.random.default_rng(11)
+    c = _random_sparse(rng, 2)
+    m = _sub_map(c)
+    x = jnp.asarray(rng.normal(size=(len(c), cin)).astype(np.float32))
+    W = jnp.asarray(rng.normal(size=(27, cin, cout)).astype(np.float32))
+    mask = jnp.ones(len(c), bool)
+
+    def dense(x, W):
+        return _sub_dense(_dense_j(c, x, 2), W)[c[:, 0], c[:, 1], c[:, 2], c[:, 3]]
+
+    _assert_same_value_and_grads(lambda x, W: conv(x, W, m, len(c), centre_mask=mask, impl=impl), dense, (x, W), rng)
+
+
+@pytest.mark.parametrize("impl", IMPLS)
+def test_strided_and_transposed_every_implementation_equal_dense(impl):
+    rng = np.random.default_rng(12)
+    c = _random_sparse(rng, 1, 0.4)
+    coarse, m = _down_map(c)
+    x = jnp.asarray(rng.normal(size=(len(c), 4)).astype(np.float32))
+    W = jnp.asarray(rng.normal(size=(8, 4, 6)).astype(np.float32))
+
+    def dense_down(x, W):
+        d = jax.lax.conv_general_dilated(_dense_j(c, x, 1), _kernel(W, OFFSETS_2, 0), (2, 2, 2), "VALID",
+                                         dimension_numbers=DN)
+        return d[coarse[:, 0], coarse[:, 1], coarse[:, 2], coarse[:, 3]]
+
+    _assert_same_value_and_grads(lambda x, W: conv(x, W, m, len(coarse), impl=impl), dense_down, (x, W), rng)
+    xc = jnp.asarray(rng.normal(size=(len(coarse), 6)).astype(np.float32))
+    Wt = jnp.asarray(rng.normal(size=(8, 6, 3)).astype(np.float32))
+
+    def dense_up(xc, Wt):
+        dc = jnp.zeros((1, G // 2, G // 2, G // 2, 6), jnp.float32).at[0, coarse[:, 1], coarse[:, 2], coarse[:, 3]].set(xc)
+        up = jax.lax.conv_general_dilated(dc, _kernel(Wt[::-1], OFFSETS_2, 0), (1, 1, 1), [(1, 1)] * 3,
+                                          lhs_dilation=(2, 2, 2), dimension_numbers=DN)
+        return up[0, c[:, 1], c[:, 2], c[:, 3]]
+
+    _assert_same_value_and_grads(lambda xc, Wt: conv(xc, Wt, m, len(c), transposed=True, impl=impl), dense_up,
+                                 (xc, Wt), rng)
+
+
+def test_bfloat16_products_stay_close_and_accumulate_in_float32():
+    rng = np.random.default_rng(13)
+    c = _random_sparse(rng, 2)
+    m = _sub_map(c)
+    x = jnp.asarray(rng.normal(size=(len(c), 32)).astype(np.float32))
+    W = jnp.asarray(rng.normal(size=(27, 32, 32)).astype(np.float32) * 0.05)
+    f32 = conv(x, W, m, len(c), impl="table")
+    bf16 = conv(x, W, m, len(c), impl="table", compute_dtype="bfloat16")
+    assert bf16.dtype == jnp.float32
+    err = float(jnp.abs(bf16 - f32).max() / jnp.abs(f32).max())
+    assert 1e-5 < err < 3e-2  # bf16's 8-bit mantissa, not fp32 and not garbage
+
+
+def _minkunet34_program(platforms):
+    from largead_jax.data import load_source
+    from largead_jax.models.minkunet import MinkUNet
+    from largead_jax.sparse.batch import build_batch
+
+    f = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=1, cameras=False)[0]
+    sb = build_batch([f.points[:6000]])
+    sp = jax.tree_util.tree_map(jnp.asarray, sb.arrays())
+    x = jnp.ones((sb.capacity.points, 2))
+    m = MinkUNet("minkunet34", 0.25)
+    v = jax.eval_shape(lambda: m.init(jax.random.key(0), x, sp, train=True))
+
+    def loss(p, bs):
+        y, _ = m.apply({"params": p, "batch_stats": bs}, x, sp, train=True, mutable=["batch_stats"])
+        return (y ** 2).mean()
+
+    return jax.jit(jax.value_and_grad(loss)).trace(v["params"], v["batch_stats"]).lower(
+        lowering_platforms=platforms).as_text()
+
+
+def test_minkunet34_lowered_for_cuda_has_no_loop_and_no_cpu_kernel():
+    gpu = _minkunet34_program(("cuda",))
+    assert "stablehlo.while" not in gpu and "largead_gather" not in gpu
+    assert gpu.count("stablehlo.dot_general") >= 3 * 56  # forward, dx, dW of MinkUNet-34's convs
+    if native.available(jnp.float32):  # the same program for the CPU: the native kernel
+        cpu = _minkunet34_program(("cpu",))
+        assert cpu.count("largead_gather_gemm_scatter") > 100 and "stablehlo.while" not in cpu
+
+
+def test_forcing_an_implementation_by_environment(tmp_path):
+    code = ("import jax, jax.numpy as jnp, numpy as np\n"
+            "from test_accelerator_path import _sub_map\nfrom test_sparse import _random_sparse\n"
+            "from largead_jax.sparse.ops import conv\n"
+            "c = _random_sparse(np.random.default_rng(0), 1)\nm = _sub_map(c)\n"
+            "x = jnp.ones((len(c), 4)); w = jnp.ones((27, 4, 4))\n"
+            "print(jax.jit(lambda x, w: conv(x, w, m, len(c), centre_mask=jnp.ones(len(c), bool))).lower(x, w)"
+            ".as_text().count('largead_gather'))\n")
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).parent), JAX_PLATFORMS="cpu")
+    counts = {}
+    for mode in ("table", "native") if native.available(jnp.float32) else ("table",):
+        r = subprocess.run([sys.executable, "-c", code], env=dict(env, LARGEAD_SPARSE_KERNEL=mode), capture_output=True,
+                           text=True, timeout=300)
+        assert r.returncode == 0, r.stderr[-2000:]
+        counts[mode] = int(r.stdout.strip().splitlines()[-1])
+    assert counts["table"] == 0 and counts.get("native", 1) > 0
