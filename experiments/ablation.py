@@ -76,13 +76,13 @@ order = [(seed, table) for seed in sorted({s for t in TABLES for s in S["seeds"]
          if seed in S["seeds"][table]]  # seed 0 of every table first: complete pairs across tables early
 for seed, table in order:
     for row in configs.rows(SETTING, table):
-            path = RESULTS / table / f"{row}_seed{seed}.json"
-            r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.EVALS[table], path,
-                                 configs.FRACTION_MODE, bn_reestimate=row == "random_bn")
-            for col, ev in r["evals"].items():
-                per_seed.setdefault(table, {}).setdefault(row, {}).setdefault(col, {})[seed] = ev["miou"]
-            cols = ", ".join(f"{c} {ev['miou']:.2f}" for c, ev in r["evals"].items())
-            print(f"{table:<9} {row:<10} seed {seed}: {cols}  ({time.perf_counter() - t0:.0f} s so far)")
+        path = RESULTS / table / f"{row}_seed{seed}.json"
+        r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.EVALS[table], path,
+                             configs.FRACTION_MODE, bn_reestimate=row == "random_bn")
+        for col, ev in r["evals"].items():
+            per_seed.setdefault(table, {}).setdefault(row, {}).setdefault(col, {})[seed] = ev["miou"]
+        cols = ", ".join(f"{c} {ev['miou']:.2f}" for c, ev in r["evals"].items())
+        print(f"{table:<9} {row:<10} seed {seed}: {cols}  ({time.perf_counter() - t0:.0f} s so far)")
 
 # %% [markdown]
 # ## Tables

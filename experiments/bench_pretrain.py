@@ -1,9 +1,11 @@
 """Pretraining throughput of a config (default: configs/multisource.py), the loader's own
 throughput beside the step's, so it is plain whether the loader starves the step.
 
-    python experiments/bench_pretrain.py [--config configs/multisource.py[:smoke]] [--steps 8]
+    python experiments/bench_pretrain.py [--config configs/multisource.py[:smoke]] [--steps 8] [--workers 1 2]
 
-Prepares the embedded data under --workdir if needed. Last line: one JSON object.
+Prepares the embedded data under --workdir if needed. Also measures batches (kernel maps) per
+second built by 1..n loader processes (pretrain.loader_workers), against the step's rate, which
+says how many host cores keep an accelerator's step fed. Last line: one JSON object.
 """
 from __future__ import annotations
 
@@ -38,6 +40,7 @@ def main():
     p.add_argument("--config", default=str(Path(__file__).parents[1] / "configs" / "multisource.py"))
     p.add_argument("--workdir", default="/tmp/largead_bench_pretrain")
     p.add_argument("--steps", type=int, default=8)
+    p.add_argument("--workers", type=int, nargs="*", default=[1, 2], help="loader process counts to measure")
     a = p.parse_args()
     config = load_config(a.config)
     prepare(config, a.workdir, progress=True)
@@ -70,7 +73,17 @@ def main():
         times.append(time.perf_counter() - t)
     step_s = float(np.median(times))
     bs = int(config.pretrain.batch_size)
+    procs = {}
+    for w in a.workers:  # batches per second from w spawned loader processes (after their start-up)
+        it = loader.prefetch(0, 2 * w + 2 * a.steps, depth=2, workers=w)
+        for _ in range(2 * w):
+            next(it)
+        t = time.perf_counter()
+        n = sum(1 for _ in it)
+        procs[w] = n / (time.perf_counter() - t)
+        print(f"loader with {w} process(es): {procs[w]:.2f} batches/s")
     res = {"config": a.config, "batch_size": bs, "step_s": step_s, "steps_per_s": 1 / step_s,
+           "loader_processes_batches_per_s": procs, "map_build_s_per_batch_one_core": loader_s,
            "scans_per_s": bs / step_s, "loader_batch_s": loader_s, "loader_scans_per_s": bs / loader_s,
            "loader_keeps_up": loader_s < step_s, "compile_s_all_buckets": compile_s, "buckets": buckets,
            "mean_points_per_batch": float(np.mean([st["points"] for _, st in batches])),

@@ -30,7 +30,7 @@ _INT_MIN = {  # integer fields and their smallest allowed value
     "seed": 0, "pretrain.steps": 1, "pretrain.batch_size": 1, "pretrain.log_every": 1, "pretrain.checkpoint_every": 1,
     "pretrain.keep_checkpoints": 1, "pretrain.prefetch": 1, "pretrain.cameras_per_scan": 1,
     "pretrain.max_superpixels_per_image": 1, "pretrain.max_temporal_segments": 1, "pretrain.temporal_points_per_scan": 1,
-    "pretrain.max_points_per_scan": 0, "pretrain.num_shards": 1, "pretrain.num_devices": 0, "model.embed_dim": 1,
+    "pretrain.max_points_per_scan": 0, "pretrain.num_shards": 1, "pretrain.num_devices": 0, "pretrain.loader_workers": 0, "model.embed_dim": 1,
     "model.levels": 2, "finetune.steps": 1, "finetune.batch_size": 1, "finetune.log_every": 1,
     "finetune.checkpoint_every": 1, "finetune.max_points_per_scan": 0, "probe.steps": 1, "probe.check_every": 1,
     "probe.patience": 1, "probe.max_train_frames": 0, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,

@@ -38,7 +38,8 @@ log = logging.getLogger(__name__)
 
 def run(config, workdir, shard: tuple[int, int] = (0, 1)) -> dict:
     validate(config)  # before any work: every problem named at once
-    with hold(workdir):
+    dc = config.distributed
+    with hold(workdir, f".process{dc.process_id}" if dc.enabled and dc.num_processes > 1 else ""):
         return _run(config, Path(workdir), shard)
 
 

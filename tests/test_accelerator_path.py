@@ -147,3 +147,19 @@ def test_forcing_an_implementation_by_environment(tmp_path):
         assert r.returncode == 0, r.stderr[-2000:]
         counts[mode] = int(r.stdout.strip().splitlines()[-1])
     assert counts["table"] == 0 and counts.get("native", 1) > 0
+
+
+def test_the_gpu_benchmark_runs_dry_on_the_cpu(tmp_path):
+    import json
+
+    bench = Path(__file__).parents[1] / "experiments" / "bench_gpu.py"
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    r = subprocess.run([sys.executable, str(bench), "--dry-run", "--impls", "table,pallas", "--out",
+                        str(tmp_path / "b.json")], env=env, capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-3000:]
+    last = json.loads(r.stdout.strip().splitlines()[-1])
+    assert last == json.loads((tmp_path / "b.json").read_text())  # the partial file ends as the result
+    cases = last["cases"]["1scans"]
+    for impl in ("table", "pallas"):
+        assert cases[f"conv_l0_32_{impl}"]["fwd_ms"] > 0 and cases[f"minkunet18_{impl}"]["fwd_bwd_ms"] > 0
+    assert cases["map_build_ms"] > 0 and "conv_l0_32_torch" in cases

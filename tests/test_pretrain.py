@@ -320,3 +320,15 @@ def test_pinned_loss_curve_of_a_tiny_run(tiny_prepared, tmp_path):
     for g, want in zip(got, PINNED_CURVE):
         for k in ("loss", "loss_vfm", "loss_tmp", "loss_p2s", "grad_norm"):
             np.testing.assert_allclose(g[k], want[k], rtol=2e-5, err_msg=f"step {g['step']} {k}")
+
+
+def test_loader_worker_processes_deliver_the_same_batches_in_order(tiny_prepared):
+    c = _cfg(tiny_prepared)
+    ld = PretrainLoader(c, c.data.dataset_dir)
+    got = list(ld.prefetch(2, 6, depth=1, workers=2))
+    assert [s for s, _, _ in got] == [2, 3, 4, 5]
+    for s, b, stats in got:
+        want, want_stats = ld.batch(s)
+        assert stats == want_stats
+        for x, y in zip(jax.tree_util.tree_leaves(b), jax.tree_util.tree_leaves(want)):
+            np.testing.assert_array_equal(x, y)

@@ -20,11 +20,12 @@ class WorkdirBusy(RuntimeError):
 
 
 @contextlib.contextmanager
-def hold(workdir):
-    """Lock `workdir` for this process (creating it) for the duration of the block."""
+def hold(workdir, tag: str = ""):
+    """Lock `workdir` for this process (creating it) for the duration of the block. `tag` names
+    one process of a multi-process job (its processes share the workdir, each holds its lock)."""
     d = Path(workdir)
     d.mkdir(parents=True, exist_ok=True)
-    path = str((d / ".lock").resolve())
+    path = str((d / f".lock{tag}").resolve())
     if path in _HELD:
         _HELD[path][1] += 1
         try:
@@ -33,7 +34,7 @@ def hold(workdir):
             _HELD[path][1] -= 1
         return
     lock = FileLock(path, timeout=0)
-    owner = d / ".lock.owner"
+    owner = d / f".lock{tag}.owner"
     try:
         lock.acquire()
     except Timeout:

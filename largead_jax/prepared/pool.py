@@ -10,7 +10,7 @@ import signal
 import sys
 
 
-def _die_with_parent():
+def die_with_parent():
     if sys.platform.startswith("linux"):  # PR_SET_PDEATHSIG: SIGTERM when the parent exits
         try:
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
@@ -21,7 +21,7 @@ def _die_with_parent():
 def run_jobs(fn, jobs: list, workers: int):
     """Yield fn(job) for every job, in order; `workers` > 1 spreads them over processes."""
     if workers > 1 and len(jobs) > 1:
-        with cf.ProcessPoolExecutor(min(workers, len(jobs)), initializer=_die_with_parent) as ex:
+        with cf.ProcessPoolExecutor(min(workers, len(jobs)), initializer=die_with_parent) as ex:
             yield from ex.map(fn, jobs)
     else:
         for j in jobs:

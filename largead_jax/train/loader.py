@@ -66,6 +66,7 @@ class PretrainLoader:
     """Batches for the pretraining step; see the module docstring."""
 
     def __init__(self, config, dataset_root):
+        self.config, self.root = config, dataset_root
         pc, mc = config.pretrain, config.model
         self.cfg, self.model_cfg = pc, mc
         self.seed = int(config.seed)
@@ -255,8 +256,13 @@ class PretrainLoader:
             offs += len(s["points"])
         return out.astype(np.int32)
 
-    def prefetch(self, start_step: int, stop_step: int, depth: int = 2):
-        """Yield (step, batch, stats) for start_step..stop_step-1, built `depth` ahead in a thread."""
+    def prefetch(self, start_step: int, stop_step: int, depth: int = 2, workers: int = 0):
+        """Yield (step, batch, stats) for start_step..stop_step-1, built `depth` ahead in a thread,
+        or by `workers` processes (batches are a function of the step, so they are built in any
+        order and delivered in order; what a fast accelerator needs to keep its steps fed)."""
+        if workers > 0:
+            yield from self._prefetch_processes(start_step, stop_step, depth, workers)
+            return
         q: queue.Queue = queue.Queue(maxsize=max(1, depth))
         stop = threading.Event()
 
@@ -282,3 +288,37 @@ class PretrainLoader:
                 yield item
         finally:
             stop.set()
+
+    def _prefetch_processes(self, start_step, stop_step, depth, workers):
+        import concurrent.futures as cf
+        import multiprocessing as mp
+
+        # spawned, not forked: a fork of a process whose JAX threads run can deadlock
+        ctx = mp.get_context("spawn")
+        with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
+                                    initargs=(self.config, self.root)) as ex:
+            pending, nxt = {}, start_step
+            for s in range(start_step, min(stop_step, start_step + workers + depth)):
+                pending[s] = ex.submit(_worker_batch, s)
+            while nxt < stop_step:
+                batch, stats = pending.pop(nxt).result()
+                ahead = nxt + workers + depth
+                if ahead < stop_step:
+                    pending[ahead] = ex.submit(_worker_batch, ahead)
+                yield nxt, batch, stats
+                nxt += 1
+
+
+_LOADER = None
+
+
+def _worker_init(config, root):
+    global _LOADER
+    from ..prepared.pool import die_with_parent
+
+    die_with_parent()
+    _LOADER = PretrainLoader(config, root)
+
+
+def _worker_batch(step):
+    return _LOADER.batch(step)

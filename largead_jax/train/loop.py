@@ -34,7 +34,7 @@ log = logging.getLogger(__name__)
 # what a pretraining state does not depend on: the jobs after it, bookkeeping, parallelism
 _NOT_STATE = ("job", "downstream", "finetune", "robustness", "probe", "distributed", "restart", "data.prepare_workers",
               "data.dataset_dir", "pretrain.log_every", "pretrain.checkpoint_every", "pretrain.keep_checkpoints",
-              "pretrain.prefetch", "pretrain.num_devices", "model.probe_buckets")
+              "pretrain.prefetch", "pretrain.num_devices", "pretrain.loader_workers", "model.probe_buckets")
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -51,8 +51,14 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
 
     stop_after: stop (as if killed) after that many steps of this call — for resume tests.
     """
-    with hold(workdir):
+    with hold(workdir, process_tag()):
         return _pretrain(config, Path(workdir), progress, stop_after)
+
+
+def process_tag() -> str:
+    """'' in a single-process job, else this process's index (each process of a multi-process job
+    locks the shared workdir under its own name)."""
+    return f".process{jax.process_index()}" if jax.process_count() > 1 else ""
 
 
 def _pretrain(config, workdir: Path, progress: bool, stop_after: int | None):
@@ -75,10 +81,11 @@ def _pretrain(config, workdir: Path, progress: bool, stop_after: int | None):
         end = total if stop_after is None else min(total, start + int(stop_after))
         logged = read_metrics(metrics_path)
         last = logged[-1] if logged and start >= end else {}  # nothing left to run: the last logged step
-        bar = progress_bar(total=total, initial=start, desc="pretrain", unit="step", enabled=progress)
+        bar = progress_bar(total=total, initial=start, desc="pretrain", unit="step",
+                           enabled=progress and jax.process_index() == 0)
         t_prev, wait = time.perf_counter(), 0.0
-        with MetricLog(metrics_path, workdir / "tensorboard") as mlog:
-            it = loader.prefetch(start, end, int(pc.prefetch))
+        with MetricLog(metrics_path, workdir / "tensorboard", enabled=jax.process_index() == 0) as mlog:
+            it = loader.prefetch(start, end, int(pc.prefetch), int(pc.loader_workers))
             while True:
                 t_w = time.perf_counter()
                 try:

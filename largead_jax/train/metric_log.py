@@ -13,11 +13,15 @@ log = logging.getLogger(__name__)
 
 
 class MetricLog:
-    def __init__(self, path, tensorboard_dir=None):
+    """enabled=False (the other processes of a multi-process job) writes nothing."""
+
+    def __init__(self, path, tensorboard_dir=None, enabled: bool = True):
         self.path = Path(path)
+        self.f, self.tb = None, None
+        if not enabled:
+            return
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.f = open(self.path, "a")
-        self.tb = None
         if tensorboard_dir is not None:
             try:
                 from tensorboardX import SummaryWriter
@@ -29,6 +33,8 @@ class MetricLog:
 
     def write(self, record: dict) -> None:
         """record: {"step": int, name: value, ...}; numbers also go to TensorBoard."""
+        if self.f is None:
+            return
         self.f.write(json.dumps(record) + "\n")
         self.f.flush()
         if self.tb is not None:
@@ -38,7 +44,8 @@ class MetricLog:
             self.tb.flush()
 
     def close(self):
-        self.f.close()
+        if self.f is not None:
+            self.f.close()
         if self.tb is not None:
             self.tb.close()
 

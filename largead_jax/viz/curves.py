@@ -14,6 +14,16 @@ def _pyplot():
     return plt
 
 
+def _save(fig, path, dpi) -> Path:
+    plt = _pyplot()
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
+    return path
+
+
 def loss_curves(records: list[dict], path, title: str = "pretraining") -> Path:
     """Every loss term (the `loss*` keys of metrics.jsonl records) against the step; the total
     on its own axis above the terms."""
@@ -33,12 +43,7 @@ def loss_curves(records: list[dict], path, title: str = "pretraining") -> Path:
     bottom.set_ylabel("loss term (unweighted)")
     if terms:
         bottom.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(fig, path, 110)
 
 
 def plot_sweep(sweep: dict, path, title: str) -> Path:
@@ -58,9 +63,4 @@ def plot_sweep(sweep: dict, path, title: str) -> Path:
     ax.set_ylabel("linear-probe mIoU (%)")
     ax.set_title(title)
     ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return _save(fig, path, 120)
