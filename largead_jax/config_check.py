@@ -12,7 +12,7 @@ from .superpixels.kinds import SUPERPIXEL_KINDS
 from .train.augment import CROPS
 from .train.objective import TERMS
 
-JOBS = ("prepare", "pretrain", "linear_probe", "finetune", "robustness")
+JOBS = ("prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic")
 
 
 class ConfigError(ValueError):
@@ -33,7 +33,7 @@ _INT_MIN = {  # integer fields and their smallest allowed value
     "pretrain.max_points_per_scan": 0, "pretrain.num_shards": 1, "pretrain.num_devices": 0, "pretrain.loader_workers": 0, "model.embed_dim": 1,
     "model.levels": 2, "finetune.steps": 1, "finetune.batch_size": 1, "finetune.log_every": 1,
     "finetune.checkpoint_every": 1, "finetune.max_points_per_scan": 0, "probe.steps": 1, "probe.check_every": 1,
-    "probe.patience": 1, "probe.max_train_frames": 0, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
+    "probe.patience": 1, "probe.max_train_frames": 0, "panoptic.min_points": 1, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
     "data.prepare_workers": 1, "loss.cdp.num_classes": 1, "loss.ppkt.points_per_scan": 1,
 }
 _FLOAT_RANGE = {  # float fields: (low, high, low inclusive)
@@ -44,6 +44,7 @@ _FLOAT_RANGE = {  # float fields: (low, high, low inclusive)
     "finetune.head_lr_mult": (0, math.inf, False), "finetune.weight_decay": (0, math.inf, True),
     "finetune.lovasz_weight": (0, math.inf, True), "probe.lr": (0, math.inf, False),
     "probe.tolerance": (0, 1, True), "downstream.label_fraction": (0, 100, False),
+    "panoptic.offset_weight": (0, math.inf, True), "panoptic.cluster_cell": (0, math.inf, False),
     **{f"loss.{t}.weight": (0, math.inf, True) for t in TERMS},
 }
 _CHOICES = {
@@ -103,6 +104,9 @@ def problems(config) -> list[str]:
             out.append(f"{key}: {v} must be positive {'integers' if key.endswith(('buckets', 'hw')) else 'numbers'}")
     if len(tuple(pc.image_hw)) != 2:
         out.append(f"pretrain.image_hw: {tuple(pc.image_hw)} must be (height, width)")
+    fr = tuple(config.panoptic.fractions)
+    if not fr or not all(_number(f, False) and 0 < f <= 100 for f in fr):
+        out.append(f"panoptic.fractions: {fr} must be percentages in (0, 100]")
     out += _sources(config)
     out += _batch_shapes(config)
     return out
@@ -211,6 +215,6 @@ def check_capacities(config, root) -> None:
             for split, pts in (("train", big), ("val", val)):
                 check(f"linear probe on {key} ({split})", pts, prc.max_points_per_scan, prc.crop, 1, mc.probe_buckets,
                       "model.probe_buckets or probe.max_points_per_scan")
-        if config.job == "finetune":
+        if config.job in ("finetune", "panoptic"):
             check(f"fine-tuning on {key}", big, fc.max_points_per_scan, fc.crop, int(fc.batch_size), mc.buckets,
                   "model.buckets or finetune.max_points_per_scan")

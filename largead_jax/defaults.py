@@ -58,6 +58,11 @@ def base_config() -> mlc.ConfigDict:
                                      lovasz_weight=1.0, max_points_per_scan=30000, crop="random", log_every=10,
                                      checkpoint_every=50,
                                      augment=mlc.ConfigDict(dict(rotate=True, flip=True, scale=(0.95, 1.05)))))
+    # panoptic segmentation (job "panoptic"): the offset branch's loss weight; thing points whose
+    # shifted positions fall in connected cluster_cell x cluster_cell cells (metres, bird's-eye
+    # view) of one predicted class are one instance; label fractions to fine-tune at; the
+    # minimum segment size of the panoptic scores (semantic-kitti-api's 30 for real scans)
+    c.panoptic = mlc.ConfigDict(dict(offset_weight=1.0, cluster_cell=0.3, fractions=(1.0, 5.0), min_points=30))
     # corrupted benchmark: Robo3D's seed; CE baseline "random_init" (embedded data) or
     # "minkunet18_nuscenes_c" (the published row, for real nuScenes); max_frames 0 = every val scan
     c.robustness = mlc.ConfigDict(dict(seed=1205, baseline="random_init", max_frames=0))

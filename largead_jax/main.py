@@ -10,7 +10,7 @@ Stages, each skipped when its output is already there (so a re-run resumes):
    DIR/metrics.jsonl), resuming from the latest checkpoint;
 4. probe: linear probing of the pretrained backbone and of a random-initialised one on the
    embedded validation scenes (DIR/eval.json), both mIoU printed.
-Other jobs (config.job): linear_probe, finetune, robustness on a pretrained backbone; prepare
+Other jobs (config.job): linear_probe, finetune, robustness, panoptic on a pretrained backbone; prepare
 alone (`--shard i/n` takes every n-th item, for a job array over a real dataset).
 The config is validated before anything runs, and the workdir is locked while the job runs.
 This module is the only one that draws: DIR/pictures holds a frame of each source with its
@@ -76,6 +76,11 @@ def _run(config, workdir: Path, shard) -> dict:
                                palette=class_palette(len(probe_classes(config)[0])))
         print(f"corruption panel: {pic}")
         out["robustness"] = robustness(config, root, backbones, workdir)
+    elif config.job == "panoptic":
+        from .downstream.panoptic import panoptic
+
+        out["eval"], first_scan = panoptic(config, root, backbones, workdir)
+        instance_pictures(config, root, first_scan, workdir / "pictures")
     else:
         from .downstream.jobs import downstream
 
@@ -183,6 +188,16 @@ def prediction_pictures(config, root, first_scan: dict, out_dir) -> None:
     palette = class_palette(len(probe_classes(config)[0]))
     for name, pred in first_scan.items():
         prediction_bev(f, pred, Path(out_dir) / f"prediction_{name}.png", palette)
+
+
+def instance_pictures(config, root, first_scan: dict, out_dir) -> None:
+    """The first val scan in BEV coloured by each model's predicted instance (stuff grey)."""
+    from .downstream.target import probe_source
+    from .viz.prediction import instance_bev
+
+    f = PreparedSource(root, "val", probe_source(config).name)[0]
+    for name, (_, inst) in first_scan.items():
+        instance_bev(f, inst, Path(out_dir) / f"panoptic_{name}.png")
 
 
 def enable_compilation_cache():

@@ -46,7 +46,8 @@ def write_nuscenes(root, scenes: dict, version="v1.0-mini", camera_motion=0.3) -
     tdir = root / version
     tdir.mkdir(parents=True, exist_ok=True)
     T = {n: [] for n in ("sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "scene", "log",
-                         "category", "attribute", "visibility", "instance", "sample_annotation", "map", "lidarseg")}
+                         "category", "attribute", "visibility", "instance", "sample_annotation", "map", "lidarseg",
+                         "panoptic")}
     sensors = {}
 
     def sensor(channel, modality):
@@ -88,6 +89,12 @@ def write_nuscenes(root, scenes: dict, version="v1.0-mini", camera_motion=0.3) -
             (root / seg).parent.mkdir(parents=True, exist_ok=True)
             _map(TO_NUSC_RAW, f.labels).astype(np.uint8).tofile(root / seg)
             T["lidarseg"].append({"token": sd, "sample_data_token": sd, "filename": seg})
+            pan = f"panoptic/{version}/{sd}_panoptic.npz"  # Panoptic-nuScenes: category * 1000 + instance
+            (root / pan).parent.mkdir(parents=True, exist_ok=True)
+            raw = _map(TO_NUSC_RAW, f.labels).astype(np.int64)
+            inst = np.where(np.isin(f.labels, (8, 9, 10, 11)), f.instances % 1000, 0)  # embedded things only
+            np.savez_compressed(root / pan, data=(raw * 1000 + inst).astype(np.uint16))
+            T["panoptic"].append({"token": sd, "sample_data_token": sd, "filename": pan})
             tokens[(sname, k)] = sd
             move = transform([camera_motion, 0.05, 0.0], [1, 0, 0, 0])
             ego_c = ego_l @ move

@@ -59,3 +59,56 @@ def test_probe_stops_on_a_plateau_and_not_before():
     sep = (feats[:, 0] > 0).astype(np.int64) + 1
     _, h2 = train_classifier([feats * 0.05], [sep], 4, steps=400, lr=1e-2, check_every=50, tolerance=1e-3, patience=2)
     assert h2[-1][0] == 400 and h2[-1][1] < h2[0][1]  # still improving: ran to the cap
+
+
+def _scan(parts):
+    """Concatenate (n, pred_sem, pred_inst, gt_sem, gt_inst) runs into one scan's four arrays."""
+    cols = [np.concatenate([np.full(n, v) for n, *vals in parts for v in [vals[i]]]) for i in range(4)]
+    return cols
+
+
+def test_panoptic_scores_by_hand():
+    from largead_jax.downstream.metrics import panoptic_scores
+
+    ROAD, CAR = 1, 2  # classes: 0 ignore, 1 road (stuff), 2 car (thing)
+    kw = dict(num_classes=3, ignore=(0,), things=(CAR,), min_points=30)
+    # a perfect scan: road, and two cars; ignored points predicted anything count for nothing
+    perfect = _scan([(200, ROAD, 0, ROAD, 0), (100, CAR, 1, CAR, 7), (50, CAR, 2, CAR, 9), (20, CAR, 5, 0, 0)])
+    r = panoptic_scores(*[[a] for a in perfect], **kw)
+    assert r["PQ"] == r["SQ"] == r["RQ"] == r["PQ_dagger"] == 1.0 and r["mIoU"] == 1.0
+    # a split car: 100 true points predicted as 60 + 40 -> TP at IoU 0.6, the 40 an FP (>= 30)
+    split = _scan([(200, ROAD, 0, ROAD, 0), (60, CAR, 1, CAR, 7), (40, CAR, 2, CAR, 7)])
+    c = panoptic_scores(*[[a] for a in split], **kw)["per_class"][CAR]
+    assert (c["TP"], c["FP"], c["FN"]) == (1, 1, 0)
+    np.testing.assert_allclose([c["SQ"], c["RQ"], c["PQ"]], [0.6, 1 / 1.5, 0.4])
+    # a merged pair: two cars of 50 predicted as one of 100 -> IoU 0.5 each, not > 0.5: 0 TP, 2 FN, 1 FP
+    merged = _scan([(200, ROAD, 0, ROAD, 0), (50, CAR, 3, CAR, 1), (50, CAR, 3, CAR, 2)])
+    c = panoptic_scores(*[[a] for a in merged], **kw)["per_class"][CAR]
+    assert (c["TP"], c["FP"], c["FN"], c["PQ"]) == (0, 1, 2, 0.0)
+    # a small unmatched prediction (10 road points called a car) is under min_points: no FP; the
+    # road segment loses 10 of 200 points: TP at IoU 190/200
+    small = _scan([(190, ROAD, 0, ROAD, 0), (10, CAR, 4, ROAD, 0), (100, CAR, 1, CAR, 7)])
+    r = panoptic_scores(*[[a] for a in small], **kw)
+    road, car = r["per_class"][ROAD], r["per_class"][CAR]
+    assert (car["TP"], car["FP"], car["FN"]) == (1, 0, 0) and (road["TP"], road["FP"], road["FN"]) == (1, 0, 0)
+    np.testing.assert_allclose(road["SQ"], 0.95)
+    assert car["SQ"] == 1.0  # the 10 points are a segment of their own (instance 4), not part of car 1
+    # PQ_dagger: the stuff class's IoU (semantic: road 190 / 200) in place of its PQ
+    np.testing.assert_allclose(r["PQ_dagger"], (road["IoU"] + car["PQ"]) / 2)
+    np.testing.assert_allclose(road["IoU"], 190 / 200)
+    # over two scans the counts add up
+    two = panoptic_scores(*[[a, b] for a, b in zip(split, merged)], **kw)["per_class"][CAR]
+    assert (two["TP"], two["FP"], two["FN"]) == (1, 2, 2)
+
+
+def test_panoptic_bad_arguments_are_refused():
+    from largead_jax.downstream.metrics import panoptic_scores
+
+    kw = dict(num_classes=3, things=(2,))
+    sem, inst = np.array([1, 2]), np.array([0, 1])
+    with pytest.raises(ValueError, match="gt_inst gives instance ids to stuff points"):
+        panoptic_scores([sem], [inst], [sem], [np.array([4, 1])], **kw)
+    with pytest.raises(ValueError, match="pred_sem has class 5"):
+        panoptic_scores([np.array([1, 5])], [inst], [sem], [inst], **kw)
+    with pytest.raises(ValueError, match="arrays of 2, 2, 2, 3 points"):
+        panoptic_scores([sem], [inst], [sem], [np.array([0, 1, 1])], **kw)

@@ -71,3 +71,26 @@ def class_info(name: str, options: dict | None = None) -> tuple[tuple, tuple]:
 
         return waymo.CLASS_NAMES, waymo.VEHICLE_CLASSES
     raise ValueError(f"no class list for source {name!r}")
+
+
+def thing_classes(name: str, options: dict | None = None) -> tuple:
+    """The countable (thing) classes of a source's label space: the classes whose points carry
+    instance ids for panoptic segmentation (the others are stuff, instance 0)."""
+    if name.startswith("synthetic:"):
+        from .synthetic.classes import THING_CLASSES
+
+        return tuple(THING_CLASSES)
+    if name == "nuscenes":
+        from .readers import nuscenes
+
+        return nuscenes.THING_CLASSES
+    if name in KITTI_FORMAT:
+        from .readers import kitti_format as kf
+
+        names = class_info(name, options)[0]
+        return tuple(i for i, n in enumerate(names) if n in kf.THING_NAMES)
+    if name == "waymo":
+        from .readers import waymo
+
+        return waymo.THING_CLASSES
+    raise ValueError(f"no class list for source {name!r}")

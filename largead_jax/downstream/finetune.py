@@ -22,6 +22,7 @@ import optax
 from .. import losses
 from ..common.fingerprint import fingerprint, flatten
 from ..common.progress import progress as progress_bar
+from ..models.panoptic_net import PanopticNet
 from ..models.segmenter import Segmenter
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
@@ -33,47 +34,73 @@ from .features import apply_eval, init_variables, scan_batch
 
 
 class SegLoader:
-    """Labelled training batches: frames drawn from `indices`, LiDAR augmentation, crop, voxels."""
+    """Labelled training batches: frames drawn from `indices`, LiDAR augmentation, crop, voxels;
+    with `panoptic`, each point's instance id and its offset to its instance's centre too."""
 
-    def __init__(self, config, source: PreparedSource, indices, stats):
+    def __init__(self, config, source: PreparedSource, indices, stats, panoptic: bool = False):
         if not len(indices):
             raise ValueError(f"{source.dir}: no training frames in the label-fraction subset")
         self.cfg, self.mc, self.src, self.idx, self.stats = config.finetune, config.model, source, list(indices), stats
-        self.seed, self.names = int(config.seed), tuple(config.model.in_features)
+        self.seed, self.names, self.panoptic = int(config.seed), tuple(config.model.in_features), panoptic
 
     def batch(self, step: int):
         fc = self.cfg
         rng = np.random.default_rng([self.seed, int(step), 17])
-        pts, feats, labels = [], [], []
+        pts, feats, labels, insts = [], [], [], []
         for _ in range(int(fc.batch_size)):
             fr = self.src[self.idx[int(rng.integers(len(self.idx)))]]
-            if fr.labels is None:
-                raise ValueError(f"{self.src.dir}: frame {fr.sequence}/{fr.index} has no labels")
+            if fr.labels is None or (self.panoptic and fr.instances is None):
+                raise ValueError(f"{self.src.dir}: frame {fr.sequence}/{fr.index} has no labels"
+                                 + (" / instances" if self.panoptic else ""))
             p = augment_from_config(fr.points, rng, fc.augment)
-            scan, _ = crop(dict(p=p, f=normalised_features(fr, self.stats, self.names), y=fr.labels),
-                           int(fc.max_points_per_scan), rng, fc.crop, points=p)
+            arrays = dict(p=p, f=normalised_features(fr, self.stats, self.names), y=fr.labels)
+            if self.panoptic:
+                arrays["i"] = fr.instances
+            scan, _ = crop(arrays, int(fc.max_points_per_scan), rng, fc.crop, points=p)
             pts.append(scan["p"])
             feats.append(scan["f"])
             labels.append(scan["y"])
-        return collate(pts, feats, self.mc, self.mc.buckets, {"labels": labels}, fill={"labels": 0})[1]
+            insts.append(scan.get("i"))
+        per = {"labels": labels, **({"instances": insts} if self.panoptic else {})}
+        b = collate(pts, feats, self.mc, self.mc.buckets, per, fill={"labels": 0, "instances": 0})[1]
+        if self.panoptic:  # offset of each point to the centre (mean x, y) of its instance, as augmented
+            off = np.zeros((len(b.labels), 2), np.float32)
+            n = 0
+            for p, i in zip(pts, insts):
+                off[n:n + len(p)] = centre_offsets(p, i)
+                n += len(p)
+            b = b.replace(centre_offset=off)
+        return b
+
+
+def centre_offsets(points, instances) -> np.ndarray:
+    """(N, 2): centre (mean x, y of the instance's points) minus the point, 0 where instance 0."""
+    inst = np.asarray(instances, np.int64)
+    ids, inv = np.unique(inst, return_inverse=True)
+    sums = np.zeros((len(ids), 2))
+    np.add.at(sums, inv, points[:, :2])
+    centres = sums / np.bincount(inv, minlength=len(ids))[:, None]
+    return np.where((inst > 0)[:, None], centres[inv] - points[:, :2], 0.0).astype(np.float32)
 
 
 @dataclasses.dataclass(frozen=True)
 class FinetuneSpec:
     """What the compiled fine-tuning step depends on besides array shapes."""
-    model: Segmenter
+    model: Segmenter | PanopticNet
     steps: int
     lr: float
     head_lr_mult: float
     weight_decay: float
     lovasz_weight: float
+    offset_weight: float = 0.0   # > 0: the panoptic model, its offset branch's L1 loss on thing points
 
     @classmethod
-    def from_config(cls, config, num_classes: int) -> "FinetuneSpec":
+    def from_config(cls, config, num_classes: int, panoptic: bool = False) -> "FinetuneSpec":
         fc, mc = config.finetune, config.model
-        return cls(Segmenter(mc.arch, float(mc.width), int(num_classes), str(mc.compute_dtype)), int(fc.steps),
-                   float(fc.lr),
-                   float(fc.head_lr_mult), float(fc.weight_decay), float(fc.lovasz_weight))
+        net = PanopticNet if panoptic else Segmenter
+        return cls(net(mc.arch, float(mc.width), int(num_classes), str(mc.compute_dtype)), int(fc.steps),
+                   float(fc.lr), float(fc.head_lr_mult), float(fc.weight_decay), float(fc.lovasz_weight),
+                   float(config.panoptic.offset_weight) if panoptic else 0.0)
 
     def optimizer(self):
         """AdamW + cosine decay; the head's learning rate is `head_lr_mult` times the backbone's."""
@@ -83,7 +110,7 @@ class FinetuneSpec:
             return optax.adamw(optax.warmup_cosine_decay_schedule(0.0, lr, max(1, int(0.1 * steps)), steps),
                                weight_decay=self.weight_decay)
 
-        labels = lambda params: {k: ("head" if k == "head" else "backbone") for k in params}  # noqa: E731
+        labels = lambda params: {k: ("backbone" if k == "backbone" else "head") for k in params}  # noqa: E731
         return optax.chain(optax.clip_by_global_norm(1.0), optax.multi_transform(
             {"backbone": tx(self.lr), "head": tx(self.lr * self.head_lr_mult)}, labels))
 
@@ -91,9 +118,14 @@ class FinetuneSpec:
 @functools.partial(jax.jit, static_argnames="spec", donate_argnums=0)
 def finetune_step(state, b, spec: FinetuneSpec):
     def loss_fn(p):
-        logits, upd = spec.model.apply({"params": p, "batch_stats": state["batch_stats"]}, b.point_feats, b.sparse,
-                                       train=True, mutable=["batch_stats"])
+        out, upd = spec.model.apply({"params": p, "batch_stats": state["batch_stats"]}, b.point_feats, b.sparse,
+                                    train=True, mutable=["batch_stats"])
+        logits, offsets = out if spec.offset_weight else (out, None)
         loss = losses.segmentation_loss(logits, b.labels, b.sparse.point_mask, 0, spec.lovasz_weight)
+        if spec.offset_weight:  # L1 to the instance centre, over the points of an instance
+            on = (b.instances > 0) & b.sparse.point_mask
+            l1 = jnp.abs(offsets - b.centre_offset).sum(-1)
+            loss = loss + spec.offset_weight * jnp.where(on, l1, 0.0).sum() / jnp.maximum(on.sum(), 1)
         return loss, upd["batch_stats"]
 
     (loss, bs), g = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
@@ -117,11 +149,12 @@ def finetune_config(config, backbone, indices) -> dict:
 
 
 def finetune(config, source: PreparedSource, indices, stats, backbone, num_classes: int, workdir, name: str,
-             progress: bool = True, stop_after: int | None = None):
-    """Fine-tune `backbone` = (params, batch_stats) or None (random init); returns (model, variables)."""
+             progress: bool = True, stop_after: int | None = None, panoptic: bool = False):
+    """Fine-tune `backbone` = (params, batch_stats) or None (random init); returns (model, variables).
+    panoptic: the panoptic model (semantic head + offset branch) on instance-labelled scans."""
     fc = config.finetune
-    spec = FinetuneSpec.from_config(config, num_classes)
-    loader = SegLoader(config, source, indices, stats)
+    spec = FinetuneSpec.from_config(config, num_classes, panoptic)
+    loader = SegLoader(config, source, indices, stats, panoptic)
     first = loader.batch(0)
     v = init_variables(jax.random.key(int(config.seed)), first.point_feats, first.sparse, model=spec.model)
     params, bstats = v["params"], v["batch_stats"]
@@ -134,7 +167,8 @@ def finetune(config, source: PreparedSource, indices, stats, backbone, num_class
     out.mkdir(parents=True, exist_ok=True)
     metrics = out / "metrics.jsonl"
     total = int(fc.steps)
-    parts = {**finetune_config(config, backbone, indices), "source": source.source, "num_classes": int(num_classes)}
+    parts = {**finetune_config(config, backbone, indices), "source": source.source, "num_classes": int(num_classes),
+             "panoptic": spec.offset_weight}
     with Checkpointer(out / "checkpoints", int(fc.checkpoint_every), 1) as ck:
         state, _, start = ck.resume(state, metrics, parts, bool(config.restart))
         end = total if stop_after is None else min(total, start + int(stop_after))
@@ -142,6 +176,9 @@ def finetune(config, source: PreparedSource, indices, stats, backbone, num_class
         with MetricLog(metrics, out / "tensorboard") as mlog:
             for s in range(start, end):
                 state, loss = finetune_step(state, loader.batch(s), spec=spec)
+                if not np.isfinite(float(loss)):
+                    raise FloatingPointError(f"fine-tuning ({name}) step {s + 1}: loss {float(loss)}; stopped, nothing "
+                                             "of this step was saved (lower finetune.lr)")
                 if (s + 1) % int(fc.log_every) == 0 or s + 1 == end:
                     mlog.write({"step": s + 1, "loss": float(loss)})
                     bar.set_postfix(loss=f"{float(loss):.3f}")

@@ -66,3 +66,75 @@ def mce_mrr(per_corruption_miou: dict, clean_miou: float, baseline: dict, scale:
         ce[name] = 100.0 * (scale - m).sum() / denom
         rr[name] = 100.0 * m.mean() / clean_miou
     return {"mCE": float(np.mean(list(ce.values()))), "mRR": float(np.mean(list(rr.values()))), "CE": ce, "RR": rr}
+
+
+# ------------------------------------------------------------------------------------ panoptic
+def panoptic_scores(pred_sem, pred_inst, gt_sem, gt_inst, num_classes: int, ignore=(0,), things=(),
+                    min_points: int = 30) -> dict:
+    """Panoptic quality over lists of per-scan point arrays, by the rules of semantic-kitti-api's
+    PanopticEval (which the Panoptic-nuScenes evaluation uses):
+    - points whose ground truth is in `ignore` are dropped first;
+    - per class, segments are the points of that class grouped by instance id (instance ids are
+      unique within a scan; stuff points carry 0, so a stuff class's points in a scan are one
+      segment), a predicted and a true segment match when their IoU > 0.5 (a TP, adding its IoU);
+      unmatched segments count as FP / FN only when they have at least `min_points` points;
+    - per class SQ = sum IoU / TP, RQ = TP / (TP + FP/2 + FN/2), PQ = SQ * RQ; the scores are
+      means over every class but `ignore` (a class that never occurs counts as 0, as there);
+    - mIoU from the semantic confusion with ignored ground truth removed (a prediction of an
+      ignored class stays a miss); PQ_dagger takes each stuff class's IoU in place of its PQ.
+    Returns PQ, PQ_dagger, SQ, RQ, mIoU (fractions) and per_class {class: {PQ, SQ, RQ, IoU, TP,
+    FP, FN}}."""
+    scans = list(zip(pred_sem, pred_inst, gt_sem, gt_inst))
+    include = [c for c in range(num_classes) if c not in set(ignore)]
+    things = set(int(t) for t in things)
+    tp, fp, fn, iou_sum = (np.zeros(num_classes, np.float64) for _ in range(4))
+    conf = np.zeros((num_classes, num_classes), np.int64)  # rows prediction, columns ground truth
+    for k, (ps, pi, gs, gi) in enumerate(scans):
+        ps, pi, gs, gi = (np.asarray(a).astype(np.int64).ravel() for a in (ps, pi, gs, gi))
+        if not (len(ps) == len(pi) == len(gs) == len(gi)):
+            raise ValueError(f"scan {k}: arrays of {len(ps)}, {len(pi)}, {len(gs)}, {len(gi)} points")
+        for name, a in (("pred_sem", ps), ("gt_sem", gs)):
+            if len(a) and (a.min() < 0 or a.max() >= num_classes):
+                raise ValueError(f"scan {k}: {name} has class {int(a.max() if a.max() >= num_classes else a.min())} "
+                                 f"outside [0, {num_classes})")
+        for name, sem, inst in (("gt_inst", gs, gi), ("pred_inst", ps, pi)):
+            stuff = ~np.isin(sem, list(things)) & ~np.isin(sem, list(ignore))
+            if (inst[stuff] != 0).any():
+                raise ValueError(f"scan {k}: {name} gives instance ids to stuff points (stuff carries 0)")
+            if (inst < 0).any():
+                raise ValueError(f"scan {k}: {name} has negative instance ids")
+        np.add.at(conf, (ps, gs), 1)
+        keep = ~np.isin(gs, list(ignore))
+        ps, pi, gs, gi = ps[keep], pi[keep] + 1, gs[keep], gi[keep] + 1  # ids > 0: 1 = a stuff segment
+        for c in include:
+            x = np.where(ps == c, pi, 0)
+            y = np.where(gs == c, gi, 0)
+            up, cp = np.unique(x[x > 0], return_counts=True)
+            ug, cg = np.unique(y[y > 0], return_counts=True)
+            both = (x > 0) & (y > 0)
+            off = int(up.max(initial=0)) + 1  # pair ids: prediction + off * truth, unique per pair
+            combo, inter = np.unique(x[both] + off * y[both], return_counts=True)
+            g_ids, p_ids = combo // off, combo % off
+            g_area = cg[np.searchsorted(ug, g_ids)]
+            p_area = cp[np.searchsorted(up, p_ids)]
+            ious = inter / (g_area + p_area - inter)
+            hit = ious > 0.5
+            tp[c] += hit.sum()
+            iou_sum[c] += ious[hit].sum()
+            mg = np.isin(ug, g_ids[hit])
+            mp = np.isin(up, p_ids[hit])
+            fn[c] += ((cg >= min_points) & ~mg).sum()
+            fp[c] += ((cp >= min_points) & ~mp).sum()
+    eps = 1e-15
+    sq = iou_sum / np.maximum(tp, eps)
+    rq = tp / np.maximum(tp + 0.5 * fp + 0.5 * fn, eps)
+    pq = sq * rq
+    conf[:, list(ignore)] = 0
+    ctp = np.diag(conf).astype(np.float64)
+    iou = ctp / np.maximum(ctp + (conf.sum(1) - ctp) + (conf.sum(0) - ctp), eps)
+    inc = np.array(include)
+    dagger = np.array([pq[c] if c in things else iou[c] for c in include])
+    per = {int(c): {"PQ": float(pq[c]), "SQ": float(sq[c]), "RQ": float(rq[c]), "IoU": float(iou[c]),
+                    "TP": int(tp[c]), "FP": int(fp[c]), "FN": int(fn[c])} for c in include}
+    return {"PQ": float(pq[inc].mean()), "PQ_dagger": float(dagger.mean()), "SQ": float(sq[inc].mean()),
+            "RQ": float(rq[inc].mean()), "mIoU": float(iou[inc].mean()), "per_class": per}

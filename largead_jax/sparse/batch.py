@@ -101,6 +101,8 @@ class Batch:
     point_feats: Any            # (P, L + 1) float32 normalised features + occupancy channel (point_features)
     sparse: SparseInput
     labels: Any = None          # (P,) int32 semantic class (downstream training); 0 = ignore, also on padding
+    instances: Any = None       # (P,) int32 instance id (panoptic training); 0 = stuff / none
+    centre_offset: Any = None   # (P, 2) float32 offset (x, y) of each point to its instance's centre
     # pretraining: S scans of C cameras in a shard, images (H, W)
     images: Any = None          # (S * C, H, W, 3) uint8 camera images fed to the frozen teacher
     pixel_sp: Any = None        # (S * C, H, W) int32 superpixel id of each pixel, -1 = none

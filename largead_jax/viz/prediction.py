@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data.synthetic.classes import PALETTE
-from .draw import bev, save_png
+from .draw import bev, id_colours, save_png
 
 ERROR = (255, 0, 0)
 
@@ -27,4 +27,13 @@ def prediction_bev(frame, pred, path, palette=PALETTE) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     save_png(path, bev(frame.points, prediction_colours(pred, frame.labels, palette)))
+    return path
+
+
+def instance_bev(frame, instances, path) -> Path:
+    """BEV of a scan coloured by instance id (one colour per instance, stuff / none grey)."""
+    col = id_colours(np.where(np.asarray(instances) > 0, instances, -1), none_colour=(90, 90, 90))
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_png(path, bev(frame.points, col))
     return path

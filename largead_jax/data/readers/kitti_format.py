@@ -27,6 +27,8 @@ LEARNING_MAP = {0: 0, 1: 0, 10: 1, 11: 2, 13: 5, 15: 3, 16: 5, 18: 4, 20: 5, 30:
                 252: 1, 253: 7, 254: 6, 255: 8, 256: 5, 257: 5, 258: 4, 259: 5}
 SPLITS = {"train": [0, 1, 2, 3, 4, 5, 6, 7, 9, 10], "val": [8], "test": list(range(11, 22))}
 VEHICLE_CLASSES = (1, 2, 3, 4, 5)   # car, bicycle, motorcycle, truck, other-vehicle
+# semantic-kitti-api's panoptic things: the movable object classes
+THING_NAMES = ("car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist", "motorcyclist")
 
 
 def load_label_map(path) -> dict:
@@ -158,7 +160,9 @@ class KittiFormatSource(ItemSource):
         if (d / "labels").is_dir():
             lab = read_labels(lpath, np.uint32, len(raw))
             labels = apply_lut(self.lut, lab & 0xFFFF, lpath)
-            instances = (lab >> 16).astype(np.int32)
+            things = [i for i, n in enumerate(self.class_names) if n in THING_NAMES]
+            # instance ids (upper 16 bits) on the thing classes only: stuff carries 0, as panoptic scoring expects
+            instances = np.where(np.isin(labels, things), lab >> 16, 0).astype(np.int32)
         cams = []
         if self.with_cameras and (d / "image_2").is_dir():
             K, T = camera_from_p2(calib["P2"], calib["Tr"], d / "calib.txt")

@@ -8,7 +8,9 @@ camera time, inverted), ego -> camera (camera's calibrated_sensor, inverted); qu
 (w, x, y, z). Frames of a scene are its key frames in order, so temporal pairs are consecutive
 key frames. Splits by scene: v1.0-mini's are built in; for v1.0-trainval pass `split_file`, a
 JSON {"train": [scene names], "val": [...]} (e.g. dumped from the devkit's
-create_splits_scenes()).
+create_splits_scenes()). With `panoptic=True` the labels are Panoptic-nuScenes' (panoptic.json,
+`panoptic/<version>/<token>_panoptic.npz`, key "data": label = raw category * 1000 + instance),
+giving semantic classes as lidarseg does and instance ids on the thing classes.
 
 The tables are checked when the source opens: unique tokens in every table and unique scene
 names, each scene's `next` chain acyclic and inside its scene. File names in the tables must
@@ -35,6 +37,7 @@ RAW_TO_EVAL = {9: 1, 14: 2, 15: 3, 16: 3, 17: 4, 18: 5, 21: 6, 2: 7, 3: 7, 4: 7,
                24: 11, 25: 12, 26: 13, 27: 14, 28: 15, 30: 16}
 LUT = lookup_table(RAW_TO_EVAL, size=32)
 VEHICLE_CLASSES = (2, 3, 4, 5, 6, 9, 10)   # bicycle, bus, car, construction vehicle, motorcycle, trailer, truck
+THING_CLASSES = tuple(range(1, 11))         # Panoptic-nuScenes things: the 10 detection classes
 MINI_SPLITS = {"train": ["scene-0061", "scene-0553", "scene-0655", "scene-0757", "scene-0796", "scene-1077",
                          "scene-1094", "scene-1100"],
                "val": ["scene-0103", "scene-0916"]}
@@ -62,16 +65,17 @@ def _index(path: Path, rows: list, key: str = "token") -> dict:
 
 class NuScenesSource(ItemSource):
     def __init__(self, root, split: str = "train", version: str = "v1.0-mini", split_file=None, cameras: bool = True,
-                 lidarseg: bool = True):
+                 lidarseg: bool = True, panoptic: bool = False):
         self.root, self.version, self.with_cameras = Path(root), version, cameras
         self.tdir = tdir = self.root / version
         names = self._split_scenes(split, split_file)
         self.t = {name: _index(tdir / f"{name}.json", _load_table(tdir / f"{name}.json")) for name in TABLES}
         _index(tdir / "scene.json", list(self.t["scene"].values()), "name")  # scene names name the items
-        self.seg = {}
-        if lidarseg:
+        self.seg, self.panoptic = {}, bool(panoptic)
+        table = "panoptic" if panoptic else "lidarseg"
+        if lidarseg or panoptic:
             self.seg = {t: r["filename"] for t, r in
-                        _index(tdir / "lidarseg.json", _load_table(tdir / "lidarseg.json"), "sample_data_token").items()}
+                        _index(tdir / f"{table}.json", _load_table(tdir / f"{table}.json"), "sample_data_token").items()}
         try:
             channel = {tok: self._get("sensor", cs["sensor_token"], f"sensor of calibrated_sensor {tok}")["channel"]
                        for tok, cs in self.t["calibrated_sensor"].items()}
@@ -156,12 +160,16 @@ class NuScenesSource(ItemSource):
         lidar_ego = self._transform("calibrated_sensor", self._get_cs(lid))
         ep = self._get("ego_pose", lid["ego_pose_token"], f"ego pose of {lid['filename']}")
         ego_global = self._transform("ego_pose", ep)
-        labels = None
+        labels = instances = None
         if self.seg:
+            table = "panoptic" if self.panoptic else "lidarseg"
             if lid["token"] not in self.seg:
-                raise ReaderError(f"{self.tdir}/lidarseg.json: no labels for {lid['filename']}")
+                raise ReaderError(f"{self.tdir}/{table}.json: no labels for {lid['filename']}")
             lpath = confined(self.root, self.seg[lid["token"]], "label file")
-            labels = apply_lut(LUT, read_labels(lpath, np.uint8, len(raw)), lpath)
+            if self.panoptic:
+                labels, instances = read_panoptic(lpath, len(raw))
+            else:
+                labels = apply_lut(LUT, read_labels(lpath, np.uint8, len(raw)), lpath)
         cams = []
         for ch in CAMERAS if self.with_cameras else ():
             sd = self.keyframes.get((sample_tok, ch))
@@ -179,6 +187,25 @@ class NuScenesSource(ItemSource):
             img = read_image(confined(self.root, sd["filename"], "image"), hw)
             cams.append(Camera(ch, img, K, T))
         frame = Frame(points=raw[:, :3], features=raw[:, 3:5], cameras=cams, pose=ego_global @ lidar_ego,
-                      timestamp=lid["timestamp"] / 1e6, source="nuscenes", labels=labels, sequence=scene, index=k,
-                      feature_names=("intensity", "ring"))
+                      timestamp=lid["timestamp"] / 1e6, source="nuscenes", labels=labels, instances=instances,
+                      sequence=scene, index=k, feature_names=("intensity", "ring"))
         return check_frame(frame, path, num_classes=len(CLASS_NAMES))
+
+
+def read_panoptic(path, count: int):
+    """(classes, instance ids) of a Panoptic-nuScenes label file: an npz whose "data" holds, per
+    point, raw category * 1000 + instance; checked against the scan's length, instances kept on
+    the thing classes (a stuff point with an instance id is an error)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            data = np.asarray(z["data"]).astype(np.int64).ravel()
+    except (OSError, ValueError, KeyError, EOFError) as e:
+        raise ReaderError(f"{path}: not a panoptic label file ({type(e).__name__}: {e})") from None
+    if len(data) != count:
+        raise ReaderError(f"{path}: {len(data)} panoptic labels for a scan of {count} points")
+    labels = apply_lut(LUT, data // 1000, path)
+    inst = (data % 1000).astype(np.int32)
+    bad = (inst > 0) & ~np.isin(labels, THING_CLASSES) & (labels > 0)
+    if bad.any():
+        raise ReaderError(f"{path}: {int(bad.sum())} points of stuff classes carry instance ids")
+    return labels, np.where(np.isin(labels, THING_CLASSES), inst, 0).astype(np.int32)

@@ -36,6 +36,7 @@ CLASS_NAMES = ("undefined", "car", "truck", "bus", "other_vehicle", "motorcyclis
                "traffic_light", "pole", "construction_cone", "bicycle", "motorcycle", "building", "vegetation",
                "tree_trunk", "curb", "road", "lane_marker", "other_ground", "walkable", "sidewalk")
 VEHICLE_CLASSES = (1, 2, 3, 4)
+THING_CLASSES = (1, 2, 3, 4, 5, 6, 7, 12, 13)  # vehicles, cyclists, pedestrians, bicycles, motorcycles
 SPLIT_DIRS = {"train": "training", "val": "validation", "test": "testing"}
 TOP = 1
 CAMERA_NAMES = {1: "FRONT", 2: "FRONT_LEFT", 3: "FRONT_RIGHT", 4: "SIDE_LEFT", 5: "SIDE_RIGHT"}

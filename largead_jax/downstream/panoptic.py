@@ -1,0 +1,119 @@
+"""Panoptic LiDAR segmentation after pretraining (Table "panoptic"): the backbone fine-tuned with
+a semantic head and an instance branch (models/panoptic_net.py), scored by PQ, PQ-dagger, RQ and
+SQ (metrics.panoptic_scores, the semantic-kitti-api rules).
+
+    python -m largead_jax.main --config configs/panoptic.py --workdir DIR \
+        --config.downstream.checkpoint=PRETRAIN_DIR/checkpoints
+
+Instances: the points predicted as a thing class are moved by their predicted offsets towards
+their instance's centre; per predicted class, the shifted points are binned into cluster_cell
+cells of the ground plane and 8-connected occupied cells form one instance (scipy.ndimage.label:
+vectorised, deterministic, no loop over points). The grouping follows the centre-offset
+branches of Panoptic-PolarNet and DS-Net; connected components stand in for their heatmap peaks
+and dynamic shifting, which need tuning a small embedded dataset cannot support.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+
+from ..data.sources import thing_classes
+from ..prepared.cache import PreparedSource
+from ..prepared.feature_stats import normalised_features
+from .features import apply_eval, scan_batch
+from .finetune import finetune
+from .label_fraction import fraction_subset
+from .metrics import panoptic_scores
+from .target import probe_classes, probe_source
+
+
+def cluster_instances(points, sem, offsets, things, cell: float) -> np.ndarray:
+    """(N,) int32 instance ids (0 for stuff): per thing class, connected components of the
+    occupied cell x cell bird's-eye-view cells of the shifted points; ids unique in the scan."""
+    inst = np.zeros(len(points), np.int32)
+    shifted = points[:, :2] + offsets
+    nxt = 1
+    for c in things:
+        m = np.flatnonzero(sem == c)
+        if not len(m):
+            continue
+        ij = np.floor(shifted[m] / cell).astype(np.int64)
+        ij -= ij.min(0)
+        grid = np.zeros(ij.max(0) + 1, bool)
+        grid[ij[:, 0], ij[:, 1]] = True
+        comp, n = ndimage.label(grid, structure=np.ones((3, 3), bool))
+        inst[m] = comp[ij[:, 0], ij[:, 1]] + nxt - 1
+        nxt += n
+    return inst
+
+
+class PanopticPredictor:
+    """Eval-mode panoptic model -> (class per point, never the ignore class; instance per point)."""
+
+    def __init__(self, config, model, variables, things):
+        self.mc, self.model, self.v, self.things = config.model, model, variables, tuple(things)
+        self.cell = float(config.panoptic.cluster_cell)
+
+    def predict(self, points, feats):
+        b = scan_batch(self.mc, points, feats)
+        logits, offsets = apply_eval(self.v, b.point_feats, b.sparse, model=self.model)
+        logits = np.array(logits)[: len(points)]
+        logits[:, 0] = -np.inf
+        sem = logits.argmax(1)
+        return sem, cluster_instances(points, sem, np.asarray(offsets)[: len(points)], self.things, self.cell)
+
+
+def panoptic(config, root, backbones: dict, workdir, progress: bool = True) -> tuple[dict, dict]:
+    """Fine-tune each backbone (and a random-initialised one) at each of panoptic.fractions of
+    the probe source's train split; score on its val split. Returns (result as written to
+    DIR/eval.json, model name -> (class, instance) predictions of the first val scan)."""
+    dc, pc = config.downstream, config.panoptic
+    src_cfg = probe_source(config)
+    train, val = PreparedSource(root, "train", src_cfg.name), PreparedSource(root, "val", src_cfg.name)
+    stats, names = train.stats(), tuple(config.model.in_features)
+    class_names = probe_classes(config)[0]
+    things = thing_classes(src_cfg.name, src_cfg.options)
+    backbones = dict(backbones)
+    if dc.compare_random or not backbones:
+        backbones.setdefault("random_init", None)
+    models, first_scan = {}, {}
+    f0 = val[0]
+    for frac in pc.fractions:
+        idx, rec = fraction_subset(train.items, float(frac), dc.fraction_mode)
+        for name, bb in backbones.items():
+            key = f"{name}@{frac:g}%"
+            model, variables = finetune(config, train, idx, stats, bb, len(class_names), workdir,
+                                        f"panoptic_{name}_{frac:g}", progress, panoptic=True)
+            pred = PanopticPredictor(config, model, variables, things)
+            ps, pi, gs, gi = [], [], [], []
+            for i in range(len(val)):
+                f = val[i]
+                if f.labels is None or f.instances is None:
+                    raise ValueError(f"{val.dir}: frame {f.item} has no labels / instances; panoptic scoring needs both")
+                s, inst = pred.predict(f.points, normalised_features(f, stats, names))
+                ps.append(s)
+                pi.append(inst)
+                gs.append(f.labels)
+                gi.append(np.where(np.isin(f.labels, things), f.instances, 0))
+            r = panoptic_scores(ps, pi, gs, gi, len(class_names), (0,), things, int(pc.min_points))
+            r["per_class"] = {class_names[c]: v for c, v in r["per_class"].items()}
+            models[key] = {**r, "label_fraction": rec}
+            if name not in first_scan:
+                first_scan[name] = pred.predict(f0.points, normalised_features(f0, stats, names))
+    first = next(iter(models.values()))
+    result = {"job": "panoptic", "source": src_cfg.name, "checkpoint": dc.checkpoint, "things": list(things),
+              **{k: first[k] for k in ("PQ", "PQ_dagger", "SQ", "RQ", "mIoU")}, "models": models}
+    (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))
+    print(format_panoptic(result))
+    return result, first_scan
+
+
+def format_panoptic(result: dict) -> str:
+    lines = [f"panoptic segmentation on {result['source']} val", f"{'model':<22}{'PQ':>7}{'PQ†':>7}{'RQ':>7}{'SQ':>7}"
+                                                                 f"{'mIoU':>7}"]
+    for m, r in result["models"].items():
+        lines.append(f"{m:<22}" + "".join(f"{100 * r[k]:>7.2f}" for k in ("PQ", "PQ_dagger", "RQ", "SQ", "mIoU")))
+    return "\n".join(lines)
