@@ -14,7 +14,7 @@ def _load(name):
 
 
 @pytest.mark.parametrize("name", ["multisource", "nuscenes_like", "kitti_like", "waymo_like", "linear_probe",
-                                  "finetune", "robustness", "ablation"])
+                                  "finetune", "robustness", "ablation", "panoptic"])
 def test_configs_build_with_and_without_smoke(name):
     mod = _load(name)
     full, smoke = (mod.get_config("setting=full"), mod.get_config()) if name == "ablation" else \
@@ -47,7 +47,7 @@ def test_downstream_configs_name_their_job(name, job):
 def test_unknown_job_is_refused(tmp_path):
     from largead_jax.main import JOBS, run
 
-    assert set(JOBS) == {"prepare", "pretrain", "linear_probe", "finetune", "robustness"}
+    assert set(JOBS) == {"prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic"}
     c = _load("multisource").get_config("smoke")
     c.job = "segment_everything"
     with pytest.raises(ValueError, match="job: 'segment_everything'"):
@@ -113,7 +113,7 @@ def test_every_field_has_its_default_in_base_config():
 
     base = fields(base_config())
     schema = {"name", "root", "share", "on_error", "vfm_dir", "options"}
-    for name in ("multisource", "nuscenes_like", "linear_probe", "finetune", "robustness", "ablation"):
+    for name in ("multisource", "nuscenes_like", "linear_probe", "finetune", "robustness", "ablation", "panoptic"):
         c = _load(name).get_config()
         assert fields(c) <= base, (name, fields(c) - base)
         assert all(set(s.keys()) == schema for s in c.data.sources.values())
