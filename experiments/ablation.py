@@ -26,7 +26,8 @@
 # Environment: ABLATION_RESULTS = folder of the per-run result files and the tables (default
 # docs/ablation/<setting> for full, a temporary folder for smoke: keep them, they are the
 # evidence); ABLATION_SCRATCH = prepared data and checkpoints (default /tmp/largead_ablation_<setting>);
-# ABLATION_TABLES = comma-separated tables to run (default all).
+# ABLATION_TABLES = comma-separated tables to run (default all); ABLATION_RUN=0 runs nothing and
+# builds the tables from the result files there are.
 # A killed run resumes: finished evaluations are read back from ABLATION_RESULTS.
 
 # %%
@@ -53,6 +54,7 @@ default_results = HERE.parent / "docs" / "ablation" / SETTING if SETTING == "ful
 RESULTS = Path(os.environ.get("ABLATION_RESULTS", default_results))
 SCRATCH = Path(os.environ.get("ABLATION_SCRATCH", f"/tmp/largead_ablation_{SETTING}"))
 TABLES = [t for t in os.environ.get("ABLATION_TABLES", ",".join(configs.TABLES)).split(",") if t]
+RUN = os.environ.get("ABLATION_RUN", "1") != "0"
 DATA = SCRATCH / "data"
 
 
@@ -61,7 +63,8 @@ def config(table, row, seed):
 
 
 enable_compilation_cache()
-ablation.prepare_data(config("ablation", "g", 0), DATA)  # every source, before any JAX computation
+if RUN:
+    ablation.prepare_data(config("ablation", "g", 0), DATA)  # every source, before any JAX computation
 print(f"setting {SETTING}; results {RESULTS}; scratch {SCRATCH}; tables {TABLES}")
 
 # %% [markdown]
@@ -77,8 +80,13 @@ order = [(seed, table) for seed in sorted({s for t in TABLES for s in S["seeds"]
 for seed, table in order:
     for row in configs.rows(SETTING, table):
         path = RESULTS / table / f"{row}_seed{seed}.json"
-        r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.EVALS[table], path,
-                             configs.FRACTION_MODE, bn_reestimate=row == "random_bn")
+        if not RUN:
+            if not path.exists():
+                continue
+            r = json.loads(path.read_text())
+        else:
+            r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.EVALS[table], path,
+                                 configs.FRACTION_MODE, bn_reestimate=row == "random_bn")
         for col, ev in r["evals"].items():
             per_seed.setdefault(table, {}).setdefault(row, {}).setdefault(col, {})[seed] = ev["miou"]
         cols = ", ".join(f"{c} {ev['miou']:.2f}" for c, ev in r["evals"].items())

@@ -112,3 +112,60 @@ def test_panoptic_bad_arguments_are_refused():
         panoptic_scores([np.array([1, 5])], [inst], [sem], [inst], **kw)
     with pytest.raises(ValueError, match="arrays of 2, 2, 2, 3 points"):
         panoptic_scores([sem], [inst], [sem], [np.array([0, 1, 1])], **kw)
+
+
+def _det(sample="s0", name="car", center=(10.0, 0.0, 0.0), size=(2.0, 4.5, 1.6), yaw=0.3, velocity=(1.0, 0.0),
+         attribute="vehicle.moving", score=None):
+    b = dict(sample=sample, name=name, center=center, size=size, yaw=yaw, velocity=velocity, attribute=attribute)
+    if score is not None:
+        b["score"] = score
+    return b
+
+
+def test_detection_scores_by_hand():
+    from largead_jax.downstream.metrics import detection_scores
+
+    gt = [_det()]
+    perfect = detection_scores(gt, [_det(score=0.9)], ["car"])
+    np.testing.assert_allclose([perfect["mAP"], perfect["NDS"]], [1.0, 1.0])
+    assert all(v == 0.0 for v in perfect["tp_errors"]["car"].values())
+    # 1.5 m off: a match at 2 and 4 m, none at 0.5 and 1 m; the translation error is 1.5 (score 0)
+    off = detection_scores(gt, [_det(center=(11.5, 0.0, 0.0), score=0.9)], ["car"])
+    np.testing.assert_allclose([off["AP"]["car"][d] for d in (0.5, 1.0, 2.0, 4.0)], [0, 0, 1, 1])
+    np.testing.assert_allclose(off["mAP"], 0.5)
+    np.testing.assert_allclose(off["mATE"], 1.5)
+    np.testing.assert_allclose(off["NDS"], (5 * 0.5 + 0 + 4 * 1.0) / 10)
+    # a duplicate: the second box is a false positive at recall 1 -> precision 0.5 at the last point
+    dup = detection_scores(gt, [_det(score=0.9), _det(score=0.8)], ["car"])
+    want = (89 * (1 - 0.1) + (0.5 - 0.1)) / 90 / (1 - 0.1)
+    np.testing.assert_allclose(dup["AP"]["car"][2.0], want)
+    # a class with ground truth and no predictions: AP 0 and every TP error 1 in the means
+    miss = detection_scores(gt + [_det(name="pedestrian", center=(0, 5, 0), size=(0.6, 0.6, 1.7))],
+                            [_det(score=0.9)], ["car", "pedestrian"])
+    np.testing.assert_allclose([miss["mAP"], miss["mATE"]], [0.5, 0.5])
+    assert miss["tp_errors"]["pedestrian"]["trans_err"] == 1.0
+    # scale: boxes aligned at their centres, IoU of 2 x 4.5 x 1.6 with 2 x 4.5 x 0.8 is 0.5
+    sc = detection_scores(gt, [_det(size=(2.0, 4.5, 0.8), score=0.9)], ["car"])
+    np.testing.assert_allclose(sc["mASE"], 0.5)
+    # orientation over the class's period (pi for barriers), velocity, attribute
+    ori = detection_scores([_det(name="barrier", yaw=0.1)], [_det(name="barrier", yaw=0.1 + np.pi, score=0.5)],
+                           ["barrier"])
+    assert abs(ori["mAOE"]) < 1e-9 and np.isnan(ori["tp_errors"]["barrier"]["vel_err"])
+    v = detection_scores(gt, [_det(velocity=(4.0, 4.0), attribute="vehicle.parked", score=0.9)], ["car"])
+    np.testing.assert_allclose([v["mAVE"], v["mAAE"]], [5.0, 1.0])
+    # no predictions at all: every AP 0, every error 1, NDS 0
+    empty = detection_scores(gt, [], ["car"])
+    assert empty["mAP"] == 0.0 and empty["NDS"] == 0.0 and empty["mATE"] == 1.0
+
+
+def test_detection_bad_boxes_are_refused():
+    from largead_jax.downstream.metrics import detection_scores
+
+    with pytest.raises(ValueError, match=r"gt\[0\]: non-finite values or a size <= 0"):
+        detection_scores([_det(size=(2.0, -1.0, 1.0))], [], ["car"])
+    with pytest.raises(ValueError, match=r"pred\[0\]: non-finite"):
+        detection_scores([_det()], [_det(center=(np.nan, 0, 0), score=0.3)], ["car"])
+    with pytest.raises(ValueError, match="unknown classes \\['bus'\\]"):
+        detection_scores([_det()], [_det(name="bus", score=0.3)], ["car"])
+    with pytest.raises(ValueError, match="score"):
+        detection_scores([_det()], [_det()], ["car"])

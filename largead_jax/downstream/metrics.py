@@ -138,3 +138,149 @@ def panoptic_scores(pred_sem, pred_inst, gt_sem, gt_inst, num_classes: int, igno
                     "TP": int(tp[c]), "FP": int(fp[c]), "FN": int(fn[c])} for c in include}
     return {"PQ": float(pq[inc].mean()), "PQ_dagger": float(dagger.mean()), "SQ": float(sq[inc].mean()),
             "RQ": float(rq[inc].mean()), "mIoU": float(iou[inc].mean()), "per_class": per}
+
+
+# ----------------------------------------------------------------------------------- detection
+_TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+_N_RECALL = 101  # recall points the curves are interpolated at
+
+
+def _box(b, what: str, k: int, with_score: bool):
+    try:
+        c, s = np.asarray(b["center"], np.float64), np.asarray(b["size"], np.float64)
+        v, yaw = np.asarray(b.get("velocity", (np.nan, np.nan)), np.float64), float(b["yaw"])
+        out = {"sample": str(b["sample"]), "name": str(b["name"]), "center": c, "size": s, "yaw": yaw,
+               "velocity": v, "attribute": b.get("attribute", "")}
+        if with_score:
+            out["score"] = float(b["score"])
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"{what}[{k}]: a box needs sample, name, center (3,), size (3,), yaw{', score' * with_score}"
+                         f" ({type(e).__name__}: {e})") from None
+    if c.shape != (3,) or s.shape != (3,) or v.shape != (2,):
+        raise ValueError(f"{what}[{k}]: center {c.shape}, size {s.shape}, velocity {v.shape}; expected (3,), (3,), (2,)")
+    if not (np.isfinite(c).all() and np.isfinite(s).all() and np.isfinite(yaw)) or (s <= 0).any():
+        raise ValueError(f"{what}[{k}]: non-finite values or a size <= 0 ({b})")
+    if with_score and not np.isfinite(out["score"]):
+        raise ValueError(f"{what}[{k}]: score {out['score']} is not finite")
+    return out
+
+
+def _cummean(x):
+    """Running mean ignoring NaNs; all NaN -> ones (the devkit's cummean)."""
+    if np.isnan(x).all():
+        return np.ones(len(x))
+    s, n = np.nancumsum(x.astype(np.float64)), np.cumsum(~np.isnan(x))
+    return np.divide(s, n, out=np.zeros_like(s), where=n != 0)
+
+
+def _angle_diff(x, y, period):
+    d = (x - y + period / 2) % period - period / 2
+    return d - 2 * np.pi if d > np.pi else d
+
+
+def _accumulate(gt_by_sample, preds, name, dist_th):
+    """The class's precision / confidence / TP-error curves at one matching threshold (the
+    devkit's accumulate): greedy matching by centre distance in score order, interpolated at
+    101 recall points, each TP error's running mean re-sampled on the confidences."""
+    npos = sum(1 for boxes in gt_by_sample.values() for g in boxes if g["name"] == name)
+    none = {"precision": np.zeros(_N_RECALL), "confidence": np.zeros(_N_RECALL),
+            **{m: np.ones(_N_RECALL) for m in _TP_METRICS}}
+    if npos == 0:
+        return none
+    mine = [p for p in preds if p["name"] == name]
+    order = sorted(range(len(mine)), key=lambda i: (mine[i]["score"], i))[::-1]
+    taken, tp, fp, conf = set(), [], [], []
+    errs = {m: [] for m in _TP_METRICS}
+    errs["conf"] = []
+    for i in order:
+        p = mine[i]
+        best, match = np.inf, None
+        for j, g in enumerate(gt_by_sample.get(p["sample"], [])):
+            if g["name"] == name and (p["sample"], j) not in taken:
+                d = float(np.linalg.norm(g["center"][:2] - p["center"][:2]))
+                if d < best:
+                    best, match = d, j
+        if best < dist_th:
+            taken.add((p["sample"], match))
+            g = gt_by_sample[p["sample"]][match]
+            tp.append(1)
+            fp.append(0)
+            inter = np.prod(np.minimum(g["size"], p["size"]))
+            errs["trans_err"].append(best)
+            errs["vel_err"].append(float(np.linalg.norm(g["velocity"] - p["velocity"])))
+            errs["scale_err"].append(1 - inter / (np.prod(g["size"]) + np.prod(p["size"]) - inter))
+            period = np.pi if name == "barrier" else 2 * np.pi
+            errs["orient_err"].append(abs(_angle_diff(g["yaw"], p["yaw"], period)))
+            errs["attr_err"].append(np.nan if g["attribute"] == "" else 1.0 - float(g["attribute"] == p["attribute"]))
+            errs["conf"].append(p["score"])
+        else:
+            tp.append(0)
+            fp.append(1)
+        conf.append(p["score"])
+    if not errs["trans_err"]:
+        return none
+    tp, fp = np.cumsum(tp).astype(np.float64), np.cumsum(fp).astype(np.float64)
+    prec, rec = tp / (fp + tp), tp / float(npos)
+    grid = np.linspace(0, 1, _N_RECALL)
+    prec = np.interp(grid, rec, prec, right=0)
+    conf = np.interp(grid, rec, np.array(conf), right=0)
+    out = {"precision": prec, "confidence": conf}
+    mconf = np.array(errs["conf"])
+    for m in _TP_METRICS:
+        out[m] = np.interp(conf[::-1], mconf[::-1], _cummean(np.array(errs[m]))[::-1])[::-1]
+    return out
+
+
+def _ap(curve, min_recall, min_precision):
+    prec = curve["precision"][round(100 * min_recall) + 1:] - min_precision  # the min-recall bin excluded
+    return float(np.mean(np.maximum(prec, 0.0))) / (1.0 - min_precision)
+
+
+def _tp(curve, min_recall, metric):
+    first = round(100 * min_recall) + 1
+    nz = np.nonzero(curve["confidence"])[0]
+    last = int(nz[-1]) if len(nz) else 0  # the index of the highest recall reached
+    return 1.0 if last < first else float(np.mean(curve[metric][first:last + 1]))
+
+
+def detection_scores(gt, pred, class_names, dist_ths=(0.5, 1.0, 2.0, 4.0), min_recall=0.1, min_precision=0.1,
+                     dist_th_tp=2.0) -> dict:
+    """nuScenes detection metrics, by the rules of nuscenes-devkit 1.2 (accumulate, calc_ap,
+    calc_tp, DetectionMetrics), without depending on it.
+
+    gt / pred: lists of dicts with sample (str), name (str), center (3,), size (3,) as w, l, h,
+    yaw (radians about z), velocity (2,), optional attribute; pred also score. The boxes are taken
+    as given (the devkit's range and no-points filters are the caller's). Returns mAP, NDS, AP
+    (class -> threshold -> AP), tp_errors (class -> error, at `dist_th_tp`) and their means mATE,
+    mASE, mAOE, mAVE, mAAE: AP averages the 101-point interpolated precision above min_recall,
+    less min_precision, clipped at 0; a TP error is its running mean between min_recall and the
+    highest recall reached (1 when the class never passes min_recall; NaN, skipped in the means,
+    for the devkit's undefined pairs: traffic_cone's attribute, velocity and orientation,
+    barrier's attribute and velocity); NDS = (5 mAP + sum of max(0, 1 - mTP)) / 10."""
+    names = tuple(class_names)
+    G = [_box(b, "gt", k, False) for k, b in enumerate(gt)]
+    P = [_box(b, "pred", k, True) for k, b in enumerate(pred)]
+    unknown = sorted({b["name"] for b in G + P} - set(names))
+    if unknown:
+        raise ValueError(f"boxes of unknown classes {unknown}; class_names are {list(names)}")
+    by_sample: dict = {}
+    for g in G:
+        by_sample.setdefault(g["sample"], []).append(g)
+    ap = {n: {float(d): _ap(_accumulate(by_sample, P, n, d), min_recall, min_precision) for d in dist_ths}
+          for n in names}
+    tp_err = {}
+    for n in names:
+        curve = _accumulate(by_sample, P, n, dist_th_tp)
+        tp_err[n] = {}
+        for m in _TP_METRICS:
+            undefined = (n == "traffic_cone" and m in ("attr_err", "vel_err", "orient_err")) or \
+                (n == "barrier" and m in ("attr_err", "vel_err"))
+            tp_err[n][m] = float("nan") if undefined else _tp(curve, min_recall, m)
+    mean_ap = float(np.mean([np.mean(list(v.values())) for v in ap.values()]))
+    means = {}
+    for m, key in zip(_TP_METRICS, ("mATE", "mASE", "mAOE", "mAVE", "mAAE")):
+        vals = np.array([tp_err[n][m] for n in names])
+        means[key] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
+    scores = [max(0.0, 1.0 - v) if np.isfinite(v) else 0.0 for v in means.values()]
+    nds = (5.0 * mean_ap + float(np.sum(scores))) / 10.0
+    return {"mAP": mean_ap, "NDS": nds, "AP": ap, "tp_errors": tp_err, **means}
