@@ -58,16 +58,24 @@ FRACTION_MODE = {"N": "scenes", "K": "scans", "W": "scenes"}  # nuScenes / Seman
 SETTINGS = {
     # CI: the smallest model and data; checks that the notebook runs, its numbers mean nothing
     "smoke": dict(seeds={"ablation": (0,), "sources": (0,), "sensors": (0,), "sweep": (0,)},
-                  rows={"ablation": ("random_bn", "g"), "sources": ("NK",), "sensors": ("ppkt_1",),
+                  rows={"ablation": ("random_bn", "g"), "sources": ("NKW",), "sensors": ("ppkt_1",),
                         "sweep": ("tmp_0.25",)},
                   steps=2, arch="minkunet18", width=0.125, scenes=(2, 1, 3), points=3000, image_hw=(48, 80),
-                  buckets=(16384, 32768), finetune_steps=2, probe_steps=60, fraction=50.0),
+                  buckets=(16384, 32768), finetune_steps=2, probe_steps=60, fraction=50.0,
+                  # one evaluation of each kind, to keep CI short
+                  evals={"ablation": (("lp", "N"), ("ft", "K")), "sources": (("lp", "K"),), "sensors": (("lp", "N"),),
+                         "sweep": (("lp", "N"),)}),
     # the README's tables: 5 seeds for "ablation", 3 for the others
     "full": dict(seeds={"ablation": (0, 1, 2, 3, 4), "sources": (0, 1, 2), "sensors": (0, 1, 2), "sweep": (0,)},
                  rows=None, steps=80, arch="minkunet18", width=0.25, scenes=(10, 5, 6), points=12000,
                  image_hw=(192, 320), buckets=(16384, 32768, 65536, 131072), finetune_steps=100, probe_steps=2000,
-                 fraction=10.0),
+                 fraction=10.0, evals=EVALS),
 }
+
+
+def evals(setting: str, table: str) -> tuple:
+    """The (kind, target source) evaluations of a table's runs in a setting."""
+    return SETTINGS[setting]["evals"][table]
 
 
 def rows(setting: str, table: str) -> tuple:

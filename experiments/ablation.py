@@ -85,7 +85,7 @@ for seed, table in order:
                 continue
             r = json.loads(path.read_text())
         else:
-            r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.EVALS[table], path,
+            r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.evals(SETTING, table), path,
                                  configs.FRACTION_MODE, bn_reestimate=row == "random_bn")
         for col, ev in r["evals"].items():
             per_seed.setdefault(table, {}).setdefault(row, {}).setdefault(col, {})[seed] = ev["miou"]
@@ -97,7 +97,7 @@ for seed, table in order:
 
 # %%
 REFS = {"ablation": "a", "sources": "N", "sensors": None, "sweep": None}
-COLUMNS = {t: [f"{k}_{s}" for k, s in configs.EVALS[t]] for t in configs.TABLES}
+COLUMNS = {t: [f"{k}_{s}" for k, s in configs.evals(SETTING, t)] for t in configs.TABLES}
 md, summary = [], {}
 for table in TABLES:
     if table == "sensors":  # each method against itself without misalignment

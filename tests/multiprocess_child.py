@@ -20,8 +20,8 @@ c.data.sources = mlc.ConfigDict(dict(nusc=synthetic_source("nuscenes_like", 1, 1
 c.data.superpixel_kinds = ("slic", "sam", "seem")
 c.data.dataset_dir = data
 c.model.update(arch="minkunet18", width=0.125, buckets=(16384,))
-c.pretrain.update(steps=3, batch_size=4, num_shards=2, image_hw=(48, 80), cameras_per_scan=1, log_every=1,
-                  checkpoint_every=3, max_points_per_scan=3000, prefetch=1)
+c.pretrain.update(steps=2, batch_size=4, num_shards=2, image_hw=(48, 80), cameras_per_scan=1, log_every=1,
+                  checkpoint_every=2, max_points_per_scan=3000, prefetch=1)
 if pid >= 0:
     c.distributed.update(enabled=True, coordinator_address=f"localhost:{port}", num_processes=nproc, process_id=pid)
 maybe_initialize_distributed(c)

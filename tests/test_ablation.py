@@ -67,7 +67,7 @@ def test_notebook_runs_in_its_smoke_setting(tmp_path):
     assert set(out["tables"]) == set(cfg.TABLES)
     assert set(out["tables"]["ablation"]) == set(cfg.SETTINGS["smoke"]["rows"]["ablation"])
     assert all(0 <= v["mean"] <= 100 for cols in out["tables"]["ablation"].values() for v in cols.values())
-    assert set(out["tables"]["ablation"]["g"]) == {"lp_N", "ft_N", "ft_K", "ft_W"}
+    assert set(out["tables"]["ablation"]["g"]) == {"lp_N", "ft_K"}
     assert out["cpu_s_all_runs"] > 0 and (tmp_path / "results" / "weight_sweep.png").stat().st_size > 1000
     assert "Δ: paired difference" in (tmp_path / "results" / "ablation.md").read_text()
     # a second sitting finds every evaluation on disk and runs nothing

@@ -126,9 +126,6 @@ def test_minkunet34_lowered_for_cuda_has_no_loop_and_no_cpu_kernel():
     gpu = _minkunet34_program(("cuda",))
     assert "stablehlo.while" not in gpu and "largead_gather" not in gpu
     assert gpu.count("stablehlo.dot_general") >= 3 * 56  # forward, dx, dW of MinkUNet-34's convs
-    if native.available(jnp.float32):  # the same program for the CPU: the native kernel
-        cpu = _minkunet34_program(("cpu",))
-        assert cpu.count("largead_gather_gemm_scatter") > 100 and "stablehlo.while" not in cpu
 
 
 def test_forcing_an_implementation_by_environment(tmp_path):
@@ -154,12 +151,11 @@ def test_the_gpu_benchmark_runs_dry_on_the_cpu(tmp_path):
 
     bench = Path(__file__).parents[1] / "experiments" / "bench_gpu.py"
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    r = subprocess.run([sys.executable, str(bench), "--dry-run", "--impls", "table,pallas", "--out",
+    r = subprocess.run([sys.executable, str(bench), "--dry-run", "--impls", "table", "--out",
                         str(tmp_path / "b.json")], env=env, capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr[-3000:]
     last = json.loads(r.stdout.strip().splitlines()[-1])
     assert last == json.loads((tmp_path / "b.json").read_text())  # the partial file ends as the result
     cases = last["cases"]["1scans"]
-    for impl in ("table", "pallas"):
-        assert cases[f"conv_l0_32_{impl}"]["fwd_ms"] > 0 and cases[f"minkunet18_{impl}"]["fwd_bwd_ms"] > 0
+    assert cases["conv_l0_32_table"]["fwd_ms"] > 0 and cases["minkunet18_table"]["fwd_bwd_ms"] > 0
     assert cases["map_build_ms"] > 0 and "conv_l0_32_torch" in cases

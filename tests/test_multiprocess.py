@@ -47,4 +47,4 @@ def test_two_processes_train_like_one_process_with_two_shards(tmp_path):
     np.testing.assert_array_equal(p0, p1)  # one replicated state
     np.testing.assert_allclose(p0, ref, rtol=1e-3, atol=1e-4 * np.abs(ref).max())
     lines = (tmp_path / "multi" / "metrics.jsonl").read_text().splitlines()
-    assert len(lines) == 3  # written by process 0 only
+    assert len(lines) == 2  # written by process 0 only
