@@ -22,6 +22,10 @@ def _frames_equal(a, b):
     assert (a.timestamp, a.source, a.sequence, a.index, a.feature_names) == (
         b.timestamp, b.source, b.sequence, b.index, b.feature_names)
     assert [c.name for c in a.cameras] == [c.name for c in b.cameras]
+    assert (a.boxes is None) == (b.boxes is None)
+    if a.boxes is not None:
+        for f in ("center", "size", "yaw", "velocity", "cls", "instance"):
+            np.testing.assert_array_equal(getattr(a.boxes, f), getattr(b.boxes, f))
     for ca, cb in zip(a.cameras, b.cameras):
         for f in ("image", "K", "T_cam_lidar", "semantic", "instance", "part"):
             np.testing.assert_array_equal(getattr(ca, f), getattr(cb, f))

@@ -46,3 +46,14 @@ def test_load_source_errors():
     with pytest.raises(IndexError):
         src[2]
     assert src[-1].index == 1
+
+
+def test_boxes_are_checked():
+    from largead_jax.data import Boxes
+
+    good = dict(center=[[1, 2, 3]], size=[[2, 4, 1.5]], yaw=[0.1], velocity=[[np.nan, np.nan]], cls=[8], instance=[3])
+    assert len(Boxes(**good)) == 1
+    with pytest.raises(ValueError, match="sizes must be > 0"):
+        Boxes(**dict(good, size=[[2, -4, 1.5]]))
+    with pytest.raises(ValueError, match="non-finite"):
+        Boxes(**dict(good, center=[[np.inf, 0, 0]]))

@@ -201,6 +201,7 @@ def test_main_job_end_to_end_writes_its_outputs(tiny_prepared, tmp_path):
     assert "road" in ev["per_class_iou"] and ev["pretrained"]["val_points"] > 1000
     assert (tmp_path / "metrics.jsonl").exists() and (tmp_path / "data_report.json").exists()
     assert any(p.name.endswith("_bev_labels.png") for p in (tmp_path / "pictures").iterdir())
+    assert any(p.name.endswith("_bev_boxes.png") for p in (tmp_path / "pictures").iterdir())
     assert out["pretrain"]["step"] == 2
     import cv2
 

@@ -95,3 +95,27 @@ def test_ray_primitive_intersections_against_closed_form():
     assert h.obj.tolist() == [0, 1, 2, -2]
     np.testing.assert_allclose(h.normal[1], [0, -1, 0], atol=1e-9)
     np.testing.assert_allclose(h.normal[2], [0, 1, 0], atol=1e-9)
+
+
+def test_boxes_hold_their_instances_and_move_with_them():
+    src = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=2, seed=3, cameras=False)
+    f0, f1 = src[0], src[1]
+    b = f1.boxes
+    assert len(b) > 5 and set(np.unique(b.cls)) <= set(C.THING_CLASSES)
+    assert set(b.instance) == set(np.unique(f1.instances[f1.instances > 0]))  # a box per instance with points
+    for j in range(len(b)):
+        p = f1.points[f1.instances == b.instance[j]].astype(np.float64) - b.center[j]
+        c, s = np.cos(b.yaw[j]), np.sin(b.yaw[j])
+        loc = p @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+        inside = (np.abs(loc[:, [1, 0, 2]]) <= b.size[j] / 2 + 0.05).all(1)  # w across, l along, h up
+        assert inside.mean() > 0.95, (j, inside.mean())
+    # a box seen in both frames: its global displacement over dt is its velocity (moving objects)
+    g0 = {i: f0.pose[:3, :3] @ c + f0.pose[:3, 3] for i, c in zip(f0.boxes.instance, f0.boxes.center)}
+    dt = f1.timestamp - f0.timestamp
+    yaw1 = np.arctan2(f1.pose[1, 0], f1.pose[0, 0])
+    R = np.array([[np.cos(yaw1), -np.sin(yaw1)], [np.sin(yaw1), np.cos(yaw1)]])
+    moving = [j for j in range(len(b)) if np.linalg.norm(b.velocity[j]) > 1 and b.instance[j] in g0]
+    assert moving
+    for j in moving:
+        g1 = f1.pose[:3, :3] @ b.center[j] + f1.pose[:3, 3]
+        np.testing.assert_allclose((g1 - g0[b.instance[j]])[:2] / dt, R @ b.velocity[j], atol=0.05)

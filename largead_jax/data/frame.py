@@ -58,6 +58,39 @@ class Camera:
 
 
 @dataclasses.dataclass
+class Boxes:
+    """3D boxes of the annotated objects of a frame, in its LiDAR frame (M boxes).
+
+    center: (M, 3) metres; size: (M, 3) as width, length, height (nuScenes' w, l, h); yaw: (M,)
+    radians about z (the length axis' heading); velocity: (M, 2) m/s in the LiDAR frame's axes
+    (NaN where unknown); cls: (M,) int32 class in the source's label space; instance: (M,) int32.
+    """
+
+    center: np.ndarray
+    size: np.ndarray
+    yaw: np.ndarray
+    velocity: np.ndarray
+    cls: np.ndarray
+    instance: np.ndarray
+
+    def __post_init__(self):
+        self.center = np.asarray(self.center, np.float64).reshape(-1, 3)
+        m = len(self.center)
+        self.size = np.asarray(self.size, np.float64).reshape(m, 3)
+        self.yaw = np.asarray(self.yaw, np.float64).reshape(m)
+        self.velocity = np.asarray(self.velocity, np.float64).reshape(m, 2)
+        self.cls = np.asarray(self.cls, np.int32).reshape(m)
+        self.instance = np.asarray(self.instance, np.int32).reshape(m)
+        if not (np.isfinite(self.center).all() and np.isfinite(self.size).all() and np.isfinite(self.yaw).all()):
+            raise ValueError("boxes: non-finite centres, sizes or yaws")
+        if (self.size <= 0).any():
+            raise ValueError(f"boxes: sizes must be > 0, got {self.size[(self.size <= 0).any(1)][:3].tolist()}")
+
+    def __len__(self) -> int:
+        return int(len(self.center))
+
+
+@dataclasses.dataclass
 class Frame:
     """One LiDAR sweep with its cameras.
 
@@ -74,6 +107,7 @@ class Frame:
     sequence: scene / sequence identifier (temporal pairs come from one sequence).
     index: position of the frame within its sequence.
     feature_names: names of the columns of `features`.
+    boxes: optional Boxes of the annotated objects (detection), or None.
     """
 
     points: np.ndarray
@@ -87,6 +121,7 @@ class Frame:
     sequence: str = ""
     index: int = 0
     feature_names: tuple = ("intensity",)
+    boxes: Optional[Boxes] = None
 
     def __post_init__(self):
         pts = np.asarray(self.points, dtype=np.float32)
@@ -113,6 +148,8 @@ class Frame:
                     raise ValueError(f"frame {self.sequence}/{self.index}: {field} shape {arr.shape} != ({n},)")
                 setattr(self, field, arr)
         self.feature_names = tuple(self.feature_names)
+        if self.boxes is not None and not isinstance(self.boxes, Boxes):
+            raise ValueError(f"frame {self.sequence}/{self.index}: boxes must be a Boxes, got {type(self.boxes)}")
         self.timestamp = float(self.timestamp)
         self.index = int(self.index)
 

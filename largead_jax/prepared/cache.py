@@ -25,10 +25,11 @@ import cv2
 import numpy as np
 
 from ..common.files import atomic_write_bytes, load_json as _load_json
-from ..data.frame import Camera, Frame
+from ..data.frame import Boxes, Camera, Frame
 from ..data.sources import source_dirname
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: frames may hold boxes
+BOX_FIELDS = ("center", "size", "yaw", "velocity", "cls", "instance")
 
 __all__ = ["CacheError", "PreparedSource", "atomic_write_bytes", "source_dir", "read_frame"]
 
@@ -70,6 +71,9 @@ def frame_to_bytes(frame: Frame) -> bytes:
     for field in ("labels", "instances"):
         if getattr(frame, field) is not None:
             arrays[field] = getattr(frame, field)
+    if frame.boxes is not None:
+        for field in BOX_FIELDS:
+            arrays[f"box_{field}"] = getattr(frame.boxes, field)
     for k, cam in enumerate(frame.cameras):
         arrays[f"cam{k}_image"] = cam.image
         arrays[f"cam{k}_K"] = cam.K
@@ -96,10 +100,11 @@ def frame_from_bytes(data: bytes, path="<bytes>") -> Frame:
             cams.append(Camera(str(name), a[f"cam{k}_image"], a[f"cam{k}_K"], a[f"cam{k}_T"],
                                semantic=a.get(f"cam{k}_semantic"), instance=a.get(f"cam{k}_instance"),
                                part=a.get(f"cam{k}_part")))
+        boxes = Boxes(*(a[f"box_{f}"] for f in BOX_FIELDS)) if "box_center" in a else None
         return Frame(points=a["points"], features=a["features"], cameras=cams, pose=a["pose"],
                      timestamp=float(a["timestamp"]), source=str(a["source"]), labels=a.get("labels"),
                      instances=a.get("instances"), sequence=str(a["sequence"]), index=int(a["index"]),
-                     feature_names=tuple(str(n) for n in a["feature_names"]))
+                     feature_names=tuple(str(n) for n in a["feature_names"]), boxes=boxes)
     except KeyError as e:
         raise CacheError(f"{path}: frame archive lacks field {e}") from None
 

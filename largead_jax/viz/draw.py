@@ -59,6 +59,22 @@ def bev(points: np.ndarray, colours: np.ndarray, extent: float = 40.0, size: int
     return img
 
 
+def draw_boxes(img: np.ndarray, boxes, colour=(70, 130, 255), extent: float = 40.0) -> np.ndarray:
+    """Box footprints (data.frame.Boxes, LiDAR frame) drawn on a bev() image of the same extent,
+    with a tick from the centre towards the heading."""
+    size = img.shape[0]
+    scale = size / (2 * extent)
+    out = img.copy()
+    for c, (w, l, _), yaw in zip(boxes.center, boxes.size, boxes.yaw):
+        corners = np.array([[l / 2, w / 2], [l / 2, -w / 2], [-l / 2, -w / 2], [-l / 2, w / 2], [0, 0], [l / 2, 0]])
+        rot = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+        xy = corners @ rot.T + c[:2]
+        px = np.round(np.stack([size / 2 - xy[:, 1] * scale, size / 2 - xy[:, 0] * scale], 1)).astype(np.int32)
+        cv2.polylines(out, [px[:4]], True, tuple(int(v) for v in colour), 1)
+        cv2.line(out, tuple(int(v) for v in px[4]), tuple(int(v) for v in px[5]), tuple(int(v) for v in colour), 1)
+    return out
+
+
 def save_png(path, rgb: np.ndarray) -> None:
     path = str(path)
     if not cv2.imwrite(path, cv2.cvtColor(np.ascontiguousarray(rgb), cv2.COLOR_RGB2BGR)):

@@ -4,7 +4,8 @@
         --split train --index 0 --kind slic --out DIR/pictures
 
 writes <out>/<item>_<camera>.png (superpixel boundaries + projected points coloured by depth),
-<out>/<item>_bev_labels.png (BEV by semantic label), <out>/<item>_bev_superpoints.png and, when
+<out>/<item>_bev_labels.png (BEV by semantic label), <out>/<item>_bev_boxes.png (the
+ground-truth boxes, when the frame has them), <out>/<item>_bev_superpoints.png and, when
 temporal segments are prepared, <out>/<item>_temporal_pair.png (frames t, t+n by segment id).
 """
 from __future__ import annotations
@@ -19,7 +20,7 @@ from ..data.sources import source_dirname
 from ..data.synthetic.classes import PALETTE
 from ..prepared.cache import PreparedSource
 from ..superpixels.superpoints import superpoints
-from .draw import bev, camera_overlay, depth_colours, id_colours, save_png
+from .draw import bev, camera_overlay, depth_colours, draw_boxes, id_colours, save_png
 
 
 def frame_pictures(frame, id_maps, out_dir, classes=None, id_mode="per_image", palette=PALETTE) -> list[Path]:
@@ -36,6 +37,9 @@ def frame_pictures(frame, id_maps, out_dir, classes=None, id_mode="per_image", p
         lab = palette[np.clip(frame.labels, 0, len(palette) - 1)]
         written.append(out_dir / f"{item}_bev_labels.png")
         save_png(written[-1], bev(frame.points, lab))
+    if frame.boxes is not None and len(frame.boxes):  # ground-truth boxes over the scan (grey)
+        written.append(out_dir / f"{item}_bev_boxes.png")
+        save_png(written[-1], draw_boxes(bev(frame.points, np.full((frame.num_points, 3), 150, np.uint8)), frame.boxes))
     sp = superpoints(frame.num_points, projs, id_maps, classes, id_mode)
     written.append(out_dir / f"{item}_bev_superpoints.png")
     save_png(written[-1], bev(frame.points, id_colours(sp.point_ids)))

@@ -228,3 +228,38 @@ def render(scene: Scene, spec: CameraSpec, pose: np.ndarray, t: float, rng: np.r
     img = np.clip(col, 0, 255).astype(np.uint8).reshape(h, w, 3)
     shape = (h, w)
     return img, cls.reshape(shape).astype(np.int32), inst.reshape(shape).astype(np.int32), part.reshape(shape).astype(np.int32), K
+
+
+# ---------------------------------------------------------------------------------------- boxes
+def instance_boxes(prims: Primitives, pose: np.ndarray, instances: np.ndarray):
+    """Boxes (data.frame.Boxes) of the thing instances that have points in a scan (`instances`,
+    the scan's per-point ids), in the LiDAR frame of `pose`: the tightest box around every
+    primitive of the instance, aligned with its first primitive's heading; velocity from the
+    primitives' motion, in the LiDAR axes."""
+    from ..frame import Boxes
+
+    ids = np.unique(instances[instances > 0])
+    pose_yaw = np.arctan2(pose[1, 0], pose[0, 0])
+    inv = np.linalg.inv(pose)
+    rows = []
+    for i in ids:
+        sel = np.flatnonzero(prims.inst == i)
+        ref = prims.yaw[sel[0]]
+        c, s_ = np.cos(ref), np.sin(ref)
+        corners = []
+        for k in sel:
+            ck, sk = np.cos(prims.yaw[k]), np.sin(prims.yaw[k])
+            Rk = np.array([[ck, -sk, 0], [sk, ck, 0], [0, 0, 1]])
+            corners.append(prims.center[k] + (_CORNERS * prims.half[k]) @ Rk.T)
+        local = (np.concatenate(corners) - prims.center[sel[0]]) @ np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]])
+        lo, hi = local.min(0), local.max(0)
+        mid = prims.center[sel[0]] + np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]) @ ((lo + hi) / 2)
+        centre = inv[:3, :3] @ mid + inv[:3, 3]
+        v = prims.velocity[sel[0], :2]
+        vl = np.array([[np.cos(pose_yaw), np.sin(pose_yaw)], [-np.sin(pose_yaw), np.cos(pose_yaw)]]) @ v
+        yaw = (ref - pose_yaw + np.pi) % (2 * np.pi) - np.pi
+        rows.append((centre, (hi - lo)[[1, 0, 2]], yaw, vl, prims.cls[sel[0]], i))
+    if not rows:
+        return Boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    centre, size, yaw, vel, cls, inst = (np.array(x) for x in zip(*rows))
+    return Boxes(centre, size, yaw, vel, cls, inst)

@@ -13,7 +13,7 @@ import numpy as np
 
 from ..frame import Camera, Frame, item_name
 from .profiles import get_profile
-from .render import render, scan
+from .render import instance_boxes, render, scan
 from .scene import make_scene
 
 _SPLIT_SALT = {"train": 0, "val": 1, "test": 2}
@@ -80,4 +80,4 @@ class SyntheticSource(Sequence):
                 cams.append(Camera(spec.name, img, K, spec.T_cam_lidar(), semantic=sem, instance=ins, part=part))
         return Frame(points=pts, features=feats, cameras=cams, pose=pose, timestamp=t, source=self.name,
                      labels=cls, instances=inst, sequence=self.sequence_name(s), index=k,
-                     feature_names=self.profile.feature_names)
+                     feature_names=self.profile.feature_names, boxes=instance_boxes(scene.prims.at(t), pose, inst))
