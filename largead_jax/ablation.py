@@ -157,8 +157,8 @@ def table_cells(per_seed: dict, ref_row: str | None) -> dict:
 
 
 def format_table(cells: dict, columns: list, names: dict, ref_name: str | None = None) -> str:
-    """Markdown: per row and column `mean ± std (n)`, and the paired difference to the reference
-    row with its 95% interval."""
+    """Markdown: per row and column `mean ± std (n)` (`value (n=1)` for one seed), and the paired
+    difference to the reference row with its 95% interval."""
     head = "| row | " + " | ".join(columns) + " |"
     lines = [head, "|" + "---|" * (len(columns) + 1)]
     for row, cols in cells.items():
@@ -168,7 +168,8 @@ def format_table(cells: dict, columns: list, names: dict, ref_name: str | None =
             if s is None:
                 parts.append("")
                 continue
-            cell = f"{s['mean']:.2f} ± {s['std']:.2f} (n={s['n']})"
+            # one seed has no spread: its value alone, no "± 0.00" that would read as a certainty
+            cell = f"{s['mean']:.2f} ± {s['std']:.2f} (n={s['n']})" if s["n"] > 1 else f"{s['mean']:.2f} (n=1)"
             if s["diff"] is not None:
                 d = s["diff"]
                 cell += f"<br>Δ {d['mean']:+.2f} [{d['lo']:+.2f}, {d['hi']:+.2f}]"

@@ -6,13 +6,13 @@ import math
 
 from .data.sources import KITTI_FORMAT
 from .data.synthetic.profiles import PROFILES
-from .models.minkunet import LAYERS
+from .models.backbones import ARCHS
 from .models.teachers import TEACHERS, teacher_stride
 from .superpixels.kinds import SUPERPIXEL_KINDS
 from .train.augment import CROPS
 from .train.objective import TERMS
 
-JOBS = ("prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic")
+JOBS = ("prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic", "detection")
 
 
 class ConfigError(ValueError):
@@ -33,7 +33,8 @@ _INT_MIN = {  # integer fields and their smallest allowed value
     "pretrain.max_points_per_scan": 0, "pretrain.num_shards": 1, "pretrain.num_devices": 0, "pretrain.loader_workers": 0, "model.embed_dim": 1,
     "model.levels": 2, "finetune.steps": 1, "finetune.batch_size": 1, "finetune.log_every": 1,
     "finetune.checkpoint_every": 1, "finetune.max_points_per_scan": 0, "probe.steps": 1, "probe.check_every": 1,
-    "probe.patience": 1, "probe.max_train_frames": 0, "panoptic.min_points": 1, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
+    "probe.patience": 1, "probe.max_train_frames": 0, "panoptic.min_points": 1, "detection.max_objects": 1,
+    "detection.min_radius": 0, "detection.max_boxes": 1, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
     "data.prepare_workers": 1, "loss.cdp.num_classes": 1, "loss.ppkt.points_per_scan": 1,
 }
 _FLOAT_RANGE = {  # float fields: (low, high, low inclusive)
@@ -45,10 +46,12 @@ _FLOAT_RANGE = {  # float fields: (low, high, low inclusive)
     "finetune.lovasz_weight": (0, math.inf, True), "probe.lr": (0, math.inf, False),
     "probe.tolerance": (0, 1, True), "downstream.label_fraction": (0, 100, False),
     "panoptic.offset_weight": (0, math.inf, True), "panoptic.cluster_cell": (0, math.inf, False),
+    "detection.gaussian_overlap": (0, 1, False), "detection.loc_weight": (0, math.inf, True),
+    "detection.score_threshold": (0, 1, True),
     **{f"loss.{t}.weight": (0, math.inf, True) for t in TERMS},
 }
 _CHOICES = {
-    "model.arch": tuple(LAYERS), "model.grid": ("cylindrical", "cartesian"), "teacher.name": TEACHERS,
+    "model.arch": ARCHS, "model.grid": ("cylindrical", "cartesian"), "teacher.name": TEACHERS,
     "pretrain.id_mode": ("per_image", "per_class"), "pretrain.mixing": ("mixed", "per_batch", "fixed"),
     "pretrain.crop": CROPS, "finetune.crop": CROPS, "probe.crop": CROPS,
     "downstream.fraction_mode": ("scenes", "scans"),
@@ -104,6 +107,22 @@ def problems(config) -> list[str]:
             out.append(f"{key}: {v} must be positive {'integers' if key.endswith(('buckets', 'hw')) else 'numbers'}")
     if len(tuple(pc.image_hw)) != 2:
         out.append(f"pretrain.image_hw: {tuple(pc.image_hw)} must be (height, width)")
+    if config.job == "detection" and config.model.arch != "voxelnet":
+        out.append(f"model.arch: detection runs CenterPoint on a VoxelNet; set model.arch='voxelnet' (is "
+                   f"{config.model.arch!r}; configs/detection.py does)")
+    if len(tuple(config.detection.code_weights)) != 10:
+        out.append(f"detection.code_weights: {tuple(config.detection.code_weights)} must be 10 weights (offset x y, z, "
+                   "log l w h, cos sin, vx vy)")
+    fr = tuple(config.detection.fractions)
+    if not fr or not all(_number(f, False) and 0 < f <= 100 for f in fr):
+        out.append(f"detection.fractions: {fr} must be percentages in (0, 100]")
+    if config.model.arch == "voxelnet":
+        pr = tuple(config.model.point_range)
+        if config.model.grid != "cartesian":
+            out.append("model.grid: VoxelNet voxelises on a Cartesian grid; set model.grid='cartesian' and "
+                       "model.voxel_size=(x, y, z), e.g. (0.1, 0.1, 0.2)")
+        if len(pr) != 6 or not all(_number(v, False) for v in pr) or not all(a < b for a, b in zip(pr[:3], pr[3:])):
+            out.append(f"model.point_range: {pr} must be (x0, y0, z0, x1, y1, z1) with x0 < x1, y0 < y1, z0 < z1")
     fr = tuple(config.panoptic.fractions)
     if not fr or not all(_number(f, False) and 0 < f <= 100 for f in fr):
         out.append(f"panoptic.fractions: {fr} must be percentages in (0, 100]")
@@ -180,12 +199,11 @@ def check_capacities(config, root) -> None:
     import numpy as np
 
     from .prepared.cache import PreparedSource, load_json
-    from .sparse.batch import build_batch
     from .sparse.kernel_map import CapacityError
     from .train.augment import crop_indices
+    from .train.scans import voxelise
 
     mc, pc, fc, prc = config.model, config.pretrain, config.finetune, config.probe
-    kw = dict(levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size))
     rng = np.random.default_rng(0)
 
     def largest(src):
@@ -196,7 +214,7 @@ def check_capacities(config, root) -> None:
         keep = crop_indices(points, int(cap), rng, mode)
         p = points if keep is None else points[keep]
         try:
-            build_batch([p] * copies, buckets=tuple(buckets), keys=keys, **kw)
+            voxelise([p] * copies, mc, buckets, keys=keys)
         except CapacityError as e:
             raise CapacityError(f"{stage}: {e}") from None
 
@@ -218,3 +236,7 @@ def check_capacities(config, root) -> None:
         if config.job in ("finetune", "panoptic"):
             check(f"fine-tuning on {key}", big, fc.max_points_per_scan, fc.crop, int(fc.batch_size), mc.buckets,
                   "model.buckets or finetune.max_points_per_scan")
+        if config.job == "detection":  # whole scans: a crop would cut boxes
+            check(f"detection training on {key}", big, 0, fc.crop, int(fc.batch_size), mc.buckets, "model.buckets")
+            val = largest(PreparedSource(root, "val", s.name))
+            check(f"detection on {key} (val)", val, 0, fc.crop, 1, mc.probe_buckets, "model.probe_buckets")

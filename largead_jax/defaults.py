@@ -63,6 +63,16 @@ def base_config() -> mlc.ConfigDict:
     # view) of one predicted class are one instance; label fractions to fine-tune at; the
     # minimum segment size of the panoptic scores (semantic-kitti-api's 30 for real scans)
     c.panoptic = mlc.ConfigDict(dict(offset_weight=1.0, cluster_cell=0.3, fractions=(1.0, 5.0), min_points=30))
+    # 3D detection (job "detection", model.arch="voxelnet"): CenterPoint's class groups (by name,
+    # its six on nuScenes), target radius rules, loss weights (nuScenes' code weights: velocity
+    # at 0.2, the localisation term at 0.25) and the decoding
+    c.detection = mlc.ConfigDict(dict(
+        fractions=(5.0, 10.0, 20.0), neck=(64, 128),
+        groups=(("car",), ("truck", "construction_vehicle"), ("bus", "trailer"), ("barrier",),
+                ("motorcycle", "bicycle"), ("pedestrian", "traffic_cone")),
+        max_objects=128, min_radius=2, gaussian_overlap=0.1,
+        code_weights=(1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2), loc_weight=0.25,
+        max_boxes=100, score_threshold=0.1))
     # corrupted benchmark: Robo3D's seed; CE baseline "random_init" (embedded data) or
     # "minkunet18_nuscenes_c" (the published row, for real nuScenes); max_frames 0 = every val scan
     c.robustness = mlc.ConfigDict(dict(seed=1205, baseline="random_init", max_frames=0))
@@ -78,6 +88,8 @@ def base_config() -> mlc.ConfigDict:
 
     c.model = mlc.ConfigDict(dict(arch="minkunet34", width=1.0, embed_dim=64, in_features=("intensity",),
                                   grid="cylindrical", voxel_size=(0.1, 1.0, 0.1), levels=5,
+                                  # arch="voxelnet" only: the bounded grid (x0, y0, z0, x1, y1, z1), m
+                                  point_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
                                   # level-0 voxel capacities a batch may take: one compile each
                                   buckets=(16384, 32768, 65536, 131072),
                                   probe_buckets=(8192, 16384, 32768, 65536, 131072),

@@ -10,7 +10,7 @@ Stages, each skipped when its output is already there (so a re-run resumes):
    DIR/metrics.jsonl), resuming from the latest checkpoint;
 4. probe: linear probing of the pretrained backbone and of a random-initialised one on the
    embedded validation scenes (DIR/eval.json), both mIoU printed.
-Other jobs (config.job): linear_probe, finetune, robustness, panoptic on a pretrained backbone; prepare
+Other jobs (config.job): linear_probe, finetune, robustness, panoptic, detection on a pretrained backbone; prepare
 alone (`--shard i/n` takes every n-th item, for a job array over a real dataset).
 The config is validated before anything runs, and the workdir is locked while the job runs.
 This module is the only one that draws: DIR/pictures holds a frame of each source with its
@@ -81,6 +81,11 @@ def _run(config, workdir: Path, shard) -> dict:
 
         out["eval"], first_scan = panoptic(config, root, backbones, workdir)
         instance_pictures(config, root, first_scan, workdir / "pictures")
+    elif config.job == "detection":
+        from .downstream.detection import detection
+
+        out["eval"], first_scan = detection(config, root, backbones, workdir)
+        detection_pictures(config, root, first_scan, workdir / "pictures")
     else:
         from .downstream.jobs import downstream
 
@@ -198,6 +203,17 @@ def instance_pictures(config, root, first_scan: dict, out_dir) -> None:
     f = PreparedSource(root, "val", probe_source(config).name)[0]
     for name, (_, inst) in first_scan.items():
         instance_bev(f, inst, Path(out_dir) / f"panoptic_{name}.png")
+
+
+def detection_pictures(config, root, first_scan: dict, out_dir) -> None:
+    """The first val scan in BEV with its ground-truth boxes (blue) and each model's (red), as the
+    paper's qualitative figure."""
+    from .downstream.target import probe_source
+    from .viz.prediction import detection_bev
+
+    f = PreparedSource(root, "val", probe_source(config).name)[0]
+    for name, (boxes, _) in first_scan.items():
+        detection_bev(f, boxes, Path(out_dir) / f"detection_{name}.png")
 
 
 def enable_compilation_cache():

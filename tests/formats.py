@@ -37,6 +37,45 @@ def _map(lut: dict, labels):
     return np.vectorize(lut.get)(labels)
 
 
+# category.json names in the order of their lidarseg "index" (the devkit's v1.0 taxonomy)
+NUSC_CATEGORIES = ("noise", "animal", "human.pedestrian.adult", "human.pedestrian.child",
+                   "human.pedestrian.construction_worker", "human.pedestrian.personal_mobility",
+                   "human.pedestrian.police_officer", "human.pedestrian.stroller", "human.pedestrian.wheelchair",
+                   "movable_object.barrier", "movable_object.debris", "movable_object.pushable_pullable",
+                   "movable_object.trafficcone", "static_object.bicycle_rack", "vehicle.bicycle", "vehicle.bus.bendy",
+                   "vehicle.bus.rigid", "vehicle.car", "vehicle.construction", "vehicle.emergency.ambulance",
+                   "vehicle.emergency.police", "vehicle.motorcycle", "vehicle.trailer", "vehicle.truck",
+                   "flat.driveable_surface", "flat.other", "flat.sidewalk", "flat.terrain", "static.manmade",
+                   "static.other", "static.vegetation", "vehicle.ego")
+
+
+def _annotate(T, last_ann, scene, sample_tok, f, b):
+    """One sample_annotation (global box pose, size w l h, instance chain) for box b of frame f."""
+    bx = f.boxes
+    key = (scene, int(bx.instance[b]))
+    if key not in last_ann:
+        cat = next(c["token"] for c in T["category"] if c["index"] == TO_NUSC_RAW[int(bx.cls[b])])
+        T["instance"].append({"token": _tok(), "category_token": cat, "nbr_annotations": 0,
+                              "first_annotation_token": "", "last_annotation_token": ""})
+        last_ann[key] = {"instance_token": T["instance"][-1]["token"], "token": ""}
+    c, s = np.cos(bx.yaw[b]), np.sin(bx.yaw[b])
+    box = np.eye(4)
+    box[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    box[:3, 3] = bx.center[b]
+    prev = last_ann[key]
+    rec = {"token": _tok(), "sample_token": sample_tok, "instance_token": prev["instance_token"],
+           "visibility_token": "4", "attribute_tokens": [], **_pose_rec(f.pose @ box), "size": bx.size[b].tolist(),
+           "prev": prev["token"], "next": "", "num_lidar_pts": int((f.instances == bx.instance[b]).sum()),
+           "num_radar_pts": 0}
+    if prev["token"]:
+        prev["next"] = rec["token"]
+    inst = next(i for i in T["instance"] if i["token"] == rec["instance_token"])
+    inst["first_annotation_token"] = inst["first_annotation_token"] or rec["token"]
+    inst["last_annotation_token"], inst["nbr_annotations"] = rec["token"], inst["nbr_annotations"] + 1
+    T["sample_annotation"].append(rec)
+    last_ann[key] = rec
+
+
 def write_nuscenes(root, scenes: dict, version="v1.0-mini", camera_motion=0.3) -> dict:
     """scenes: scene name -> list of Frames (6 cameras each, SLidR order). Returns the tokens.
     The camera's ego pose differs from the lidar's by `camera_motion` m (a moving car), so the
@@ -60,18 +99,19 @@ def write_nuscenes(root, scenes: dict, version="v1.0-mini", camera_motion=0.3) -
     T["log"].append({"token": log, "logfile": "n015-fixture", "vehicle": "n015", "date_captured": "2018-07-24",
                      "location": "singapore-onenorth"})
     T["map"].append({"token": _tok(), "log_tokens": [log], "category": "semantic_prior", "filename": "maps/fixture.png"})
-    T["category"] = [{"token": _tok(), "name": f"raw.{i}", "description": "", "index": i} for i in range(32)]
+    T["category"] = [{"token": _tok(), "name": name, "description": "", "index": i} for i, name in enumerate(NUSC_CATEGORIES)]
+    last_ann = {}  # (scene, instance id) -> the instance's latest sample_annotation record
     lidar_cs = transform(NUSC_LIDAR_T, NUSC_LIDAR_Q)
     lidar_cs_tok = _tok()
     T["calibrated_sensor"].append({"token": lidar_cs_tok, "sensor_token": sensor("LIDAR_TOP", "lidar"),
                                    "translation": NUSC_LIDAR_T, "rotation": NUSC_LIDAR_Q, "camera_intrinsic": []})
     tokens = {}
-    for sname, frames in scenes.items():
+    for n_scene, (sname, frames) in enumerate(scenes.items()):
         stoks = [_tok() for _ in frames]
         T["scene"].append({"token": _tok(), "name": sname, "description": "fixture", "log_token": log,
                            "nbr_samples": len(frames), "first_sample_token": stoks[0], "last_sample_token": stoks[-1]})
         for k, f in enumerate(frames):
-            ts = int(1_532_402_927_000_000 + 500_000 * (k + 100 * len(tokens)))
+            ts = int(1_532_402_927_000_000 + 500_000 * (k + 100 * n_scene))
             T["sample"].append({"token": stoks[k], "timestamp": ts, "scene_token": T["scene"][-1]["token"],
                                 "prev": stoks[k - 1] if k else "", "next": stoks[k + 1] if k + 1 < len(frames) else ""})
             ego_l = f.pose @ np.linalg.inv(lidar_cs)
@@ -96,6 +136,8 @@ def write_nuscenes(root, scenes: dict, version="v1.0-mini", camera_motion=0.3) -
             np.savez_compressed(root / pan, data=(raw * 1000 + inst).astype(np.uint16))
             T["panoptic"].append({"token": sd, "sample_data_token": sd, "filename": pan})
             tokens[(sname, k)] = sd
+            for b in range(len(f.boxes) if f.boxes is not None else 0):
+                _annotate(T, last_ann, sname, stoks[k], f, b)
             move = transform([camera_motion, 0.05, 0.0], [1, 0, 0, 0])
             ego_c = ego_l @ move
             for cam in f.cameras:

@@ -1,4 +1,4 @@
-"""The ablation notebook runs end to end in its smoke setting (CI executes it here), its rows
+"""The ablation notebook runs end to end in its smoke setting (`-m slow`), its rows
 switch what they name (configs/ablation.py), and its table / summary helpers do what they say."""
 import importlib.util
 import json
@@ -6,6 +6,8 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+
+import pytest
 
 from largead_jax import ablation
 
@@ -32,6 +34,8 @@ def test_summary_table_and_paired_interval_by_hand():
     assert cells["a"]["lp_N"]["diff"] is None and cells["f"]["lp_N"]["diff"]["mean"] == 1.5
     t = ablation.format_table(cells, ["lp_N", "ft_N"], {"a": "(a) SLIC"}, "(a) SLIC").splitlines()
     assert t[2].startswith("| (a) SLIC | 11.00 ± 1.41 (n=2) |") and "Δ +1.50" in t[3]
+    one = ablation.table_cells({"a": {"lp_N": {0: 10.0}}}, "a")
+    assert ablation.format_table(one, ["lp_N"], {}).splitlines()[2] == "| a | 10.00 (n=1) |"
 
 
 def test_rows_switch_what_they_name_and_share_the_protocol():
@@ -57,6 +61,7 @@ def test_rows_switch_what_they_name_and_share_the_protocol():
     assert ablation.run_key(cfg.get_config("setting=full,table=sources,row=N,seed=3")) == ablation.run_key(f)
 
 
+@pytest.mark.slow
 def test_notebook_runs_in_its_smoke_setting(tmp_path):
     env = dict(os.environ, ABLATION_SETTING="smoke", ABLATION_RESULTS=str(tmp_path / "results"),
                ABLATION_SCRATCH=str(tmp_path / "scratch"), LARGEAD_JAX_CACHE=str(tmp_path / "xla"))

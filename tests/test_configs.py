@@ -14,7 +14,7 @@ def _load(name):
 
 
 @pytest.mark.parametrize("name", ["multisource", "nuscenes_like", "kitti_like", "waymo_like", "linear_probe",
-                                  "finetune", "robustness", "ablation", "panoptic"])
+                                  "finetune", "robustness", "ablation", "panoptic", "detection"])
 def test_configs_build_with_and_without_smoke(name):
     mod = _load(name)
     full, smoke = (mod.get_config("setting=full"), mod.get_config()) if name == "ablation" else \
@@ -38,16 +38,31 @@ def test_multisource_has_the_three_profiles_and_every_term_on():
 
 
 @pytest.mark.parametrize("name,job", [("linear_probe", "linear_probe"), ("finetune", "finetune"),
-                                      ("robustness", "robustness")])
+                                      ("robustness", "robustness"), ("detection", "detection")])
 def test_downstream_configs_name_their_job(name, job):
     c = _load(name).get_config()
     assert c.job == job and c.downstream.checkpoint == "" and c.downstream.label_fraction == 100.0
 
 
+def test_detection_needs_a_voxelnet_on_a_cartesian_grid():
+    from largead_jax.config_check import ConfigError, validate
+
+    c = _load("detection").get_config()
+    assert c.model.arch == "voxelnet" and c.model.width == 1.0   # full width: the backbone exports to OpenPCDet
+    validate(c)
+    c.model.arch, c.model.grid = "minkunet18", "cylindrical"
+    with pytest.raises(ConfigError, match="detection runs CenterPoint on a VoxelNet"):
+        validate(c)
+    c.model.arch = "voxelnet"
+    c.model.point_range = (0.0, 0.0, 0.0, -1.0, 1.0, 1.0)
+    with pytest.raises(ConfigError, match="(?s)model.grid: VoxelNet.*model.point_range"):
+        validate(c)
+
+
 def test_unknown_job_is_refused(tmp_path):
     from largead_jax.main import JOBS, run
 
-    assert set(JOBS) == {"prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic"}
+    assert set(JOBS) == {"prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic", "detection"}
     c = _load("multisource").get_config("smoke")
     c.job = "segment_everything"
     with pytest.raises(ValueError, match="job: 'segment_everything'"):

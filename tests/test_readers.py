@@ -69,6 +69,51 @@ def test_nuscenes_reads_back_the_frame(nusc_root, synth):
     assert len(names) == 17 and names[4] == "car" and 4 in vehicles
 
 
+def test_nuscenes_boxes_come_back_in_the_lidar_frame(nusc_root, synth, tmp_path):
+    split = str(nusc_root / "splits.json")
+    src = load_source("nuscenes", nusc_root, "train", split_file=split, cameras=False, boxes=True)
+    want = synth["nuscenes_like"]
+    glob = [{int(i): f.pose[:3, :3] @ c + f.pose[:3, 3] for i, c in zip(f.boxes.instance, f.boxes.center)} for f in want]
+    for k, w in enumerate(want):
+        got = src[k].boxes
+        assert len(got) == len(w.boxes) > 0
+        np.testing.assert_allclose(got.center, w.boxes.center, atol=1e-6)
+        np.testing.assert_allclose(got.size, w.boxes.size, atol=1e-9)
+        np.testing.assert_allclose(np.cos(got.yaw - w.boxes.yaw), 1.0, atol=1e-9)
+        np.testing.assert_array_equal(got.cls, nuscenes.LUT[np.vectorize(TO_NUSC_RAW.get)(w.boxes.cls)])
+        assert set(got.cls.tolist()) <= set(nuscenes.THING_CLASSES)
+        for b, inst in enumerate(w.boxes.instance):
+            # two key frames 0.5 s apart: the devkit's velocity is the global displacement / 0.5 s,
+            # in the LiDAR axes; an instance seen once has none
+            if int(inst) in glob[0] and int(inst) in glob[1]:
+                v = np.linalg.inv(w.pose[:3, :3]) @ ((glob[1][int(inst)] - glob[0][int(inst)]) / 0.5)
+                np.testing.assert_allclose(got.velocity[b], v[:2], atol=1e-6)
+            else:
+                assert np.isnan(got.velocity[b]).all()
+    root = tmp_path / "n"
+    import shutil
+
+    shutil.copytree(nusc_root, root)
+    tdir = root / "v1.0-mini"
+    ann = json.loads((tdir / "sample_annotation.json").read_text())
+    first = [a for a in ann if a["sample_token"] == ann[0]["sample_token"]]
+    ann[0]["num_lidar_pts"] = 0                                             # no LiDAR points: dropped
+    cats = json.loads((tdir / "category.json").read_text())
+    inst = json.loads((tdir / "instance.json").read_text())
+    noise = next(c["token"] for c in cats if c["name"] == "animal")
+    other = next(i for i in inst if i["token"] == first[1]["instance_token"])
+    other["category_token"] = noise                                         # no detection class: dropped
+    (tdir / "instance.json").write_text(json.dumps(inst))
+    (tdir / "sample_annotation.json").write_text(json.dumps(ann))
+    src = load_source("nuscenes", root, "train", split_file=split, cameras=False, boxes=True)
+    assert len(src[0].boxes) == len(want[0].boxes) - 2
+    next(a for a in ann if a["prev"])["size"] = [1.0, -2.0, 1.5]            # frame 1 of scene-0001
+    (tdir / "sample_annotation.json").write_text(json.dumps(ann))
+    src = load_source("nuscenes", root, "train", split_file=split, cameras=False, boxes=True)
+    with pytest.raises(ReaderError, match=r"sample_annotation.json: annotation .* has size \[1.0, -2.0, 1.5\]"):
+        src[1]
+
+
 def test_nuscenes_bad_inputs(nusc_root, tmp_path):
     import shutil
 

@@ -113,7 +113,7 @@ def test_resnet50_converter_equals_torchvision(tmp_path):
     assert (channels, stride) == (1024, 16)
 
 
-@pytest.mark.parametrize("arch", ["vits14", "vitb14", "vitl14"])
+@pytest.mark.parametrize("arch", ["vits14", "vitb14", pytest.param("vitl14", marks=pytest.mark.slow)])
 def test_dinov2_converter_equals_official_model(arch, tmp_path):
     pytest.importorskip("dinov2")
     from dinov2.models import vision_transformer as dv

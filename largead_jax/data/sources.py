@@ -8,7 +8,7 @@ def load_source(name: str, root=None, split: str = "train", **options):
     """A sequence (len, indexing) of `Frame`s.
 
     name: "synthetic:<profile>" (nuscenes_like | kitti_like | waymo_like; needs no root),
-        "nuscenes" (options: version, split_file, cameras, lidarseg),
+        "nuscenes" (options: version, split_file, cameras, lidarseg, panoptic, boxes),
         one of KITTI_FORMAT (options: label_map, sequences, cameras),
         "waymo" (Open Dataset v2 parquet; options: cameras; needs pyarrow).
     options: passed to the source (synthetic: num_scenes, frames_per_scene, seed, cameras).

@@ -8,21 +8,21 @@ import functools
 import jax
 import numpy as np
 
-from ..models.minkunet import MinkUNet
+from ..models.backbones import build_backbone
 from ..prepared.cache import PreparedSource
 from ..train.scans import collate
 from .target import probe_source
 
 
 @functools.partial(jax.jit, static_argnames="model")
-def init_variables(key, point_feats, sparse, model):
-    return model.init(key, point_feats, sparse, train=True)
+def init_variables(key, *inputs, model):
+    return model.init(key, *inputs, train=True)
 
 
 @functools.partial(jax.jit, static_argnames="model")
-def apply_eval(variables, point_feats, sparse, model):
-    """model(point_feats, sparse, train=False): frozen batch-norm statistics."""
-    return model.apply(variables, point_feats, sparse, train=False)
+def apply_eval(variables, *inputs, model):
+    """model(*inputs, train=False) (point_feats, sparse, ...): frozen batch-norm statistics."""
+    return model.apply(variables, *inputs, train=False)
 
 
 def scan_batch(model_cfg, points, feats):
@@ -30,8 +30,8 @@ def scan_batch(model_cfg, points, feats):
     return collate([points], [feats], model_cfg, model_cfg.probe_buckets)[1]
 
 
-def backbone(config) -> MinkUNet:
-    return MinkUNet(config.model.arch, float(config.model.width), compute_dtype=str(config.model.compute_dtype))
+def backbone(config):
+    return build_backbone(config.model.arch, float(config.model.width), compute_dtype=str(config.model.compute_dtype))
 
 
 def backbone_features(config, variables, points, feats) -> np.ndarray:

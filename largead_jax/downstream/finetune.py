@@ -72,6 +72,10 @@ class SegLoader:
             b = b.replace(centre_offset=off)
         return b
 
+    @staticmethod
+    def model_inputs(b) -> tuple:
+        return b.point_feats, b.sparse
+
 
 def centre_offsets(points, instances) -> np.ndarray:
     """(N, 2): centre (mean x, y of the instance's points) minus the point, 0 where instance 0."""
@@ -152,30 +156,41 @@ def finetune(config, source: PreparedSource, indices, stats, backbone, num_class
              progress: bool = True, stop_after: int | None = None, panoptic: bool = False):
     """Fine-tune `backbone` = (params, batch_stats) or None (random init); returns (model, variables).
     panoptic: the panoptic model (semantic head + offset branch) on instance-labelled scans."""
-    fc = config.finetune
     spec = FinetuneSpec.from_config(config, num_classes, panoptic)
     loader = SegLoader(config, source, indices, stats, panoptic)
+    parts = {**finetune_config(config, backbone, indices), "source": source.source, "num_classes": int(num_classes),
+             "panoptic": spec.offset_weight}
+    variables = train_downstream(config, spec.model, spec.optimizer(), functools.partial(finetune_step, spec=spec),
+                                 loader, backbone, workdir, name, parts, progress, stop_after)
+    return spec.model, variables
+
+
+def train_downstream(config, model, optimizer, step_fn, loader, backbone, workdir, name: str, parts: dict,
+                     progress: bool = True, stop_after: int | None = None) -> dict:
+    """The resumable training loop of every downstream job: `model` initialised on the loader's
+    first batch, the pretrained backbone (params, batch_stats) put in, `step_fn(state, batch) ->
+    (state, loss)` for finetune.steps steps, checkpoints every finetune.checkpoint_every under
+    WORKDIR/finetune/<name>, fingerprinted by `parts`. Returns the trained variables."""
+    fc = config.finetune
     first = loader.batch(0)
-    v = init_variables(jax.random.key(int(config.seed)), first.point_feats, first.sparse, model=spec.model)
+    v = init_variables(jax.random.key(int(config.seed)), *loader.model_inputs(first), model=model)
     params, bstats = v["params"], v["batch_stats"]
     if backbone is not None:  # pretrained weights in, a fresh head on top
         params = dict(params, backbone=jax.tree_util.tree_map(jnp.asarray, backbone[0]))
         bstats = dict(bstats, backbone=jax.tree_util.tree_map(jnp.asarray, backbone[1]))
-    state = {"params": params, "batch_stats": bstats, "opt_state": spec.optimizer().init(params),
+    state = {"params": params, "batch_stats": bstats, "opt_state": optimizer.init(params),
              "step": jnp.zeros((), jnp.int32)}
     out = Path(workdir) / "finetune" / name
     out.mkdir(parents=True, exist_ok=True)
     metrics = out / "metrics.jsonl"
     total = int(fc.steps)
-    parts = {**finetune_config(config, backbone, indices), "source": source.source, "num_classes": int(num_classes),
-             "panoptic": spec.offset_weight}
     with Checkpointer(out / "checkpoints", int(fc.checkpoint_every), 1) as ck:
         state, _, start = ck.resume(state, metrics, parts, bool(config.restart))
         end = total if stop_after is None else min(total, start + int(stop_after))
         bar = progress_bar(total=total, initial=start, desc=f"finetune ({name})", unit="step", enabled=progress)
         with MetricLog(metrics, out / "tensorboard") as mlog:
             for s in range(start, end):
-                state, loss = finetune_step(state, loader.batch(s), spec=spec)
+                state, loss = step_fn(state, loader.batch(s))
                 if not np.isfinite(float(loss)):
                     raise FloatingPointError(f"fine-tuning ({name}) step {s + 1}: loss {float(loss)}; stopped, nothing "
                                              "of this step was saved (lower finetune.lr)")
@@ -186,7 +201,7 @@ def finetune(config, source: PreparedSource, indices, stats, backbone, num_class
                 if (s + 1) % int(fc.checkpoint_every) == 0 or s + 1 == total:
                     ck.save(s + 1, state, {"step": s + 1, "fingerprint": fingerprint(parts), "config": parts}, force=True)
         bar.close()
-    return spec.model, {"params": state["params"], "batch_stats": state["batch_stats"]}
+    return {"params": state["params"], "batch_stats": state["batch_stats"]}
 
 
 class SegPredictor:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import flax.linen as nn
 
-from .minkunet import MinkUNet
+from .backbones import build_backbone
 
 
 class PanopticNet(nn.Module):
@@ -18,7 +18,7 @@ class PanopticNet(nn.Module):
     @nn.compact
     def __call__(self, point_feats, sp, train: bool):
         """(class logits (P, C), centre offsets (P, 2))."""
-        f = MinkUNet(self.arch, self.width, compute_dtype=self.compute_dtype, name="backbone")(point_feats, sp, train)
+        f = build_backbone(self.arch, self.width, compute_dtype=self.compute_dtype)(point_feats, sp, train)
         logits = nn.Dense(self.num_classes, name="head")(f)
         h = nn.relu(nn.Dense(f.shape[-1], name="offset_hidden")(f))
         return logits, nn.Dense(2, name="offset")(h)

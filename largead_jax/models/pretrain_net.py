@@ -10,7 +10,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from .minkunet import MinkUNet
+from .backbones import build_backbone
 
 
 def l2_normalize(x, eps=1e-6):
@@ -29,7 +29,7 @@ class PretrainNet(nn.Module):
     @nn.compact
     def __call__(self, point_feats, sp, teacher_feats, image_hw, train: bool):
         """(point embeddings (P, D), pixel embeddings (N, H, W, D)), both unit length."""
-        f = MinkUNet(self.arch, self.width, self.bn_axes, self.compute_dtype, name="backbone")(point_feats, sp, train)
+        f = build_backbone(self.arch, self.width, self.bn_axes, self.compute_dtype)(point_feats, sp, train)
         points = l2_normalize(nn.Dense(self.embed_dim, name="point_head")(f))
         t = nn.Dense(self.embed_dim, name="image_head")(teacher_feats)     # 1x1 conv
         n = t.shape[0]

@@ -3,7 +3,7 @@ from __future__ import annotations
 
 import flax.linen as nn
 
-from .minkunet import MinkUNet
+from .backbones import build_backbone
 
 
 class Segmenter(nn.Module):
@@ -14,5 +14,5 @@ class Segmenter(nn.Module):
 
     @nn.compact
     def __call__(self, point_feats, sp, train: bool):
-        f = MinkUNet(self.arch, self.width, compute_dtype=self.compute_dtype, name="backbone")(point_feats, sp, train)
+        f = build_backbone(self.arch, self.width, compute_dtype=self.compute_dtype)(point_feats, sp, train)
         return nn.Dense(self.num_classes, name="head")(f)

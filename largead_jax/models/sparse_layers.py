@@ -25,13 +25,17 @@ class SparseConv(nn.Module):
     features: int
     kernel_volume: int = 27
     compute_dtype: str = "float32"
+    use_bias: bool = False  # spconv's bias=True convs (OpenPCDet's residual blocks)
 
     @nn.compact
     def __call__(self, x, m, num_out: int, transposed: bool = False, centre_mask=None):
         cin = x.shape[-1]
         std = math.sqrt(2.0 / (self.kernel_volume * cin))  # He init over the true fan-in
         w = self.param("kernel", lambda k, s: std * jax.random.normal(k, s), (self.kernel_volume, cin, self.features))
-        return conv(x, w.astype(x.dtype), m, num_out, transposed, centre_mask, compute_dtype=self.compute_dtype)
+        y = conv(x, w.astype(x.dtype), m, num_out, transposed, centre_mask, compute_dtype=self.compute_dtype)
+        if self.use_bias:
+            y = y + self.param("bias", nn.initializers.zeros, (self.features,)).astype(y.dtype)
+        return y
 
 
 class MaskedBatchNorm(nn.Module):

@@ -90,7 +90,10 @@ class SparseInput:
     point_batch: Any   # (P,) int32 scan index of each point, -1 for padding
     voxel_mask: tuple  # per level l: (V_l,) bool real voxels
     sub: tuple         # per level l: ConvMap of the 3x3x3 submanifold conv (centre offset done densely)
-    down: tuple        # per transition l -> l+1: ConvMap of the kernel-2 stride-2 conv (reversed: transposed)
+    down: tuple        # per transition l -> l+1: ConvMap of the strided conv (kernel 2 stride 2 for the
+                       # MinkUNet; VoxelNet's kernel-3 maps, grid_batch.py), reversed: the transposed conv
+    parents: tuple = ()  # VoxelNet only: per transition l -> l+1, (V_l,) int32 row of each voxel's coarse
+                         # voxel (the centre-most tap), V_{l+1} for none: per-point features from every stage
 
 
 @jax.tree_util.register_dataclass
@@ -114,6 +117,13 @@ class Batch:
     point_pix: Any = None       # (P,) int32 flat index of each point's pixel in (S * C * H * W), -1 = unmatched
     ppkt_sample: Any = None     # (S * K,) int32 matched points of PPKT's point-to-pixel loss, -1 = none
     source: Any = None          # (S,) int32 source index of each scan
+    # detection (CenterPoint on a VoxelNet grid batch; downstream/detection_targets.py), B scans, M boxes
+    bev_cell: Any = None        # (V_4,) int32 flat (B, D, Y, X) cell of each level-4 voxel, -1 = padding
+    det_heatmap: Any = None     # (B, Y, X, K) float32 Gaussian peaks of the K classes (group order)
+    det_index: Any = None       # (B, M) int32 flat Y * X centre cell of each box
+    det_group: Any = None       # (B, M) int32 class group of each box
+    det_mask: Any = None        # (B, M) float32 1 on real boxes
+    det_target: Any = None      # (B, M, 10) float32 offset x y, z, log l w h, cos sin yaw, vx vy
 
     def replace(self, **fields) -> "Batch":
         return dataclasses.replace(self, **fields)
@@ -143,11 +153,13 @@ class SparseBatch:
     point_batch: np.ndarray   # (P,) int32 scan index, -1 for padding
     num_points: list          # real points per scan
     num_voxels: list          # real voxels per level
+    parents: list = dataclasses.field(default_factory=list)  # VoxelNet grids only (SparseInput.parents)
+    outside: int = 0          # points outside a bounded grid's range (no voxel; grid_batch.py)
 
     def arrays(self) -> SparseInput:
         cm = lambda km: ConvMap(km.in_idx, km.out_idx, km.offset, km.table, km.table_t)  # noqa: E731
         return SparseInput(self.point_voxel, self.point_mask, self.point_batch, tuple(self.voxel_mask),
-                           tuple(cm(k) for k in self.sub), tuple(cm(k) for k in self.down))
+                           tuple(cm(k) for k in self.sub), tuple(cm(k) for k in self.down), tuple(self.parents))
 
 
 def _over(cap: Capacity, npts, nvox, sub_counts, down_counts) -> str | None:
@@ -158,7 +170,7 @@ def _over(cap: Capacity, npts, nvox, sub_counts, down_counts) -> str | None:
         if n > v:
             return f"level {l} has {n} voxels, its capacity is {v}"
     for kind, counts_l, block, blocks in (("3x3x3", sub_counts, cap.sub_block, cap.sub_blocks),
-                                          ("stride-2", down_counts, cap.down_block, cap.down_blocks)):
+                                          ("strided", down_counts, cap.down_block, cap.down_blocks)):
         for l, counts in enumerate(counts_l):
             need = int((-(-counts // block[l])).sum())
             if need > blocks[l]:
@@ -199,8 +211,19 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
         coarse, pairs = downsample(coords[-1])
         downs.append(pairs)
         coords.append(coarse)
+    return assemble(point_sets, p2v, pb, coords, downs, (8,) * (levels - 1),
+                    lambda bucket: Capacity.for_bucket(bucket, levels, max_block), buckets, min_points, keys)
+
+
+def assemble(point_sets, p2v, pb, coords, downs, down_offsets: tuple, capacity_for, buckets, min_points, keys,
+             parents=(), outside: int = 0) -> SparseBatch:
+    """The padded SparseBatch of voxelised scans: coords per level, the strided maps' pairs
+    `downs[l]` (in, out, offset < down_offsets[l]) and a 3x3x3 submanifold map on each of the
+    first len(capacity.sub_block) levels, in the smallest bucket whose `capacity_for(bucket)`
+    holds them all."""
     subs, full = [], []
-    for c in coords:  # the blocked maps leave the centre offset to a dense matmul (see submanifold_map)
+    for c in coords[: len(capacity_for(buckets[0]).sub_block)]:
+        # the blocked maps leave the centre offset to a dense matmul (see submanifold_map)
         i, o, k = submanifold_pairs(c)
         keep = k != CENTRE
         subs.append((i[keep], o[keep], k[keep]))
@@ -208,10 +231,10 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
     npts = int(sum(len(p) for p in point_sets))
     nvox = [len(c) for c in coords]
     sub_counts = [np.bincount(k, minlength=27) for (_, _, k) in subs]
-    down_counts = [np.bincount(k, minlength=8) for (_, _, k) in downs]
+    down_counts = [np.bincount(k, minlength=n) for (_, _, k), n in zip(downs, down_offsets)]
     cap, why = None, None
     for bucket in buckets:
-        c = Capacity.for_bucket(bucket, levels, max_block)
+        c = capacity_for(bucket)
         why = _over(c, npts, nvox, sub_counts, down_counts)
         if why is None:
             cap = c
@@ -226,6 +249,7 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
         raise CapacityError(f"{want} points exceed the point capacity {POINT_TIERS[-1] * cap.bucket} of bucket "
                             f"{cap.bucket} ({keys})")
     cap = dataclasses.replace(cap, points=tiers[0])
+    levels = len(coords)
     out_coords, masks, sub_maps, down_maps = [], [], [], []
     for l in range(levels):
         v = cap.voxels[l]
@@ -233,22 +257,28 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
         pad[: nvox[l]] = coords[l]
         out_coords.append(pad)
         masks.append(np.arange(v) < nvox[l])
-        i, o, k = subs[l]
+    for l, ((i, o, k), fl) in enumerate(zip(subs, full)):
+        v = cap.voxels[l]
         km = blocks_from_pairs(i, o, k, 27, cap.sub_block[l], v, v, cap.sub_blocks[l])
-        km.table = neighbour_table(*full[l], 27, v, v)
+        km.table = neighbour_table(*fl, 27, v, v)
         sub_maps.append(km)
-    for l in range(levels - 1):
-        i, o, k = downs[l]
+    for l, (i, o, k) in enumerate(downs):
         vi, vo = cap.voxels[l], cap.voxels[l + 1]
-        km = blocks_from_pairs(i, o, k, 8, cap.down_block[l], vi, vo, cap.down_blocks[l])
-        km.table, km.table_t = neighbour_table(i, o, k, 8, vi, vo), neighbour_table(o, i, k, 8, vo, vi)
+        n = down_offsets[l]
+        km = blocks_from_pairs(i, o, k, n, cap.down_block[l], vi, vo, cap.down_blocks[l])
+        km.table, km.table_t = neighbour_table(i, o, k, n, vi, vo), neighbour_table(o, i, k, n, vo, vi)
         down_maps.append(km)
+    padded_parents = []
+    for l, par in enumerate(parents):  # (V_l,) -> padded, padding / none -> the dump row V_{l+1}
+        a = np.full(cap.voxels[l], cap.voxels[l + 1], np.int32)
+        a[: len(par)] = np.where(par < 0, cap.voxels[l + 1], par)
+        padded_parents.append(a)
     pv = np.full(cap.points, cap.voxels[0], np.int32)
     pv[:npts] = np.concatenate(p2v)
     pbatch = np.full(cap.points, -1, np.int32)
     pbatch[:npts] = np.concatenate(pb)
     return SparseBatch(cap, out_coords, masks, sub_maps, down_maps, pv, np.arange(cap.points) < npts, pbatch,
-                       [len(p) for p in point_sets], nvox)
+                       [len(p) for p in point_sets], nvox, padded_parents, outside)
 
 
 __all__ = ["Batch", "Capacity", "ConvMap", "SparseBatch", "SparseInput", "build_batch", "CapacityError", "KernelMap",

@@ -131,3 +131,29 @@ def strided_map(coords4, block: int, num_blocks=None, n_in=None, n_out=None):
     m = blocks_from_pairs(i, o, k, 8, block, len(coords4) if n_in is None else n_in,
                           len(coarse) if n_out is None else n_out, num_blocks)
     return coarse, m
+
+
+def conv_pairs(coords4, kernel, stride, padding, out_shape):
+    """A general (non-submanifold) sparse conv in spconv's SparseConv3d rule, spatial axes as the
+    coordinates' columns 1..3: output o reads input p = o * stride - padding + k for kernel index
+    k (cross-correlation, as a dense conv), and every output inside `out_shape` that reads at
+    least one active input is active. Returns (output coords (V', 4) sorted, pairs (in, out, k)
+    with k the row-major index over the kernel's three axes)."""
+    from .voxelize import unpack
+
+    c = np.asarray(coords4, np.int64)
+    kernel, stride, padding = (np.broadcast_to(np.asarray(v, np.int64), (3,)) for v in (kernel, stride, padding))
+    taps = np.array(list(itertools.product(*(range(int(k)) for k in kernel))), np.int64)   # (K, 3)
+    num = c[:, None, 1:] + padding - taps[None]                                            # o * stride
+    o = num // stride
+    ok = ((num % stride) == 0).all(-1) & (o >= 0).all(-1) & (o < np.asarray(out_shape, np.int64)).all(-1)
+    i, k = np.nonzero(ok)
+    oc = np.concatenate([c[i, :1], o[i, k]], axis=1)
+    uniq, inv = np.unique(pack(oc), return_inverse=True)
+    return unpack(uniq), (i, inv.reshape(-1), k)
+
+
+def conv_out_shape(in_shape, kernel, stride, padding):
+    """Spatial size after a strided conv: floor((n + 2 p - k) / s) + 1 per axis (spconv, torch)."""
+    n, k, s, p = (np.broadcast_to(np.asarray(v, np.int64), (3,)) for v in (in_shape, kernel, stride, padding))
+    return tuple(int(v) for v in (n + 2 * p - k) // s + 1)

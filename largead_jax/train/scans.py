@@ -10,16 +10,27 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..sparse.batch import Batch, build_batch, point_features
+from ..sparse.batch import CAPACITY_KEYS, Batch, build_batch, point_features
+from ..sparse.grid_batch import build_grid_batch
+
+
+def voxelise(points: list, model_cfg, buckets, min_points: int = 0, keys: str = CAPACITY_KEYS):
+    """The SparseBatch of the scans for `model_cfg.arch`: the MinkUNet's unbounded grid
+    (model.grid, model.voxel_size, model.levels) or VoxelNet's bounded Cartesian one
+    (model.point_range, model.voxel_size as x, y, z)."""
+    mc = model_cfg
+    if mc.arch == "voxelnet":
+        return build_grid_batch(points, tuple(mc.point_range), tuple(mc.voxel_size), tuple(buckets),
+                                min_points=min_points, keys=keys)
+    return build_batch(points, levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size), buckets=tuple(buckets),
+                       min_points=min_points, keys=keys)
 
 
 def collate(points: list, feats: list, model_cfg, buckets, per_point: dict | None = None, fill: dict | None = None,
             min_points: int = 0) -> tuple:
     """(SparseBatch, Batch) of the scans. per_point: name -> list of (N_b,) int arrays, padded
     with `fill[name]` (default -1) and placed in the Batch field of that name."""
-    mc = model_cfg
-    sb = build_batch(points, levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size), buckets=tuple(buckets),
-                     min_points=min_points)
+    sb = voxelise(points, model_cfg, buckets, min_points)
     return sb, batch_of(sb, feats, per_point, fill)
 
 

@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 
 from ..data.synthetic.classes import PALETTE
-from .draw import bev, id_colours, save_png
+from .draw import bev, draw_boxes, id_colours, save_png
 
 ERROR = (255, 0, 0)
 
@@ -36,4 +36,20 @@ def instance_bev(frame, instances, path) -> Path:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     save_png(path, bev(frame.points, col))
+    return path
+
+
+GT_BLUE, PRED_RED = (70, 130, 255), (255, 60, 60)
+
+
+def detection_bev(frame, boxes, path) -> Path:
+    """BEV of a scan (grey points) with its ground-truth boxes in blue and `boxes` (a detector's,
+    data.frame.Boxes) in red."""
+    if frame.boxes is None:
+        raise ValueError(f"frame {frame.sequence}/{frame.index}: the detection picture needs ground-truth boxes")
+    img = bev(frame.points, np.full((frame.num_points, 3), 150, np.uint8))
+    img = draw_boxes(draw_boxes(img, frame.boxes, GT_BLUE), boxes, PRED_RED)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    save_png(path, img)
     return path

@@ -10,7 +10,8 @@ key frames. Splits by scene: v1.0-mini's are built in; for v1.0-trainval pass `s
 JSON {"train": [scene names], "val": [...]} (e.g. dumped from the devkit's
 create_splits_scenes()). With `panoptic=True` the labels are Panoptic-nuScenes' (panoptic.json,
 `panoptic/<version>/<token>_panoptic.npz`, key "data": label = raw category * 1000 + instance),
-giving semantic classes as lidarseg does and instance ids on the thing classes.
+giving semantic classes as lidarseg does and instance ids on the thing classes. With `boxes=True`
+the frames carry their `sample_annotation` boxes (see `_boxes`).
 
 The tables are checked when the source opens: unique tokens in every table and unique scene
 names, each scene's `next` chain acyclic and inside its scene. File names in the tables must
@@ -24,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ...common.files import load_json
-from ..frame import Camera, Frame
+from ..frame import Boxes, Camera, Frame
 from .common import (ItemSource, ReaderError, apply_lut, check_frame, confined, lookup_table, read_float32, read_image,
                      read_labels, transform)
 
@@ -42,6 +43,15 @@ MINI_SPLITS = {"train": ["scene-0061", "scene-0553", "scene-0655", "scene-0757",
                          "scene-1094", "scene-1100"],
                "val": ["scene-0103", "scene-0916"]}
 TABLES = ("sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "scene")
+BOX_TABLES = ("sample_annotation", "instance", "category")
+# category name -> detection class (the devkit's category_to_detection_name; the 10 names are
+# eval classes 1..10 of CLASS_NAMES); every other category has no detection class
+DETECTION_CLASS = {"movable_object.barrier": 1, "vehicle.bicycle": 2, "vehicle.bus.bendy": 3, "vehicle.bus.rigid": 3,
+                   "vehicle.car": 4, "vehicle.construction": 5, "vehicle.motorcycle": 6,
+                   "human.pedestrian.adult": 7, "human.pedestrian.child": 7, "human.pedestrian.construction_worker": 7,
+                   "human.pedestrian.police_officer": 7, "movable_object.trafficcone": 8, "vehicle.trailer": 9,
+                   "vehicle.truck": 10}
+MAX_VELOCITY_DT = 1.5  # s, the devkit's box_velocity limit (doubled when both neighbours exist)
 
 
 def _load_table(path: Path) -> list:
@@ -65,7 +75,7 @@ def _index(path: Path, rows: list, key: str = "token") -> dict:
 
 class NuScenesSource(ItemSource):
     def __init__(self, root, split: str = "train", version: str = "v1.0-mini", split_file=None, cameras: bool = True,
-                 lidarseg: bool = True, panoptic: bool = False):
+                 lidarseg: bool = True, panoptic: bool = False, boxes: bool = False):
         self.root, self.version, self.with_cameras = Path(root), version, cameras
         self.tdir = tdir = self.root / version
         names = self._split_scenes(split, split_file)
@@ -76,6 +86,13 @@ class NuScenesSource(ItemSource):
         if lidarseg or panoptic:
             self.seg = {t: r["filename"] for t, r in
                         _index(tdir / f"{table}.json", _load_table(tdir / f"{table}.json"), "sample_data_token").items()}
+        self.ann_of = None
+        if boxes:
+            self.t.update({n: _index(tdir / f"{n}.json", _load_table(tdir / f"{n}.json")) for n in BOX_TABLES})
+            self.ann_of = {}
+            for a in self.t["sample_annotation"].values():  # table order
+                self.ann_of.setdefault(a.get("sample_token"), []).append(a)
+            self.instance_id = {tok: k + 1 for k, tok in enumerate(self.t["instance"])}
         try:
             channel = {tok: self._get("sensor", cs["sensor_token"], f"sensor of calibrated_sensor {tok}")["channel"]
                        for tok, cs in self.t["calibrated_sensor"].items()}
@@ -186,10 +203,54 @@ class NuScenesSource(ItemSource):
             hw = (int(sd["height"]), int(sd["width"])) if sd.get("height") and sd.get("width") else None
             img = read_image(confined(self.root, sd["filename"], "image"), hw)
             cams.append(Camera(ch, img, K, T))
+        boxes = None if self.ann_of is None else self._boxes(sample_tok, ego_global @ lidar_ego)
         frame = Frame(points=raw[:, :3], features=raw[:, 3:5], cameras=cams, pose=ego_global @ lidar_ego,
                       timestamp=lid["timestamp"] / 1e6, source="nuscenes", labels=labels, instances=instances,
-                      sequence=scene, index=k, feature_names=("intensity", "ring"))
+                      sequence=scene, index=k, feature_names=("intensity", "ring"), boxes=boxes)
         return check_frame(frame, path, num_classes=len(CLASS_NAMES))
+
+    def _boxes(self, sample_tok, lidar_global) -> Boxes:
+        """The sample's annotations of the 10 detection classes with LiDAR points, in the LiDAR
+        frame: global -> ego -> LiDAR is the inverse of the LiDAR frame's pose (lidar -> ego ->
+        global), so the devkit's four box moves are one matrix here. Yaw is the heading of the
+        box's length axis (its x), velocity the devkit's box_velocity rotated into the LiDAR axes."""
+        where = f"{self.tdir}/sample_annotation.json"
+        to_lidar = np.linalg.inv(lidar_global)
+        rows = []
+        for a in self.ann_of.get(sample_tok, []):
+            inst = self._get("instance", a["instance_token"], f"instance of annotation {a['token']}")
+            name = self._get("category", inst["category_token"], f"category of instance {inst['token']}")["name"]
+            cls = DETECTION_CLASS.get(name)
+            if cls is None or int(a["num_lidar_pts"]) == 0:
+                continue
+            size = np.asarray(a["size"], np.float64)
+            if size.shape != (3,) or not np.isfinite(size).all() or (size <= 0).any():
+                raise ReaderError(f"{where}: annotation {a['token']} has size {a['size']} (w, l, h must be 3 "
+                                  "finite values > 0)")
+            T = to_lidar @ self._transform("sample_annotation", a)
+            v = to_lidar[:3, :3] @ self._velocity(a)
+            rows.append((T[:3, 3], size, np.arctan2(T[1, 0], T[0, 0]), v[:2], cls, self.instance_id[inst["token"]]))
+        if not rows:
+            return Boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+        return Boxes(*(np.array(x) for x in zip(*rows)))
+
+    def _velocity(self, a) -> np.ndarray:
+        """(3,) m/s in the global frame, the devkit's box_velocity: the centre's displacement
+        between the previous and next annotation of the instance (or this one where a neighbour
+        is missing) over their samples' time; NaN with no neighbour or a gap over the limit."""
+        prev, nxt = a.get("prev") or "", a.get("next") or ""
+        if not prev and not nxt:
+            return np.full(3, np.nan)
+        first = self._get("sample_annotation", prev, f"prev of annotation {a['token']}") if prev else a
+        last = self._get("sample_annotation", nxt, f"next of annotation {a['token']}") if nxt else a
+        time = lambda r: self._get("sample", r["sample_token"], f"sample of annotation {r['token']}")["timestamp"]  # noqa: E731
+        dt = (time(last) - time(first)) * 1e-6
+        if dt <= 0:
+            raise ReaderError(f"{self.tdir}/sample_annotation.json: annotations {first['token']} -> {last['token']} "
+                              f"of one instance do not advance in time ({dt:g} s)")
+        if dt > MAX_VELOCITY_DT * (2 if prev and nxt else 1):
+            return np.full(3, np.nan)
+        return (np.asarray(last["translation"], np.float64) - np.asarray(first["translation"], np.float64)) / dt
 
 
 def read_panoptic(path, count: int):

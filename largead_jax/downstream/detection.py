@@ -1,0 +1,276 @@
+"""3D object detection after pretraining (Table "detection"): CenterPoint on the VoxelNet
+backbone (models/centerpoint.py), fine-tuned from the pretrained VoxelNet and from random init at
+each of detection.fractions of the train scans, scored by the nuScenes devkit's mAP and NDS
+(metrics.detection_scores) on the val scans.
+
+    python -m largead_jax.main --config configs/detection.py --workdir DIR \
+        --config.downstream.checkpoint=PRETRAIN_DIR/checkpoints
+
+Detected classes: the source's thing classes (the embedded scenes' car, truck, pedestrian,
+bicycle; nuScenes' 10 detection classes), in the class groups of detection.groups (CenterPoint's
+six groups on nuScenes: one head per group). Training scans are augmented as a whole (rotation
+about z, flip of y, scaling; the boxes and their velocities with them) and not cropped, so that
+no box is cut. Predictions: the top detection.max_boxes peaks per group above
+detection.score_threshold.
+"""
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+import optax
+
+from ..data.frame import Boxes
+from ..data.sources import thing_classes
+from ..models.centerpoint import CenterPoint, detection_loss
+from ..prepared.cache import PreparedSource
+from ..prepared.feature_stats import normalised_features
+from ..train.scans import collate
+from .detection_targets import BevGrid, assign_targets, bev_cells, decode
+from .features import apply_eval
+from .finetune import FinetuneSpec, finetune_config, train_downstream
+from .label_fraction import fraction_subset
+from .metrics import detection_scores
+from .target import probe_classes, probe_source
+
+
+def class_groups(names: tuple, classes: tuple, groups) -> tuple:
+    """Groups of detected classes (source class ids) from detection.groups (lists of class
+    names): names the source lacks are dropped, empty groups too, and a detected class in no
+    group gets a group of its own."""
+    out, seen = [], set()
+    for g in groups:
+        ids = tuple(c for c in classes if names[c] in tuple(g) and c not in seen)
+        if ids:
+            out.append(ids)
+            seen.update(ids)
+    out += [(c,) for c in classes if c not in seen]
+    return tuple(out)
+
+
+def augment_scene(points, boxes: Boxes, rng, aug):
+    """Points and boxes under one random rotation about z, flip of y and scaling."""
+    a = rng.uniform(0, 2 * np.pi) if aug.rotate else 0.0
+    flip = bool(aug.flip) and rng.random() < 0.5
+    s = rng.uniform(*aug.scale) if aug.scale else 1.0
+    c, si = np.cos(a), np.sin(a)
+    M = np.array([[c, -si, 0], [si, c, 0], [0, 0, 1]])
+    if flip:
+        M = np.diag([1.0, -1.0, 1.0]) @ M
+    M = s * M
+    yaw = boxes.yaw + a
+    yaw = -yaw if flip else yaw
+    b = Boxes(boxes.center @ M.T, boxes.size * s, yaw, boxes.velocity @ M[:2, :2].T, boxes.cls, boxes.instance)
+    return (points.astype(np.float64) @ M.T).astype(np.float32), b
+
+
+class DetLoader:
+    """Training batches of CenterPoint: whole scans with their boxes, augmented, voxelised on
+    the VoxelNet grid, with the targets of every box."""
+
+    def __init__(self, config, source: PreparedSource, indices, stats, task: "DetTask"):
+        if not len(indices):
+            raise ValueError(f"{source.dir}: no training frames in the label-fraction subset")
+        self.config, self.src, self.idx, self.stats, self.task = config, source, list(indices), stats, task
+        self.names = tuple(config.model.in_features)
+
+    def batch(self, step: int):
+        fc, dc = self.config.finetune, self.config.detection
+        rng = np.random.default_rng([int(self.config.seed), int(step), 29])
+        pts, feats, boxes = [], [], []
+        for _ in range(int(fc.batch_size)):
+            fr = self.src[self.idx[int(rng.integers(len(self.idx)))]]
+            if fr.boxes is None:
+                raise ValueError(f"{self.src.dir}: frame {fr.item} has no boxes (prepare a source that gives them: the "
+                                 "embedded scenes, or nuscenes with options.boxes=True)")
+            p, b = augment_scene(fr.points, fr.boxes, rng, fc.augment)
+            pts.append(p)
+            feats.append(normalised_features(fr, self.stats, self.names))
+            boxes.append(b)
+        sb, batch = collate(pts, feats, self.config.model, self.config.model.buckets)
+        t = self.task
+        tg = assign_targets(boxes, [t.channel_of(b.cls) for b in boxes], t.grid, len(t.channels), t.group_of,
+                            int(dc.max_objects), int(dc.min_radius), float(dc.gaussian_overlap))
+        return batch.replace(bev_cell=bev_cells(sb, t.grid), **tg)
+
+    @staticmethod
+    def model_inputs(b) -> tuple:
+        return b.point_feats, b.sparse, b.bev_cell
+
+
+@dataclasses.dataclass(frozen=True)
+class DetTask:
+    """The detected classes, their heatmap channels in group order, and the BEV grid."""
+    groups: tuple          # of tuples of source class ids
+    grid: BevGrid
+
+    @property
+    def channels(self) -> tuple:
+        return tuple(c for g in self.groups for c in g)
+
+    @property
+    def group_of(self) -> np.ndarray:
+        return np.array([k for k, g in enumerate(self.groups) for _ in g], np.int32)
+
+    def channel_of(self, cls) -> np.ndarray:
+        """Heatmap channel of each source class id, -1 for a class that is not detected."""
+        lut = {c: i for i, c in enumerate(self.channels)}
+        return np.array([lut.get(int(c), -1) for c in np.asarray(cls)], np.int64)
+
+    def head_groups(self) -> tuple:
+        """Each group's heatmap channels (the model's view: 0 .. K-1)."""
+        out, k = [], 0
+        for g in self.groups:
+            out.append(tuple(range(k, k + len(g))))
+            k += len(g)
+        return tuple(out)
+
+
+@dataclasses.dataclass(frozen=True)
+class DetSpec:
+    """What the compiled detection step depends on besides array shapes."""
+    model: CenterPoint
+    opt: FinetuneSpec           # learning rates and schedule (the backbone / the rest)
+    code_weights: tuple
+    loc_weight: float
+
+
+@functools.partial(jax.jit, static_argnames="spec", donate_argnums=0)
+def detection_step(state, b, spec: DetSpec):
+    def loss_fn(p):
+        (hms, regs), upd = spec.model.apply({"params": p, "batch_stats": state["batch_stats"]}, b.point_feats,
+                                            b.sparse, b.bev_cell, train=True, mutable=["batch_stats"])
+        loss, _ = detection_loss(hms, regs, b, spec.code_weights, spec.model.groups, spec.loc_weight)
+        return loss, upd["batch_stats"]
+
+    (loss, bs), g = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+    u, opt = spec.opt.optimizer().update(g, state["opt_state"], state["params"])
+    return {"params": optax.apply_updates(state["params"], u), "batch_stats": bs, "opt_state": opt,
+            "step": state["step"] + 1}, loss
+
+
+def _model(config, task: DetTask, batch_size: int) -> CenterPoint:
+    mc = config.model
+    return CenterPoint(task.head_groups(), (task.grid.depth, task.grid.ny, task.grid.nx), int(batch_size),
+                       float(mc.width), tuple(config.detection.neck), str(mc.compute_dtype))
+
+
+def train_detector(config, source, indices, stats, backbone, task: DetTask, workdir, name: str, progress=True,
+                   stop_after=None):
+    """Fine-tune CenterPoint from `backbone` (params, batch_stats of a VoxelNet) or None; returns variables."""
+    fc, dc = config.finetune, config.detection
+    model = _model(config, task, int(fc.batch_size))
+    opt = FinetuneSpec(model, int(fc.steps), float(fc.lr), float(fc.head_lr_mult), float(fc.weight_decay), 0.0)
+    spec = DetSpec(model, opt, tuple(float(w) for w in dc.code_weights), float(dc.loc_weight))
+    parts = {**finetune_config(config, backbone, indices), "source": source.source, "job": "detection",
+             **{f"detection.{k}": str(v) for k, v in dc.items()}, "groups": str(task.groups)}
+    return train_downstream(config, model, opt.optimizer(), functools.partial(detection_step, spec=spec),
+                            DetLoader(config, source, indices, stats, task), backbone, workdir, name, parts, progress,
+                            stop_after)
+
+
+class DetPredictor:
+    """Eval-mode CenterPoint -> Boxes of one scan (cls = source class id) and their scores."""
+
+    def __init__(self, config, task: DetTask, variables):
+        self.config, self.task, self.v = config, task, variables
+        self.model = _model(config, task, 1)
+
+    def predict(self, points, feats):
+        dc = self.config.detection
+        sb, b = collate([points], [feats], self.config.model, self.config.model.probe_buckets)
+        hms, regs = apply_eval(self.v, b.point_feats, b.sparse, bev_cells(sb, self.task.grid), model=self.model)
+        rows = []
+        for (scores, cls, boxes), g in zip(decode(hms, regs, self.task.grid, int(dc.max_boxes)), self.task.groups):
+            scores, cls, boxes = (np.asarray(a)[0] for a in (scores, cls, boxes))
+            keep = scores >= float(dc.score_threshold)
+            rows += [(boxes[j], g[int(cls[j])], float(scores[j])) for j in np.flatnonzero(keep)]
+        if not rows:
+            return Boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), np.zeros(0),
+                         np.zeros(0)), np.zeros(0)
+        bx = np.array([r[0] for r in rows])
+        return (Boxes(bx[:, :3], bx[:, 3:6], bx[:, 6], bx[:, 7:9], [r[1] for r in rows], np.arange(1, len(rows) + 1)),
+                np.array([r[2] for r in rows]))
+
+
+def box_dicts(sample: str, boxes: Boxes, names, scores=None) -> list:
+    """detection_scores' box records of one scan."""
+    out = []
+    for j in range(len(boxes)):
+        d = dict(sample=sample, name=names[int(boxes.cls[j])], center=boxes.center[j], size=boxes.size[j],
+                 yaw=float(boxes.yaw[j]), velocity=boxes.velocity[j])
+        if scores is not None:
+            d["score"] = float(scores[j])
+        out.append(d)
+    return out
+
+
+def detection(config, root, backbones: dict, workdir, progress: bool = True) -> tuple[dict, dict]:
+    """(result as written to DIR/eval.json, model name -> (predicted Boxes, scores) of the first
+    val scan), every backbone and a random init at each of detection.fractions."""
+    dc = config.downstream
+    src_cfg = probe_source(config)
+    train, val = PreparedSource(root, "train", src_cfg.name), PreparedSource(root, "val", src_cfg.name)
+    stats, names = train.stats(), tuple(config.model.in_features)
+    class_names = probe_classes(config)[0]
+    classes = thing_classes(src_cfg.name, src_cfg.options)
+    task = DetTask(class_groups(class_names, classes, config.detection.groups), BevGrid.of(config.model))
+    det_names = [class_names[c] for c in task.channels]
+    gt = []
+    for i in range(len(val)):
+        f = val[i]
+        if f.boxes is None:
+            raise ValueError(f"{val.dir}: frame {f.item} has no boxes; detection scoring needs them")
+        keep = task.channel_of(f.boxes.cls) >= 0
+        gt += box_dicts(f.item, _select(f.boxes, keep), class_names)
+    backbones = dict(backbones)
+    if dc.compare_random or not backbones:
+        backbones.setdefault("random_init", None)
+    models, first_scan = {}, {}
+    f0 = val[0]
+    for frac in config.detection.fractions:
+        idx, rec = fraction_subset(train.items, float(frac), dc.fraction_mode)
+        for name, bb in backbones.items():
+            variables = train_detector(config, train, idx, stats, bb, task, workdir, f"detection_{name}_{frac:g}",
+                                       progress)
+            pred = DetPredictor(config, task, variables)
+            pr = []
+            for i in range(len(val)):
+                f = val[i]
+                boxes, scores = pred.predict(f.points, normalised_features(f, stats, names))
+                pr += box_dicts(f.item, boxes, class_names, scores)
+            r = detection_scores(gt, pr, det_names)
+            models[f"{name}@{frac:g}%"] = {**r, "label_fraction": rec, "predictions": len(pr)}
+            if name not in first_scan:
+                first_scan[name] = pred.predict(f0.points, normalised_features(f0, stats, names))
+    first = next(iter(models.values()))
+    result = {"job": "detection", "source": src_cfg.name, "checkpoint": dc.checkpoint, "classes": det_names,
+              "groups": [[class_names[c] for c in g] for g in task.groups], "ground_truth_boxes": len(gt),
+              "mAP": first["mAP"], "NDS": first["NDS"], "models": models}
+    (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1, default=_jsonable))
+    print(format_detection(result))
+    return result, first_scan
+
+
+def _select(boxes: Boxes, keep) -> Boxes:
+    return Boxes(boxes.center[keep], boxes.size[keep], boxes.yaw[keep], boxes.velocity[keep], boxes.cls[keep],
+                 boxes.instance[keep])
+
+
+def _jsonable(v):
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"{type(v)} is not JSON")
+
+
+def format_detection(result: dict) -> str:
+    lines = [f"3D detection on {result['source']} val ({result['ground_truth_boxes']} boxes)",
+             f"{'model':<22}{'mAP':>7}{'NDS':>7}{'mATE':>7}{'mASE':>7}{'mAOE':>7}{'mAVE':>7}"]
+    for m, r in result["models"].items():
+        lines.append(f"{m:<22}{100 * r['mAP']:>7.2f}{100 * r['NDS']:>7.2f}"
+                     + "".join(f"{r[k]:>7.3f}" for k in ("mATE", "mASE", "mAOE", "mAVE")))
+    return "\n".join(lines)

@@ -1,0 +1,172 @@
+"""CenterPoint: target radius and assignment by hand, targets -> decoding round trip, scene
+augmentation keeping points in their boxes, and the detection job's training and prediction."""
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from largead_jax.data.frame import Boxes
+from largead_jax.downstream import detection as D
+from largead_jax.downstream.detection_targets import BevGrid, assign_targets, decode, draw_gaussian, gaussian_radius
+from largead_jax.models.centerpoint import focal_loss
+
+GRID = BevGrid(depth=2, ny=16, nx=20, x0=-8.0, y0=-6.4, cell_x=0.8, cell_y=0.8)
+
+
+def _boxes(rows):
+    """rows of (x, y, z, w, l, h, yaw, vx, vy, cls)."""
+    r = np.array(rows, np.float64).reshape(-1, 10)
+    return Boxes(r[:, :3], r[:, 3:6], r[:, 6], r[:, 7:9], r[:, 9], np.arange(1, len(r) + 1))
+
+
+def test_gaussian_radius_by_hand():
+    # 10 x 10 cells at overlap 0.1, CornerNet's three cases as CenterPoint / OpenPCDet write them:
+    # (20 + sqrt(400 - 4 * 81.82)) / 2 = 14.26, (40 + sqrt(1600 - 16 * 90)) / 2 = 26.32,
+    # (-4 + sqrt(16 + 4 * 0.4 * 90)) / 2 = 4.3246
+    assert gaussian_radius(10, 10, 0.1) == pytest.approx(4.3246, abs=1e-4)
+    hm = np.zeros((9, 9))
+    draw_gaussian(hm, 4, 4, 2)
+    assert hm[4, 4] == 1.0 and hm[4, 6] == pytest.approx(np.exp(-4 / (2 * (5 / 6) ** 2)))
+    assert hm[4, 7] == 0.0 and hm[1, 4] == 0.0
+
+
+def test_targets_by_hand():
+    b = _boxes([[0.5, -0.3, -1.0, 2.0, 4.0, 1.5, 0.3, 1.0, -2.0, 8],      # car -> channel 0
+                [30.0, 0.0, 0.0, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0, 8],        # outside the grid: left out
+                [1.0, 1.0, 0.0, 0.6, 0.8, 1.7, 0.0, 0.0, 0.0, 5]])        # not a detected class
+    t = assign_targets([b], [np.array([0, 0, -1])], GRID, 2, np.array([0, 1]), 4)
+    fx, fy = (0.5 + 8.0) / 0.8, (-0.3 + 6.4) / 0.8                        # 10.625, 7.625
+    assert t["det_mask"][0].tolist() == [1, 0, 0, 0]
+    assert t["det_index"][0, 0] == 7 * 20 + 10 and t["det_group"][0, 0] == 0
+    np.testing.assert_allclose(t["det_target"][0, 0], [fx - 10, fy - 7, -1.0, np.log(4), np.log(2), np.log(1.5),
+                                                       np.cos(0.3), np.sin(0.3), 1.0, -2.0], rtol=1e-6)
+    hm = t["det_heatmap"][0]
+    assert hm[7, 10, 0] == 1.0 and hm[..., 1].max() == 0 and (hm[..., 0] == 1.0).sum() == 1
+    with pytest.raises(ValueError, match="max_objects"):
+        assign_targets([b], [np.array([0, 0, 0])], GRID, 2, np.array([0, 1]), 1)
+
+
+def test_decoding_inverts_the_targets():
+    rng = np.random.default_rng(0)
+    rows = []
+    for k in range(5):   # centres on distinct cells, apart enough for separate peaks
+        rows.append([-6 + 3 * k + rng.uniform(0, 0.7), -4 + 2 * k + rng.uniform(0, 0.7), rng.normal(), 1.8, 4.2, 1.6,
+                     rng.uniform(-3, 3), rng.normal(), rng.normal(), 8])
+    b = _boxes(rows)
+    cls = np.array([0, 1, 0, 1, 1])
+    t = assign_targets([b], [cls], GRID, 2, np.array([0, 0]), 8)
+    # a perfect head: logits high exactly at the peaks, the targets as regression everywhere it matters
+    logits = np.where(t["det_heatmap"] == 1.0, 4.0, -6.0)
+    reg = np.zeros((1, GRID.ny * GRID.nx, 10), np.float32)
+    reg[0, t["det_index"][0, :5]] = t["det_target"][0, :5]
+    ((scores, ch, boxes),) = decode([jnp.asarray(logits)], [jnp.asarray(reg.reshape(1, GRID.ny, GRID.nx, 10))], GRID, 8)
+    scores, ch, boxes = np.asarray(scores)[0], np.asarray(ch)[0], np.asarray(boxes)[0]
+    top = scores > 0.5
+    assert top.sum() == 5
+    got = sorted(zip(boxes[top].tolist(), ch[top].tolist()))
+    want = sorted(zip(np.c_[b.center, b.size, b.yaw, b.velocity].tolist(), cls.tolist()))
+    for (gb, gc), (wb, wc) in zip(got, want):
+        assert gc == wc
+        np.testing.assert_allclose(gb[:6], wb[:6], atol=1e-4)
+        assert np.cos(gb[6] - wb[6]) == pytest.approx(1.0, abs=1e-6)
+        np.testing.assert_allclose(gb[7:], wb[7:], atol=1e-5)
+
+
+def test_focal_loss_by_hand():
+    # one peak predicted at p = 0.5, one negative at p = 0.5 with target 0.5: (log 2 / 4 + log 2 / 4 / 16) / 1
+    logits = jnp.zeros((1, 1, 2, 1))
+    target = jnp.array([[[[1.0], [0.5]]]])
+    want = np.log(2) * 0.25 + np.log(2) * 0.25 * 0.5 ** 4
+    assert float(focal_loss(logits, target)) == pytest.approx(want, rel=1e-5)
+
+
+def test_scene_augmentation_keeps_points_in_their_boxes():
+    from largead_jax.data import load_source
+    import ml_collections as mlc
+
+    f = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=1, seed=4, cameras=False)[0]
+    aug = mlc.ConfigDict(dict(rotate=True, flip=True, scale=(0.9, 1.1)))
+
+    def margin(points, boxes):
+        """(boxes, points) how far outside each box each point lies (negative: inside), in box units."""
+        out = []
+        for j in range(len(boxes)):
+            d = points - boxes.center[j]
+            c, s = np.cos(boxes.yaw[j]), np.sin(boxes.yaw[j])
+            lx, ly = d[:, 0] * c + d[:, 1] * s, -d[:, 0] * s + d[:, 1] * c
+            w, l, h = boxes.size[j]
+            out.append(np.maximum.reduce([np.abs(lx) / l, np.abs(ly) / w, np.abs(d[:, 2]) / h]) - 0.5)
+        return np.array(out)
+
+    before = margin(f.points, f.boxes)
+    assert (before <= 1e-4).sum() > 500          # the LiDAR hits the objects' surfaces
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        p, b = D.augment_scene(f.points, f.boxes, rng, aug)
+        np.testing.assert_allclose(margin(p, b), before, atol=1e-4)
+        scale = (b.size / f.boxes.size)[:, 0]
+        np.testing.assert_allclose(np.linalg.norm(b.velocity, axis=1), scale * np.linalg.norm(f.boxes.velocity, axis=1),
+                                   rtol=1e-6, atol=1e-9)
+
+
+def test_class_groups_follow_centerpoint_and_keep_every_class():
+    names = ("ignore", "car", "truck", "bus", "trailer", "ped", "cyclist")
+    g = D.class_groups(names, (1, 2, 3, 4, 5, 6), (("car",), ("truck", "construction_vehicle"), ("bus", "trailer")))
+    assert g == ((1,), (2,), (3, 4), (5,), (6,))
+
+
+def test_detection_job_trains_predicts_and_resumes(tmp_path):
+    """Two steps of CenterPoint on the VoxelNet from a prepared embedded scene, predictions in
+    the metric's format, and a resumed run that continues from the checkpoint."""
+    from largead_jax.data.sources import thing_classes
+    from largead_jax.downstream.metrics import detection_scores
+    from largead_jax.downstream.target import probe_classes
+    from largead_jax.prepared.cache import PreparedSource
+    from largead_jax.prepared.feature_stats import normalised_features
+    from largead_jax.prepared.prepare import prepare
+
+    c = _config("smoke")
+    c.model.point_range = (-25.6, -25.6, -5.0, 25.6, 25.6, 3.0)
+    c.data.sources.nuscenes_like.options.update(train_scenes=1, val_scenes=1, frames_per_scene=2)
+    c.data.temporal.enabled = False
+    c.data.prepare_workers = 1   # no forked pool under pytest (JAX is multithreaded)
+    c.finetune.update(steps=2, checkpoint_every=1, batch_size=1)
+    root = prepare(c, tmp_path)
+    train = PreparedSource(root, "train", "synthetic:nuscenes_like")
+    stats = train.stats()
+    cn = probe_classes(c)[0]
+    task = D.DetTask(D.class_groups(cn, thing_classes("synthetic:nuscenes_like"), c.detection.groups),
+                     BevGrid.of(c.model))
+    assert task.grid.nx == task.grid.ny == 64 and task.grid.depth == 2
+    b = D.DetLoader(c, train, [0, 1], stats, task).batch(0)
+    assert b.det_heatmap.shape == (1, 64, 64, len(task.channels)) and b.det_mask.sum() > 0
+    once = D.train_detector(c, train, [0, 1], stats, None, task, tmp_path / "wd", "t", progress=False, stop_after=1)
+    full = D.train_detector(c, train, [0, 1], stats, None, task, tmp_path / "wd", "t", progress=False)
+    again = D.train_detector(c, train, [0, 1], stats, None, task, tmp_path / "wd2", "t", progress=False)
+    assert not np.allclose(np.asarray(once["params"]["neck"]["ConvBN2D_0"]["Conv_0"]["kernel"]),
+                           np.asarray(full["params"]["neck"]["ConvBN2D_0"]["Conv_0"]["kernel"]))
+    for leaf_a, leaf_b in zip(*(jax_leaves(v) for v in (full, again))):   # resumed == uninterrupted
+        np.testing.assert_array_equal(leaf_a, leaf_b)
+    c.detection.score_threshold = 0.0
+    pred = D.DetPredictor(c, task, full)
+    f = train[0]
+    boxes, scores = pred.predict(f.points, normalised_features(f, stats, tuple(c.model.in_features)))
+    assert len(boxes) == len(scores) > 0 and np.isfinite(boxes.center).all() and (boxes.size > 0).all()
+    r = detection_scores(D.box_dicts(f.item, f.boxes, cn), D.box_dicts(f.item, boxes, cn, scores),
+                         [cn[k] for k in task.channels])
+    assert 0.0 <= r["mAP"] <= 1.0 and 0.0 <= r["NDS"] <= 1.0
+
+
+def _config(arg):
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("detection_config", Path(__file__).parents[1] / "configs" / "detection.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.get_config(arg)
+
+
+def jax_leaves(tree):
+    import jax
+
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
