@@ -1,4 +1,4 @@
-"""The ablation notebook runs end to end in its smoke setting (`-m slow`), its rows
+"""The ablation notebook runs end to end in its smoke setting (CI executes it here), its rows
 switch what they name (configs/ablation.py), and its table / summary helpers do what they say."""
 import importlib.util
 import json
@@ -6,8 +6,6 @@ import os
 import subprocess
 import sys
 from pathlib import Path
-
-import pytest
 
 from largead_jax import ablation
 
@@ -61,7 +59,6 @@ def test_rows_switch_what_they_name_and_share_the_protocol():
     assert ablation.run_key(cfg.get_config("setting=full,table=sources,row=N,seed=3")) == ablation.run_key(f)
 
 
-@pytest.mark.slow
 def test_notebook_runs_in_its_smoke_setting(tmp_path):
     env = dict(os.environ, ABLATION_SETTING="smoke", ABLATION_RESULTS=str(tmp_path / "results"),
                ABLATION_SCRATCH=str(tmp_path / "scratch"), LARGEAD_JAX_CACHE=str(tmp_path / "xla"))

@@ -146,7 +146,6 @@ def test_forcing_an_implementation_by_environment(tmp_path):
     assert counts["table"] == 0 and counts.get("native", 1) > 0
 
 
-@pytest.mark.slow
 def test_the_gpu_benchmark_runs_dry_on_the_cpu(tmp_path):
     import json
 

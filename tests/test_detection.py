@@ -108,6 +108,18 @@ def test_scene_augmentation_keeps_points_in_their_boxes():
                                    rtol=1e-6, atol=1e-9)
 
 
+def test_scored_boxes_stay_within_the_devkits_class_ranges():
+    names = ("ignore", "car", "pedestrian", "traffic_cone", "cyclist")
+    b = _boxes([[49, 0, 0, 2, 4, 1.5, 0, 0, 0, 1], [0, 51, 0, 2, 4, 1.5, 0, 0, 0, 1],     # car: 50 m
+                [39, 0, 0, 1, 1, 2, 0, 0, 0, 2], [30, 30, 0, 1, 1, 2, 0, 0, 0, 2],       # pedestrian: 40 m
+                [29, 0, 0, 1, 1, 1, 0, 0, 0, 3], [31, 0, 0, 1, 1, 1, 0, 0, 0, 3],        # traffic cone: 30 m
+                [49, 0, 0, 1, 2, 2, 0, 0, 0, 4], [51, 0, 0, 1, 2, 2, 0, 0, 0, 4]])      # others: 50 m
+    got = D.box_dicts("s", b, names, scores=np.ones(8))
+    assert [(d["name"], d["center"][0]) for d in got] == [("car", 49), ("pedestrian", 39), ("traffic_cone", 29),
+                                                          ("cyclist", 49)]
+    assert all(d["score"] == 1.0 for d in got)
+
+
 def test_class_groups_follow_centerpoint_and_keep_every_class():
     names = ("ignore", "car", "truck", "bus", "trailer", "ped", "cyclist")
     g = D.class_groups(names, (1, 2, 3, 4, 5, 6), (("car",), ("truck", "construction_vehicle"), ("bus", "trailer")))

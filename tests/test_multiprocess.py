@@ -19,7 +19,6 @@ def _port():
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="gloo CPU collectives")
-@pytest.mark.slow
 def test_two_processes_train_like_one_process_with_two_shards(tmp_path):
     from largead_jax.defaults import base_config, synthetic_source
     from largead_jax.prepared.prepare import prepare

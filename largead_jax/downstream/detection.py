@@ -197,10 +197,19 @@ class DetPredictor:
                 np.array([r[2] for r in rows]))
 
 
+# the devkit's detection_cvpr_2019 class ranges (m): boxes farther from the sensor are not scored,
+# on either side; classes not named here (the embedded cyclist) take 50 m
+CLASS_RANGE = {"car": 50, "truck": 50, "bus": 50, "trailer": 50, "construction_vehicle": 50, "pedestrian": 40,
+               "motorcycle": 40, "bicycle": 40, "traffic_cone": 30, "barrier": 30}
+
+
 def box_dicts(sample: str, boxes: Boxes, names, scores=None) -> list:
-    """detection_scores' box records of one scan."""
+    """detection_scores' box records of one scan, within their class's range (CLASS_RANGE; the
+    devkit measures it from the ego vehicle, here from the sensor, which sits above it)."""
     out = []
     for j in range(len(boxes)):
+        if np.hypot(*boxes.center[j, :2]) > CLASS_RANGE.get(names[int(boxes.cls[j])], 50):
+            continue
         d = dict(sample=sample, name=names[int(boxes.cls[j])], center=boxes.center[j], size=boxes.size[j],
                  yaw=float(boxes.yaw[j]), velocity=boxes.velocity[j])
         if scores is not None:
