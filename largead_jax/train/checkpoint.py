@@ -100,14 +100,18 @@ class Checkpointer:
                     type(err).__name__, str(err).splitlines()[0][:200] if str(err) else "", dest)
         self.mngr.reload()
 
-    def resume(self, state, metrics_path: Path, config_parts: dict | None = None, restart: bool = False):
+    def resume(self, state, metrics_path: Path, config_parts: dict | None = None, restart: bool = False,
+               owns_metrics: bool = True):
         """(state, meta, start step): the latest intact checkpoint with the metric lines past it
         dropped (they will be logged again), or (state, None, 0) with any stale metrics file
         removed. config_parts: the flattened config the state depends on; a checkpoint made
-        from other values is refused (restart=False) or moved aside with its metrics (True)."""
+        from other values is refused (restart=False) or moved aside with its metrics (True).
+        owns_metrics=False (the other processes of a multi-process job) leaves the metrics file
+        to process 0: a late process removing it would delete the lines process 0 is writing."""
         metrics_path = Path(metrics_path)
         if self.latest_step() is None:
-            metrics_path.unlink(missing_ok=True)
+            if owns_metrics:
+                metrics_path.unlink(missing_ok=True)
             return state, None, 0
         want = None if config_parts is None else fingerprint(config_parts)
 
@@ -126,14 +130,15 @@ class Checkpointer:
         except _Restart:
             stamp = time.strftime("%Y%m%d-%H%M%S")
             self.close()
-            for p in (self.dir, metrics_path):
+            for p in (self.dir, metrics_path) if owns_metrics else (self.dir,):
                 if p.exists():
                     p.rename(p.with_name(f"{p.name}.stale-{stamp}"))
             log.warning("config changed: moved %s and %s aside (*.stale-%s); starting over", self.dir, metrics_path,
                         stamp)
             self.mngr = ocp.CheckpointManager(self.dir, options=self.opts)
             return state, None, 0
-        trim_metrics(metrics_path, int(meta["step"]))
+        if owns_metrics:
+            trim_metrics(metrics_path, int(meta["step"]))
         return state, meta, int(meta["step"])
 
     def close(self):

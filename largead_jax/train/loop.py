@@ -73,7 +73,8 @@ def _pretrain(config, workdir: Path, progress: bool, stop_after: int | None):
     metrics_path = workdir / "metrics.jsonl"
     parts = state_config(config)
     with Checkpointer(workdir / "checkpoints", pc.checkpoint_every, pc.keep_checkpoints) as ckpt:
-        state, meta, start = ckpt.resume(state, metrics_path, parts, bool(config.restart))
+        state, meta, start = ckpt.resume(state, metrics_path, parts, bool(config.restart),
+                                         owns_metrics=jax.process_index() == 0)
         if meta is not None:
             state = replicate(state, spec.mesh)
             log.info("resuming from step %d", start)
