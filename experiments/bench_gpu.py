@@ -34,16 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-def _median_ms(fn, reps):
-    for _ in range(2):
-        fn()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return 1e3 * float(np.median(ts))
+from largead_jax.common.timing import median_ms
 
 
 def batches(scans_list, dry):
@@ -97,8 +88,8 @@ def jax_cases(sb, impls, reps, dry, arch_width):
             compile_s = time.perf_counter() - t
             fwd = jax.jit(lambda x, w, m=m, n=n, mask=mask: conv(x, w, m, n, centre_mask=mask, impl=name,
                                                                  compute_dtype=dtype))
-            ms_f = _median_ms(lambda: jax.block_until_ready(fwd(x, w)), reps)
-            ms_fb = _median_ms(lambda: jax.block_until_ready(f(x, w)), reps)
+            ms_f = median_ms(lambda: jax.block_until_ready(fwd(x, w)), reps, warmup=2)
+            ms_fb = median_ms(lambda: jax.block_until_ready(f(x, w)), reps, warmup=2)
             pairs = int(sb.sub[lvl].pairs) + int(sb.num_voxels[lvl])  # the centre offset's pairs too
             out[f"conv_l{lvl}_{c}_{impl}"] = dict(fwd_ms=ms_f, fwd_bwd_ms=ms_fb, compile_s=compile_s,
                                                   fwd_tflops=2 * pairs * c * c / (ms_f * 1e-3) / 1e12, pairs=pairs,
@@ -120,8 +111,8 @@ def jax_cases(sb, impls, reps, dry, arch_width):
             t = time.perf_counter()
             jax.block_until_ready(g(v["params"]))
             compile_s = time.perf_counter() - t
-            out[f"{arch}_{impl}"] = dict(fwd_bwd_ms=_median_ms(lambda: jax.block_until_ready(g(v["params"])), reps),
-                                         compile_s=compile_s, peak_bytes=_peak_bytes())
+            ms_fb = median_ms(lambda: jax.block_until_ready(g(v["params"])), reps, warmup=2)
+            out[f"{arch}_{impl}"] = dict(fwd_bwd_ms=ms_fb, compile_s=compile_s, peak_bytes=_peak_bytes())
         finally:
             if impl_env is None:
                 os.environ.pop("LARGEAD_SPARSE_KERNEL", None)
@@ -174,8 +165,8 @@ def torch_cases(sb, reps, dry):
         if dev == "cuda":
             torch.cuda.reset_peak_memory_stats()
         pairs = int(km.pairs) + int(sb.num_voxels[lvl])
-        ms_f = _median_ms(run_f, reps)
-        out[f"conv_l{lvl}_{c}_torch"] = dict(fwd_ms=ms_f, fwd_bwd_ms=_median_ms(run_fb, reps),
+        ms_f = median_ms(run_f, reps, warmup=2)
+        out[f"conv_l{lvl}_{c}_torch"] = dict(fwd_ms=ms_f, fwd_bwd_ms=median_ms(run_fb, reps, warmup=2),
                                              fwd_tflops=2 * pairs * c * c / (ms_f * 1e-3) / 1e12, device=dev,
                                              peak_bytes=torch.cuda.max_memory_allocated() if dev == "cuda" else None)
         out.update(spconv_case(sb, lvl, c, reps))
@@ -199,7 +190,7 @@ def spconv_case(sb, lvl, c, reps):
         layer(x)
         torch.cuda.synchronize()
 
-    return {f"conv_l{lvl}_{c}_spconv": dict(fwd_ms=_median_ms(run, reps))}
+    return {f"conv_l{lvl}_{c}_spconv": dict(fwd_ms=median_ms(run, reps, warmup=2))}
 
 
 def main():

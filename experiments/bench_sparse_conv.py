@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from largead_jax.common.timing import median_ms
 from largead_jax.data import load_source
 from largead_jax.models.minkunet import MinkUNet
 from largead_jax.sparse.batch import build_batch
@@ -46,16 +47,6 @@ def surface_grid(n=175):
     xx, yy = np.meshgrid(np.arange(n), np.arange(n))
     z = np.round(8 + 4 * np.sin(xx / 9.0) * np.cos(yy / 13.0)).astype(np.int64)
     return np.stack([np.zeros(n * n, np.int64), xx.ravel(), yy.ravel(), z.ravel()], 1)
-
-
-def median_time(fn, reps):
-    fn()
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
 
 
 def jax_timer(f, *args):
@@ -258,7 +249,7 @@ def minkunet_and_compilations(reps, max_block, impl):
         compiled = step.lower(variables["params"], variables["batch_stats"], f, b).compile()
         out[f"{name}_compile_s"] = time.perf_counter() - t
         run = jax_timer(compiled, variables["params"], variables["batch_stats"], f, b)
-        out[f"{name}_fwd_bwd_ms"] = median_time(run, max(3, reps // 3)) * 1e3
+        out[f"{name}_fwd_bwd_ms"] = median_ms(run, max(3, reps // 3))
 
     time_step("minkunet34")
     out["minkunet34_points"] = frame.num_points

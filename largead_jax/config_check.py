@@ -34,7 +34,7 @@ _INT_MIN = {  # integer fields and their smallest allowed value
     "model.levels": 2, "finetune.steps": 1, "finetune.batch_size": 1, "finetune.log_every": 1,
     "finetune.checkpoint_every": 1, "finetune.max_points_per_scan": 0, "probe.steps": 1, "probe.check_every": 1,
     "probe.patience": 1, "probe.max_train_frames": 0, "panoptic.min_points": 1, "detection.max_objects": 1,
-    "detection.min_radius": 0, "detection.max_boxes": 1, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
+    "detection.min_radius": 0, "detection.max_boxes": 1, "detection.head": 1, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
     "data.prepare_workers": 1, "loss.cdp.num_classes": 1, "loss.ppkt.points_per_scan": 1,
 }
 _FLOAT_RANGE = {  # float fields: (low, high, low inclusive)

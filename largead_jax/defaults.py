@@ -65,9 +65,10 @@ def base_config() -> mlc.ConfigDict:
     c.panoptic = mlc.ConfigDict(dict(offset_weight=1.0, cluster_cell=0.3, fractions=(1.0, 5.0), min_points=30))
     # 3D detection (job "detection", model.arch="voxelnet"): CenterPoint's class groups (by name,
     # its six on nuScenes), target radius rules, loss weights (nuScenes' code weights: velocity
-    # at 0.2, the localisation term at 0.25) and the decoding
+    # at 0.2, the localisation term at 0.25) and the decoding; neck and head channels (the dense
+    # BEV convs are most of a CPU step: (32, 64) and 32 make it about 4x cheaper)
     c.detection = mlc.ConfigDict(dict(
-        fractions=(5.0, 10.0, 20.0), neck=(64, 128),
+        fractions=(5.0, 10.0, 20.0), neck=(64, 128), head=64,
         groups=(("car",), ("truck", "construction_vehicle"), ("bus", "trailer"), ("barrier",),
                 ("motorcycle", "bicycle"), ("pedestrian", "traffic_cone")),
         max_objects=128, min_radius=2, gaussian_overlap=0.1,

@@ -205,15 +205,18 @@ def instance_pictures(config, root, first_scan: dict, out_dir) -> None:
         instance_bev(f, inst, Path(out_dir) / f"panoptic_{name}.png")
 
 
+PICTURE_SCORE = 0.3  # the detection pictures draw predictions scoring at least this
+
+
 def detection_pictures(config, root, first_scan: dict, out_dir) -> None:
-    """The first val scan in BEV with its ground-truth boxes (blue) and each model's (red), as the
-    paper's qualitative figure."""
+    """The first val scan in BEV with its ground-truth boxes (blue) and each model's scoring at
+    least PICTURE_SCORE (red), as the paper's qualitative figure."""
     from .downstream.target import probe_source
     from .viz.prediction import detection_bev
 
     f = PreparedSource(root, "val", probe_source(config).name)[0]
-    for name, (boxes, _) in first_scan.items():
-        detection_bev(f, boxes, Path(out_dir) / f"detection_{name}.png")
+    for name, (boxes, scores) in first_scan.items():
+        detection_bev(f, boxes, Path(out_dir) / f"detection_{name}.png", scores, PICTURE_SCORE)
 
 
 def enable_compilation_cache():

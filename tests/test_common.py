@@ -4,6 +4,7 @@ import struct
 
 import pytest
 
+from largead_jax.common import timing
 from largead_jax.common.progress import LineProgress
 from largead_jax.train.metric_log import MetricLog, read_metrics
 
@@ -52,3 +53,13 @@ def test_metric_log_writes_jsonl_and_tensorboard_scalars(tmp_path):
     (ev,) = list((tmp_path / "tb").glob("events.out.tfevents.*"))
     scalars = _events(ev)
     assert sorted(scalars) == [("loss", 1, 2.5), ("loss", 2, 2.0), ("loss_vfm", 1, 1.5), ("loss_vfm", 2, 1.25)]
+
+
+def test_median_ms_times_only_the_calls_after_warm_up(monkeypatch):
+    clock = iter([0.0, 0.5, 1.0, 1.1, 2.0, 2.3])   # the three timed calls last 0.5, 0.1, 0.3 s
+    monkeypatch.setattr(timing.time, "perf_counter", lambda: next(clock))
+    calls = []
+    assert timing.median_ms(lambda: calls.append(1), reps=3, warmup=2) == pytest.approx(300.0)
+    assert len(calls) == 5
+    with pytest.raises(ValueError, match="reps"):
+        timing.median_ms(lambda: None, reps=0)

@@ -146,3 +146,15 @@ def test_parse_arg_types_and_refusals():
         parse_arg("seed", seed=0)
     with pytest.raises(ValueError):
         parse_arg("seed=x", seed=0)
+
+
+def test_the_small_detection_variant_is_the_readme_tables_setting():
+    from largead_jax.config_check import ConfigError, validate
+
+    c = _load("detection").get_config("small")
+    assert (c.model.width, tuple(c.detection.neck), c.detection.head) == (0.25, (32, 64), 32)
+    assert c.finetune.steps == c.finetune.checkpoint_every == 200 and tuple(c.detection.fractions) == (5.0, 10.0, 20.0)
+    validate(c)
+    c.detection.head = 0
+    with pytest.raises(ConfigError, match="detection.head"):
+        validate(c)

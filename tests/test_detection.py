@@ -1,5 +1,7 @@
 """CenterPoint: target radius and assignment by hand, targets -> decoding round trip, scene
 augmentation keeping points in their boxes, and the detection job's training and prediction."""
+from pathlib import Path
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -182,3 +184,48 @@ def jax_leaves(tree):
     import jax
 
     return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+def test_detection_table_pairs_the_two_models_of_each_seed(tmp_path, capsys):
+    import importlib.util
+    import json
+
+    path = Path(__file__).parents[1] / "experiments" / "detection_table.py"
+    spec = importlib.util.spec_from_file_location("detection_table", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    # seed 0: pretrained 0.30 / random 0.10; seed 1: 0.20 / 0.10 (mAP); NDS all 0.5
+    for k, (p, r) in enumerate([(0.30, 0.10), (0.20, 0.10)]):
+        d = tmp_path / f"det_{k}"
+        d.mkdir()
+        models = {"pretrained@5%": {"mAP": p, "NDS": 0.5}, "random_init@5%": {"mAP": r, "NDS": 0.5}}
+        (d / "eval.json").write_text(json.dumps({"models": models}))
+    rows, cols = mod.per_seed([tmp_path / "det_0", tmp_path / "det_1"])
+    assert cols == ["mAP @ 5%", "NDS @ 5%"]
+    assert rows["pretrained"]["mAP @ 5%"] == pytest.approx({0: 30.0, 1: 20.0})
+    mod.main([str(tmp_path / "det_0"), str(tmp_path / "det_1")])
+    out = capsys.readouterr().out
+    # mean 25, sd 7.07; paired differences 20 and 10: mean 15, t(0.975, 1) = 12.706, half = 12.706 * 7.07 / sqrt 2
+    assert "| pretrained | 25.00 ± 7.07 (n=2)<br>Δ +15.00 [-48.53, +78.53]" in out
+    assert "| random init | 10.00 ± 0.00 (n=2)" in out
+    with pytest.raises(FileNotFoundError, match="no detection result"):
+        mod.per_seed([tmp_path / "missing"])
+
+
+def test_detection_picture_draws_only_predictions_above_its_score(tmp_path):
+    import cv2
+
+    from largead_jax.data import load_source
+    from largead_jax.viz.prediction import PRED_RED, detection_bev
+
+    f = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=1, seed=4, cameras=False)[0]
+    pred = Boxes(np.array([[5.0, 5.0, 0.0], [-8.0, 3.0, 0.0]]), np.array([[2.0, 4.5, 1.6]] * 2), np.zeros(2),
+                 np.zeros((2, 2)), np.zeros(2, np.int64), np.arange(1, 3))
+
+    def red_pixels(**kw):
+        img = cv2.imread(str(detection_bev(f, pred, tmp_path / "p.png", **kw)))[..., ::-1]
+        return int(np.all(img == PRED_RED, axis=-1).sum())
+
+    both, one, none = red_pixels(), red_pixels(scores=np.array([0.9, 0.2]), min_score=0.3), \
+        red_pixels(scores=np.array([0.9, 0.2]), min_score=0.95)
+    assert none == 0 and 0 < one < both

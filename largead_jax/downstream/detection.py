@@ -156,7 +156,8 @@ def detection_step(state, b, spec: DetSpec):
 def _model(config, task: DetTask, batch_size: int) -> CenterPoint:
     mc = config.model
     return CenterPoint(task.head_groups(), (task.grid.depth, task.grid.ny, task.grid.nx), int(batch_size),
-                       float(mc.width), tuple(config.detection.neck), str(mc.compute_dtype))
+                       float(mc.width), tuple(config.detection.neck), str(mc.compute_dtype),
+                       int(config.detection.head))
 
 
 def train_detector(config, source, indices, stats, backbone, task: DetTask, workdir, name: str, progress=True,

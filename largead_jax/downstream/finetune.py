@@ -189,8 +189,11 @@ def train_downstream(config, model, optimizer, step_fn, loader, backbone, workdi
         end = total if stop_after is None else min(total, start + int(stop_after))
         bar = progress_bar(total=total, initial=start, desc=f"finetune ({name})", unit="step", enabled=progress)
         with MetricLog(metrics, out / "tensorboard") as mlog:
+            batch = loader.batch(start) if start < end else None
             for s in range(start, end):
-                state, loss = step_fn(state, loader.batch(s))
+                state, loss = step_fn(state, batch)
+                if s + 1 < end:  # the next batch is built on the host while this step runs (async dispatch)
+                    batch = loader.batch(s + 1)
                 if not np.isfinite(float(loss)):
                     raise FloatingPointError(f"fine-tuning ({name}) step {s + 1}: loss {float(loss)}; stopped, nothing "
                                              "of this step was saved (lower finetune.lr)")

@@ -84,6 +84,7 @@ class CenterPoint(nn.Module):
     width: float = 1.0
     neck: tuple = (64, 128)
     compute_dtype: str = "float32"
+    head: int = 64                # channels of the shared conv and of each branch's hidden conv
 
     @nn.compact
     def __call__(self, point_feats, sp, bev_cell, train: bool):
@@ -91,8 +92,8 @@ class CenterPoint(nn.Module):
                                                                                              volume=True)
         shape = (self.batch_size,) + tuple(self.grid)
         x = Neck(tuple(self.neck), name="neck")(to_bev(volume, bev_cell, shape), train)
-        x = ConvBN2D(64, name="shared")(x, train)
-        heads = [GroupHead(len(g), name=f"head_{k}")(x, train) for k, g in enumerate(self.groups)]
+        x = ConvBN2D(self.head, name="shared")(x, train)
+        heads = [GroupHead(len(g), self.head, name=f"head_{k}")(x, train) for k, g in enumerate(self.groups)]
         return [h for h, _ in heads], [r for _, r in heads]
 
 

@@ -6,19 +6,13 @@ from __future__ import annotations
 
 import flax.linen as nn
 
-from .backbones import build_backbone
+from .segmenter import Segmenter, features_and_logits
 
 
-class PanopticNet(nn.Module):
-    arch: str
-    width: float
-    num_classes: int
-    compute_dtype: str = "float32"
-
+class PanopticNet(Segmenter):
     @nn.compact
     def __call__(self, point_feats, sp, train: bool):
         """(class logits (P, C), centre offsets (P, 2))."""
-        f = build_backbone(self.arch, self.width, compute_dtype=self.compute_dtype)(point_feats, sp, train)
-        logits = nn.Dense(self.num_classes, name="head")(f)
+        f, logits = features_and_logits(self, point_feats, sp, train)
         h = nn.relu(nn.Dense(f.shape[-1], name="offset_hidden")(f))
         return logits, nn.Dense(2, name="offset")(h)

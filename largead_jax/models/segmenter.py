@@ -6,6 +6,13 @@ import flax.linen as nn
 from .backbones import build_backbone
 
 
+def features_and_logits(net, point_feats, sp, train: bool):
+    """Per-point backbone features and class logits, as submodules "backbone" and "head" of the
+    calling network (called inside its compact __call__, so the names are the network's own)."""
+    f = build_backbone(net.arch, net.width, compute_dtype=net.compute_dtype)(point_feats, sp, train)
+    return f, nn.Dense(net.num_classes, name="head")(f)
+
+
 class Segmenter(nn.Module):
     arch: str
     width: float
@@ -14,5 +21,4 @@ class Segmenter(nn.Module):
 
     @nn.compact
     def __call__(self, point_feats, sp, train: bool):
-        f = build_backbone(self.arch, self.width, compute_dtype=self.compute_dtype)(point_feats, sp, train)
-        return nn.Dense(self.num_classes, name="head")(f)
+        return features_and_logits(self, point_feats, sp, train)[1]

@@ -5,6 +5,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..data.frame import Boxes
 from ..data.synthetic.classes import PALETTE
 from .draw import bev, draw_boxes, id_colours, save_png
 
@@ -42,11 +43,16 @@ def instance_bev(frame, instances, path) -> Path:
 GT_BLUE, PRED_RED = (70, 130, 255), (255, 60, 60)
 
 
-def detection_bev(frame, boxes, path) -> Path:
+def detection_bev(frame, boxes, path, scores=None, min_score: float = 0.0) -> Path:
     """BEV of a scan (grey points) with its ground-truth boxes in blue and `boxes` (a detector's,
-    data.frame.Boxes) in red."""
+    data.frame.Boxes) in red, those scoring at least `min_score` where `scores` are given (the
+    decoder keeps up to 100 peaks per class group: all of them bury the picture)."""
     if frame.boxes is None:
         raise ValueError(f"frame {frame.sequence}/{frame.index}: the detection picture needs ground-truth boxes")
+    if scores is not None:
+        keep = np.asarray(scores) >= min_score
+        boxes = Boxes(*(np.asarray(a)[keep] for a in (boxes.center, boxes.size, boxes.yaw, boxes.velocity,
+                                                        boxes.cls, boxes.instance)))
     img = bev(frame.points, np.full((frame.num_points, 3), 150, np.uint8))
     img = draw_boxes(draw_boxes(img, frame.boxes, GT_BLUE), boxes, PRED_RED)
     path = Path(path)
