@@ -89,6 +89,11 @@ class Boxes:
     def __len__(self) -> int:
         return int(len(self.center))
 
+    def select(self, keep) -> "Boxes":
+        """The boxes where `keep` (a boolean mask or indices) holds."""
+        return Boxes(*(np.asarray(a)[keep] for a in (self.center, self.size, self.yaw, self.velocity, self.cls,
+                                                      self.instance)))
+
 
 @dataclasses.dataclass
 class Frame:

@@ -236,7 +236,7 @@ def detection(config, root, backbones: dict, workdir, progress: bool = True) -> 
         if f.boxes is None:
             raise ValueError(f"{val.dir}: frame {f.item} has no boxes; detection scoring needs them")
         keep = task.channel_of(f.boxes.cls) >= 0
-        gt += box_dicts(f.item, _select(f.boxes, keep), class_names)
+        gt += box_dicts(f.item, f.boxes.select(keep), class_names)
     backbones = dict(backbones)
     if dc.compare_random or not backbones:
         backbones.setdefault("random_init", None)
@@ -264,11 +264,6 @@ def detection(config, root, backbones: dict, workdir, progress: bool = True) -> 
     (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1, default=_jsonable))
     print(format_detection(result))
     return result, first_scan
-
-
-def _select(boxes: Boxes, keep) -> Boxes:
-    return Boxes(boxes.center[keep], boxes.size[keep], boxes.yaw[keep], boxes.velocity[keep], boxes.cls[keep],
-                 boxes.instance[keep])
 
 
 def _jsonable(v):

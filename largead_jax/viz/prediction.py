@@ -5,7 +5,6 @@ from pathlib import Path
 
 import numpy as np
 
-from ..data.frame import Boxes
 from ..data.synthetic.classes import PALETTE
 from .draw import bev, draw_boxes, id_colours, save_png
 
@@ -50,9 +49,7 @@ def detection_bev(frame, boxes, path, scores=None, min_score: float = 0.0) -> Pa
     if frame.boxes is None:
         raise ValueError(f"frame {frame.sequence}/{frame.index}: the detection picture needs ground-truth boxes")
     if scores is not None:
-        keep = np.asarray(scores) >= min_score
-        boxes = Boxes(*(np.asarray(a)[keep] for a in (boxes.center, boxes.size, boxes.yaw, boxes.velocity,
-                                                        boxes.cls, boxes.instance)))
+        boxes = boxes.select(np.asarray(scores) >= min_score)
     img = bev(frame.points, np.full((frame.num_points, 3), 150, np.uint8))
     img = draw_boxes(draw_boxes(img, frame.boxes, GT_BLUE), boxes, PRED_RED)
     path = Path(path)
