@@ -26,8 +26,9 @@
 # Environment: ABLATION_RESULTS = folder of the per-run result files and the tables (default
 # docs/ablation/<setting> for full, a temporary folder for smoke: keep them, they are the
 # evidence); ABLATION_SCRATCH = prepared data and checkpoints (default /tmp/largead_ablation_<setting>);
-# ABLATION_TABLES = comma-separated tables to run (default all); ABLATION_RUN=0 runs nothing and
-# builds the tables from the result files there are.
+# ABLATION_TABLES = comma-separated tables to run (default all); ABLATION_SEEDS = comma-separated
+# seeds to run (default each table's seeds; the others' finished runs still enter the tables);
+# ABLATION_RUN=0 runs nothing and builds the tables from the result files there are.
 # A killed run resumes: finished evaluations are read back from ABLATION_RESULTS.
 
 # %%
@@ -55,6 +56,7 @@ RESULTS = Path(os.environ.get("ABLATION_RESULTS", default_results))
 SCRATCH = Path(os.environ.get("ABLATION_SCRATCH", f"/tmp/largead_ablation_{SETTING}"))
 TABLES = [t for t in os.environ.get("ABLATION_TABLES", ",".join(configs.TABLES)).split(",") if t]
 RUN = os.environ.get("ABLATION_RUN", "1") != "0"
+SEEDS = [int(s) for s in os.environ.get("ABLATION_SEEDS", "").split(",") if s] or None
 DATA = SCRATCH / "data"
 
 
@@ -80,7 +82,7 @@ order = [(seed, table) for seed in sorted({s for t in TABLES for s in S["seeds"]
 for seed, table in order:
     for row in configs.rows(SETTING, table):
         path = RESULTS / table / f"{row}_seed{seed}.json"
-        if not RUN:
+        if not RUN or (SEEDS is not None and seed not in SEEDS):  # tables still get every finished run
             if not path.exists():
                 continue
             r = json.loads(path.read_text())

@@ -76,3 +76,12 @@ def test_notebook_runs_in_its_smoke_setting(tmp_path):
     t = (tmp_path / "results" / "ablation" / "g_seed0.json").stat().st_mtime_ns
     r = subprocess.run([sys.executable, str(NOTEBOOK)], env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and (tmp_path / "results" / "ablation" / "g_seed0.json").stat().st_mtime_ns == t
+    # a sitting restricted to another seed runs nothing missing of seed 0 (g's run, removed here),
+    # and its tables still hold seed 0's finished runs
+    (tmp_path / "results" / "ablation" / "g_seed0.json").unlink()
+    r = subprocess.run([sys.executable, str(NOTEBOOK)], env=dict(env, ABLATION_SEEDS="7"), capture_output=True,
+                       text=True, timeout=600)
+    assert r.returncode == 0 and not (tmp_path / "results" / "ablation" / "g_seed0.json").exists()
+    tables = json.loads((tmp_path / "results" / "ablation.json").read_text())["tables"]
+    assert "g" not in tables["ablation"]
+    assert tables["ablation"] == {k: v for k, v in out["tables"]["ablation"].items() if k != "g"}
