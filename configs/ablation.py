@@ -73,9 +73,12 @@ SETTINGS = {
 }
 
 
-def evals(setting: str, table: str) -> tuple:
-    """The (kind, target source) evaluations of a table's runs in a setting."""
-    return SETTINGS[setting]["evals"][table]
+def evals(setting: str, table: str, row: str | None = None) -> tuple:
+    """The (kind, target source) evaluations of a table's runs in a setting. The random row with
+    batch norm re-estimated is only linear-probed: fine-tuning re-trains batch norm, and its
+    fine-tuning would be random init's (the same run directory, whose checkpoints it would restore)."""
+    e = SETTINGS[setting]["evals"][table]
+    return tuple(x for x in e if x[0] == "lp") if row == "random_bn" else e
 
 
 def rows(setting: str, table: str) -> tuple:

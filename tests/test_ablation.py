@@ -57,6 +57,11 @@ def test_rows_switch_what_they_name_and_share_the_protocol():
     # rows that are the same pretraining share one run
     assert ablation.run_key(f) != ablation.run_key(cfg.get_config("setting=full,table=ablation,row=f,seed=2"))
     assert ablation.run_key(cfg.get_config("setting=full,table=sources,row=N,seed=3")) == ablation.run_key(f)
+    # the two random rows share one run directory, so only random init is fine-tuned
+    rnd, rbn = (cfg.get_config(f"setting=full,table=ablation,row={r},seed=1") for r in ("random", "random_bn"))
+    assert ablation.run_key(rnd) == ablation.run_key(rbn)
+    assert cfg.evals("full", "ablation", "random_bn") == (("lp", "N"),)
+    assert cfg.evals("full", "ablation", "random") == cfg.evals("full", "ablation", "a") == cfg.EVALS["ablation"]
 
 
 def test_notebook_runs_in_its_smoke_setting(tmp_path):
