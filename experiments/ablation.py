@@ -122,14 +122,13 @@ for table in TABLES:
 
 # %%
 sweep = {}
-if "sweep" in per_seed:
-    base = summary.get("ablation", {}).get("g", {}).get("lp_N", {}).get("runs", [None])[0]
-    for row, cols in per_seed["sweep"].items():
-        term, w = row.split("_")
-        sweep.setdefault(term, {})[float(w)] = cols["lp_N"][S["seeds"]["sweep"][0]]
-        if base is not None:
-            sweep[term][1.0] = base
-    plot_sweep(sweep, RESULTS / "weight_sweep.png", f"embedded ablation, weight sweep ({SETTING})")
+if "sweep" in per_seed:  # (g) at weight 1 read from its result files: the ablation table need not run in this sitting
+    g_evals = {int(p.stem.rsplit("seed", 1)[1]): json.loads(p.read_text())["evals"]
+               for p in (RESULTS / "ablation").glob("g_seed*.json")}
+    g_runs = {seed: e["lp_N"]["miou"] for seed, e in g_evals.items() if "lp_N" in e}
+    sweep, spread = ablation.sweep_series(per_seed["sweep"], g_runs, S["seeds"]["sweep"][0])
+    plot_sweep(sweep, RESULTS / "weight_sweep.png", f"embedded ablation, weight sweep ({SETTING}), LP on N, "
+               f"seed {S['seeds']['sweep'][0]}", spread)
 
 # %%
 cpu = sum(json.loads(p.read_text())["cpu_s"] for p in RESULTS.glob("*/*.json"))

@@ -179,3 +179,21 @@ def format_table(cells: dict, columns: list, names: dict, ref_name: str | None =
         lines.append(f"\nΔ: paired difference to {ref_name} over the seeds both have, with its 95% interval "
                      "(Student t).")
     return "\n".join(lines)
+
+
+def sweep_series(sweep_runs: dict, reference_runs: dict, seed: int, column: str = "lp_N"):
+    """The loss-weight sweep's curves, term -> {weight: mIoU}, from its rows ("<term>_<weight>" ->
+    column -> {seed: mIoU}); the reference row (every weight 1: (g)) enters each curve at weight 1
+    with its run of the sweep's seed. Also the reference's (mean, sd, n) over all its seeds, the
+    seed-to-seed spread to read a one-seed sweep against (None with fewer than two seeds)."""
+    curves = {}
+    for row, cols in sweep_runs.items():
+        term, w = row.rsplit("_", 1)
+        if seed in cols.get(column, {}):
+            curves.setdefault(term, {})[float(w)] = cols[column][seed]
+    if seed in reference_runs:
+        for pts in curves.values():
+            pts[1.0] = reference_runs[seed]
+    v = list(reference_runs.values())
+    spread = (float(np.mean(v)), float(np.std(v, ddof=1)), len(v)) if len(v) > 1 else None
+    return curves, spread

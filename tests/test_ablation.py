@@ -90,3 +90,12 @@ def test_notebook_runs_in_its_smoke_setting(tmp_path):
     tables = json.loads((tmp_path / "results" / "ablation.json").read_text())["tables"]
     assert "g" not in tables["ablation"]
     assert tables["ablation"] == {k: v for k, v in out["tables"]["ablation"].items() if k != "g"}
+
+
+def test_sweep_series_puts_the_reference_at_weight_one_and_gives_its_spread():
+    runs = {"tmp_0.25": {"lp_N": {0: 20.0, 1: 9.0}}, "tmp_4": {"lp_N": {0: 18.0}}, "cdp_4": {"lp_N": {1: 5.0}}}
+    curves, spread = ablation.sweep_series(runs, {0: 22.0, 1: 24.0, 2: 26.0}, seed=0)
+    assert curves == {"tmp": {0.25: 20.0, 4.0: 18.0, 1.0: 22.0}}  # cdp has no run of seed 0
+    assert spread == (24.0, 2.0, 3)  # mean and sample sd of 22, 24, 26
+    curves, spread = ablation.sweep_series(runs, {1: 7.0}, seed=0)
+    assert curves == {"tmp": {0.25: 20.0, 4.0: 18.0}} and spread is None

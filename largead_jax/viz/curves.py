@@ -46,12 +46,18 @@ def loss_curves(records: list[dict], path, title: str = "pretraining") -> Path:
     return _save(fig, path, 110)
 
 
-def plot_sweep(sweep: dict, path, title: str) -> Path:
-    """mIoU against each loss weight (term -> {weight: mIoU}), log x axis labelled at the weights."""
+def plot_sweep(sweep: dict, path, title: str, spread: tuple | None = None) -> Path:
+    """mIoU against each loss weight (term -> {weight: mIoU}), log x axis labelled at the weights;
+    `spread` = (mean, sd, n seeds) of the all-weights-1 row, drawn as a band: differences inside
+    it are within seed noise."""
     plt = _pyplot()
     from matplotlib.ticker import NullFormatter
 
     fig, ax = plt.subplots(figsize=(6, 4))
+    if spread is not None:
+        m, sd, n = spread
+        ax.axhspan(m - sd, m + sd, color="0.85", label=f"weights 1: mean ± sd, {n} seeds")
+        ax.axhline(m, color="0.6", lw=0.8)
     weights = sorted({float(w) for pts in sweep.values() for w in pts})
     for term, pts in sweep.items():
         ws = sorted(pts, key=float)
