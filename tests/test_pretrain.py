@@ -295,15 +295,25 @@ def test_temporal_terms_vanish_for_identical_frames():
     assert abs(wrong - np.log(2)) < 1e-3
 
 
-# The loss curve of a tiny run, recorded with the code before the layout move (and with L_p2s per
-# frame): the move must not change what a config computes. Every setting it depends on is
-# spelled out, so later changes of defaults do not move it.
+# The loss curve of a tiny run: it guards against silent numeric changes. Every setting it depends
+# on is spelled out, so later changes of defaults do not move it. It must be a function of the
+# seed and the pinned versions (constraints.txt) alone, so it was measured across the factors
+# that differ between machines, on one machine: native vs pure-XLA sparse conv, XLA's ISA capped
+# at AVX and at SSE4.2 (--xla_cpu_max_isa), one thread vs two (taskset, intra-op threads 1),
+# numpy's SIMD dispatch off (NPY_DISABLE_CPU_FEATURES=X86_V3) and OpenBLAS's Sandybridge and
+# Nehalem kernels. Largest relative deviation from this curve over those runs: 4.5e-6 on every
+# loss, 1.6e-6 on grad_norm at steps 1-2 and 1.1e-3 at step 4 (Adam's first updates are
+# g / |g| per weight, so last-bit differences of tiny gradients become lr-sized steps, and the
+# gradient norm feels them first). Tolerances: 4x those. A discrete change in the prepared data
+# moves the losses by far more: the temporal segments' old CPU-dependent tie order
+# (prepared/temporal_segments.py) moved step 1's loss by 1.7e-4.
 PINNED_CURVE = [
-    {"step": 1, "loss": 19.095573, "loss_vfm": 5.351788, "loss_tmp": 8.979014, "loss_p2s": 4.764772, "grad_norm": 14.28784},
-    {"step": 2, "loss": 18.505259, "loss_vfm": 5.407565, "loss_tmp": 8.725625, "loss_p2s": 4.372068, "grad_norm": 10.264554},
-    {"step": 3, "loss": 17.639624, "loss_vfm": 5.175462, "loss_tmp": 8.214863, "loss_p2s": 4.249298, "grad_norm": 8.712769},
-    {"step": 4, "loss": 17.716244, "loss_vfm": 5.451982, "loss_tmp": 8.145206, "loss_p2s": 4.119056, "grad_norm": 7.712839},
+    {"step": 1, "loss": 19.09557, "loss_vfm": 5.351788, "loss_tmp": 8.979013, "loss_p2s": 4.764772, "grad_norm": 14.28784},
+    {"step": 2, "loss": 18.48753, "loss_vfm": 5.407565, "loss_tmp": 8.712076, "loss_p2s": 4.367888, "grad_norm": 10.40066},
+    {"step": 3, "loss": 17.64454, "loss_vfm": 5.175834, "loss_tmp": 8.218174, "loss_p2s": 4.250526, "grad_norm": 8.667919},
+    {"step": 4, "loss": 17.7254, "loss_vfm": 5.451983, "loss_tmp": 8.144554, "loss_p2s": 4.128858, "grad_norm": 7.707345},
 ]
+PINNED_RTOL = {"loss": 2e-5, "loss_vfm": 2e-5, "loss_tmp": 2e-5, "loss_p2s": 2e-5, "grad_norm": 5e-3}
 
 
 def test_pinned_loss_curve_of_a_tiny_run(tiny_prepared, tmp_path):
@@ -319,8 +329,8 @@ def test_pinned_loss_curve_of_a_tiny_run(tiny_prepared, tmp_path):
     got = [json.loads(ln) for ln in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in got] == [r["step"] for r in PINNED_CURVE]
     for g, want in zip(got, PINNED_CURVE):
-        for k in ("loss", "loss_vfm", "loss_tmp", "loss_p2s", "grad_norm"):
-            np.testing.assert_allclose(g[k], want[k], rtol=2e-5, err_msg=f"step {g['step']} {k}")
+        for k, rtol in PINNED_RTOL.items():
+            np.testing.assert_allclose(g[k], want[k], rtol=rtol, err_msg=f"step {g['step']} {k}")
 
 
 def test_loader_worker_processes_deliver_the_same_batches_in_order(tiny_prepared):

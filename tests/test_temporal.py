@@ -166,3 +166,51 @@ def test_bev_draws_the_sensor_box_where_its_pose_puts_it():
         img = bev(none, none, extent=40.0, size=800, ego=ego)  # 10 px per metre, origin at (400, 400)
         r, c = np.nonzero((img == 255).all(-1))
         assert (r.min(), r.max()) == rows and (c.min(), c.max()) == cols
+
+
+def test_hdbscan_labels_are_sklearns_where_no_distances_tie():
+    """min_samples=1 makes the mutual reachability the plain distance, which never ties on random
+    points: then the tie order cannot matter and sklearn's HDBSCAN must agree exactly. With
+    min_samples=5, edges that take one point's core distance tie, and only such points may differ."""
+    from sklearn.cluster import HDBSCAN
+
+    from largead_jax.prepared.temporal_segments import hdbscan_labels
+
+    rng = np.random.default_rng(0)
+    x = np.concatenate([rng.normal(c, 0.3, (150, 3)) for c in ([0, 0, 0], [3, 0, 0], [0, 4, 1])]
+                       + [rng.uniform(-4, 8, (60, 3))])
+    want = HDBSCAN(min_cluster_size=20, min_samples=1, copy=True).fit_predict(x)
+    assert want.max() == 2
+    np.testing.assert_array_equal(hdbscan_labels(x, 20, 1), want)
+    want5 = HDBSCAN(min_cluster_size=20, min_samples=5, copy=True).fit_predict(x)
+    assert (hdbscan_labels(x, 20, 5) != want5).sum() <= 2
+
+
+_GRID_CLUSTER = """
+import hashlib, sys
+import numpy as np
+from largead_jax.prepared.temporal_segments import hdbscan_labels
+rng = np.random.default_rng(1)
+# voxel centres: a grid, so most mutual-reachability distances tie
+cells = np.unique(np.floor(np.concatenate([rng.normal(c, 0.6, (900, 3)) for c in ([0, 0, 0], [2.5, 0, 0], [0, 3, 0])])
+                           / 0.15), axis=0)
+lab = hdbscan_labels((cells + 0.5) * 0.15, 20, 5)
+print(lab.max(), hashlib.sha1(lab.astype(np.int64).tobytes()).hexdigest())
+"""
+
+
+def test_temporal_clusters_do_not_depend_on_the_cpus_simd_extensions():
+    """numpy's default sort orders ties by the CPU's SIMD dispatch: with it turned off (as on a
+    CPU without AVX2) the clusters of grid-tied voxel centres must not change."""
+    import os
+    import subprocess
+    import sys
+
+    def run(**env):
+        out = subprocess.run([sys.executable, "-c", _GRID_CLUSTER], env={**os.environ, **env}, capture_output=True,
+                             text=True, check=True)
+        return out.stdout.split()
+
+    here, scalar = run(), run(NPY_DISABLE_CPU_FEATURES="X86_V3 X86_V4 AVX512_ICL AVX512_SPR")
+    assert int(here[0]) >= 1  # several clusters: the comparison means something
+    assert here == scalar

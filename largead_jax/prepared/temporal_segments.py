@@ -9,16 +9,27 @@ every point: a 64-beam pair has ~60k non-ground points, and the voxel centres (~
 cluster in a fraction of the time with the same segments at this resolution (measured in
 experiments/bench_data.py). Each point takes the cluster of its voxel, so the map stays exact.
 
-Library: scikit-learn's `HDBSCAN` (already a dependency). The `hdbscan` package's Boruvka
-KD-tree is faster on large clouds, but would be one more compiled dependency for a step that
-runs once, offline; bench_data.py prints the time per pair so a user can judge.
+Library: scikit-learn's HDBSCAN (already a dependency), run through its own building blocks
+(KD-tree core distances, Prim's MST, single linkage, excess-of-mass selection) so that the MST's
+edges are sorted with a stable sort: voxel centres lie on a grid, so many mutual-reachability
+distances tie, and `HDBSCAN.fit` orders tied edges with numpy's default sort, whose tie order
+depends on the CPU's SIMD extensions (AVX-512 vs AVX2 vs none gave different segments of one
+pair). The plane and pose arithmetic below is written elementwise rather than as BLAS products
+for the same reason: a point exactly at a threshold or a voxel face must land on the same side
+on every CPU. The `hdbscan` package's Boruvka KD-tree is faster on large clouds, but would be
+one more compiled dependency for a step that runs once, offline; bench_data.py prints the time
+per pair so a user can judge.
 """
 from __future__ import annotations
 
 import dataclasses
 
 import numpy as np
-from sklearn.cluster import HDBSCAN
+# the pieces of sklearn.cluster.HDBSCAN (pinned version), composed with a stable sort (docstring)
+from sklearn.cluster._hdbscan._linkage import make_single_linkage, mst_from_data_matrix
+from sklearn.cluster._hdbscan._tree import tree_to_labels
+from sklearn.metrics import DistanceMetric
+from sklearn.neighbors import NearestNeighbors
 
 
 @dataclasses.dataclass(frozen=True)
@@ -62,21 +73,42 @@ def ransac_ground(points: np.ndarray, distance: float = 0.25, iterations: int = 
     if not ok.any():
         return np.zeros(n, bool)
     normal, tri = normal[ok], tri[ok]
-    offset = -(normal * tri[:, 0]).sum(1)
+    offset = -_dot3(tri[:, 0], normal)
     sub = pts[rng.choice(n, size=min(n, 8192), replace=False)]
-    score = (np.abs(sub @ normal.T + offset) < distance).sum(0)
+    score = (np.abs(_dot3(sub[:, None, :], normal[None]) + offset) < distance).sum(0)
     best = int(np.argmax(score))
-    inl = np.abs(pts @ normal[best] + offset[best]) < distance
+    inl = np.abs(_dot3(pts, normal[best]) + offset[best]) < distance
     if inl.sum() >= 3:  # least-squares refit z = a x + b y + c on the inliers
-        A = np.c_[pts[inl, 0], pts[inl, 1], np.ones(inl.sum())]
-        (a, b, c), *_ = np.linalg.lstsq(A, pts[inl, 2], rcond=None)
-        nrm = np.array([-a, -b, 1.0]) / np.sqrt(a * a + b * b + 1.0)
-        inl = np.abs(pts @ nrm - c / np.sqrt(a * a + b * b + 1.0)) < distance
+        a, b, c = _plane_fit(pts[inl])
+        scale = np.sqrt(a * a + b * b + 1.0)
+        inl = np.abs((pts[:, 2] - a * pts[:, 0] - b * pts[:, 1]) - c) / scale < distance
     return inl
 
 
+def _dot3(p, q):
+    """Dot products over the last axis of length 3, as three products and two sums (no BLAS)."""
+    return p[..., 0] * q[..., 0] + p[..., 1] * q[..., 1] + p[..., 2] * q[..., 2]
+
+
+def _plane_fit(pts):
+    """Least squares z = a x + b y + c: the 3x3 normal equations about the centroid, solved by
+    Cramer's rule (the same operations, in the same order, on every CPU)."""
+    ctr = pts.mean(0)
+    x, y, z = (pts - ctr).T
+    sxx, sxy, syy, sxz, syz = (x * x).sum(), (x * y).sum(), (y * y).sum(), (x * z).sum(), (y * z).sum()
+    det = sxx * syy - sxy * sxy
+    if abs(det) <= 1e-12 * max(sxx * syy, 1e-300):  # collinear inliers: keep the horizontal fit
+        a = b = 0.0
+    else:
+        a = (sxz * syy - syz * sxy) / det
+        b = (syz * sxx - sxz * sxy) / det
+    return a, b, ctr[2] - a * ctr[0] - b * ctr[1]
+
+
 def _to_global(points, pose):
-    return points.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
+    p = points[:, :3].astype(np.float64)
+    rot, t = np.asarray(pose, np.float64)[:3, :3], np.asarray(pose, np.float64)[:3, 3]
+    return np.stack([_dot3(p, rot[i]) + t[i] for i in range(3)], axis=1)
 
 
 def temporal_segments(frames, params: SegmentParams = SegmentParams(), seed: int = 0) -> list[np.ndarray]:
@@ -117,9 +149,20 @@ def _cluster(points: np.ndarray, params: SegmentParams) -> np.ndarray:
         centres, inverse = points, np.arange(len(points))
     if len(centres) < params.min_cluster_size:
         return np.full(len(points), -1, np.int32)
-    lab = HDBSCAN(min_cluster_size=params.min_cluster_size, min_samples=params.min_samples,
-                  copy=True).fit_predict(centres)
+    lab = hdbscan_labels(centres, params.min_cluster_size, params.min_samples)
     return lab.astype(np.int32)[np.asarray(inverse).reshape(-1)]
+
+
+def hdbscan_labels(points: np.ndarray, min_cluster_size: int, min_samples: int) -> np.ndarray:
+    """sklearn's `HDBSCAN(min_cluster_size, min_samples).fit_predict(points)` (euclidean, KD-tree,
+    excess of mass), with the MST's tied edges kept in Prim's order by a stable sort."""
+    x = np.ascontiguousarray(points, np.float64)
+    k = min(min_samples, len(x))
+    dist, _ = NearestNeighbors(n_neighbors=k, algorithm="kd_tree", leaf_size=40).fit(x).kneighbors(x, k)
+    mst = mst_from_data_matrix(x, np.ascontiguousarray(dist[:, -1]), DistanceMetric.get_metric("euclidean"), 1.0)
+    mst = mst[np.argsort(mst["distance"], kind="stable")]
+    labels, _ = tree_to_labels(make_single_linkage(mst), min_cluster_size, "eom", False, 0.0, None)
+    return labels
 
 
 def _renumber(ids_list):
