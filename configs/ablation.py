@@ -13,6 +13,15 @@ Tables (the paper's, on the three embedded sources N = nuscenes_like, K = kitti_
 - "sensors": (f) and PPKT (point-wise) under 0 / 1 / 5 / 10% camera-LiDAR misalignment, LP and
   few-shot fine-tuning on N.
 - "sweep": each loss weight of (g) at 0.25 and 4 (the others at 1), LP on N, one seed.
+- "budget": how long pretraining must run: random init, (a) SLIC and (c) SAM at 80, 200, 400
+  and 800 pretraining steps (rows a_<steps>, c_sam_<steps>), LP on N, 3 seeds. The result
+  files keep the logged pretraining records, so the end-of-run L_vfm gap below chance
+  (ln vfm_rows - L_vfm) is read from them.
+
+The probe of the full setting trains to its plateau (defaults.py, probe: checked every 100 steps,
+stopped after 2 checks without a 1e-3 relative gain); its cap of 20000 steps is a guard that the
+80-step protocol's 2000 was not (every random-init probe stopped there): each LP result says how
+many steps its probe took.
 
 What every row shares (the protocol, fixed before the first full run): the same per-scan
 settings (one camera of 192 x 320, spatial crops of 12k points, temporal pairs in every batch
@@ -45,6 +54,9 @@ TABLES = {
     "sweep": {f"{t}_{w:g}": ("sam", True, True, True, False, 0.0, "NKW") for t in ("tmp", "p2s", "cdp")
               for w in (0.25, 4.0)},
 }
+BUDGETS = (80, 200, 400, 800)
+TABLES["budget"] = {"random": TABLES["ablation"]["random"],
+                    **{f"{r}_{n}": TABLES["ablation"][r] for r in ("a", "c_sam") for n in BUDGETS}}
 NAMES = {"random": "random init", "random_bn": "random init, BN re-estimated", "a": "(a) SLIC", "b": "(b) SLIC+STC",
          "c_sam": "(c) VFM (SAM)", "c_seem": "(c) VFM (SEEM)", "d": "(d) VFM+STC", "e": "(e) VFM+P2S",
          "f": "(f) VFM+STC+P2S", "g": "(g) all+CDP"}
@@ -52,23 +64,24 @@ NAMES = {"random": "random init", "random_bn": "random init, BN re-estimated", "
 EVALS = {"ablation": (("lp", "N"), ("ft", "N"), ("ft", "K"), ("ft", "W")),
          "sources": tuple((k, s) for s in "NKW" for k in ("lp", "ft")),
          "sensors": (("lp", "N"), ("ft", "N")),
-         "sweep": (("lp", "N"),)}
+         "sweep": (("lp", "N"),), "budget": (("lp", "N"),)}
 FRACTION_MODE = {"N": "scenes", "K": "scans", "W": "scenes"}  # nuScenes / SemanticKITTI / Waymo protocols
 
 SETTINGS = {
     # CI: the smallest model and data; checks that the notebook runs, its numbers mean nothing
-    "smoke": dict(seeds={"ablation": (0,), "sources": (0,), "sensors": (0,), "sweep": (0,)},
+    "smoke": dict(seeds={"ablation": (0,), "sources": (0,), "sensors": (0,), "sweep": (0,), "budget": (0,)},
                   rows={"ablation": ("random_bn", "g"), "sources": ("NKW",), "sensors": ("ppkt_1",),
-                        "sweep": ("tmp_0.25",)},
+                        "sweep": ("tmp_0.25",), "budget": ("a_80",)},
                   steps=2, arch="minkunet18", width=0.125, scenes=(2, 1, 3), points=3000, image_hw=(48, 80),
                   buckets=(16384, 32768), finetune_steps=2, probe_steps=60, fraction=50.0,
                   # one evaluation of each kind, to keep CI short
                   evals={"ablation": (("lp", "N"), ("ft", "K")), "sources": (("lp", "K"),), "sensors": (("lp", "N"),),
-                         "sweep": (("lp", "N"),)}),
+                         "sweep": (("lp", "N"),), "budget": (("lp", "N"),)}),
     # the README's tables: 5 seeds for "ablation", 3 for the others
-    "full": dict(seeds={"ablation": (0, 1, 2, 3, 4), "sources": (0, 1, 2), "sensors": (0, 1, 2), "sweep": (0,)},
+    "full": dict(seeds={"ablation": (0, 1, 2, 3, 4), "sources": (0, 1, 2), "sensors": (0, 1, 2), "sweep": (0,),
+                        "budget": (0, 1, 2)},
                  rows=None, steps=80, arch="minkunet18", width=0.25, scenes=(10, 5, 6), points=12000,
-                 image_hw=(192, 320), buckets=(16384, 32768, 65536, 131072), finetune_steps=100, probe_steps=2000,
+                 image_hw=(192, 320), buckets=(16384, 32768, 65536, 131072), finetune_steps=100, probe_steps=20000,
                  fraction=10.0, evals=EVALS),
 }
 
@@ -104,12 +117,16 @@ def get_config(arg=None):
     c.pretrain.update(steps=s["steps"], batch_size=2 * len(pre), cameras_per_scan=1, image_hw=s["image_hw"],
                       superpixel_kind=sp or "sam", misalignment_percent=mis, max_points_per_scan=s["points"],
                       crop="spatial", temporal_pairs=True, mixing="fixed", log_every=max(1, s["steps"] // 10),
-                      checkpoint_every=max(1, s["steps"]))
+                      checkpoint_every=max(1, s["steps"]), term_grad_norms=a.setting == "full")
     c.loss.vfm.enabled = sp is not None
     c.loss.tmp.enabled, c.loss.p2s.enabled, c.loss.cdp.enabled, c.loss.ppkt.enabled = stc, p2s, cdp, ppkt
     if a.table == "sweep":
         term, w = a.row.split("_")
         c.loss[term].weight = float(w)
+    if a.table == "budget":
+        if a.row != "random":  # the row's pretraining steps; the smoke setting keeps its own
+            steps = int(a.row.rsplit("_", 1)[1]) if a.setting == "full" else s["steps"]
+            c.pretrain.update(steps=steps, log_every=max(1, steps // 10), checkpoint_every=steps)
     c.finetune.update(steps=s["finetune_steps"], max_points_per_scan=s["points"], crop="spatial",
                       log_every=max(1, s["finetune_steps"] // 5), checkpoint_every=s["finetune_steps"])
     c.probe.update(steps=s["probe_steps"], source="N")

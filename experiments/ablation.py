@@ -41,7 +41,7 @@ from pathlib import Path
 
 from largead_jax import ablation
 from largead_jax.main import enable_compilation_cache
-from largead_jax.viz.curves import plot_sweep
+from largead_jax.viz.curves import plot_budget, plot_sweep
 
 HERE = Path(__file__).resolve().parent if "__file__" in globals() else Path.cwd()
 _spec = importlib.util.spec_from_file_location("ablation_config", HERE.parent / "configs" / "ablation.py")
@@ -98,7 +98,7 @@ for seed, table in order:
 # ## Tables
 
 # %%
-REFS = {"ablation": "a", "sources": "N", "sensors": None, "sweep": None}
+REFS = {"ablation": "a", "sources": "N", "sensors": None, "sweep": None, "budget": "random"}
 COLUMNS = {t: [f"{k}_{s}" for k, s in configs.evals(SETTING, t)] for t in configs.TABLES}
 md, summary = [], {}
 for table in TABLES:
@@ -130,11 +130,38 @@ if "sweep" in per_seed:  # (g) at weight 1 read from its result files: the ablat
     plot_sweep(sweep, RESULTS / "weight_sweep.png", f"embedded ablation, weight sweep ({SETTING}), LP on N, "
                f"seed {S['seeds']['sweep'][0]}", spread)
 
+# %% [markdown]
+# ## Budget curve (random init, (a) SLIC, (c) SAM; LP on N)
+# The table's budget: the smallest step count at which (a)'s LP is within 1 mIoU of the next
+# budget's (ablation.chosen_budget), a rule fixed before the runs.
+
+# %%
+budget = {}
+if "budget" in per_seed:
+    gaps = {}
+    for p in (RESULTS / "budget").glob("*_seed*.json"):
+        row, seed = p.stem.rsplit("_seed", 1)
+        gaps.setdefault(row, {})[int(seed)] = ablation.vfm_gap(json.loads(p.read_text()).get("pretrain", {})
+                                                               .get("records", []))
+    curves = ablation.budget_curves(per_seed["budget"], gaps)
+    rnd = ablation.summarise({"r": list(per_seed["budget"].get("random", {}).get("lp_N", {}).values())}).get("r")
+    ref = (rnd["mean"], rnd["std"], f"random init (n={rnd['n']})") if rnd and rnd["n"] else None
+    plot_budget(curves, RESULTS / "budget_curve.png", f"embedded ablation ({SETTING}): pretraining budget", ref)
+    budget = {"curves": {r: {str(n): v for n, v in c.items()} for r, c in curves.items()},
+              "chosen": ablation.chosen_budget(curves["a"]) if "a" in curves else None}
+    lines = ["| row | steps | LP_N | L_vfm gap (nats) |", "|---|---|---|---|"]
+    for r, c in curves.items():
+        for n, v in c.items():
+            gap = f"{v['gap']['mean']:.3f} ± {v['gap']['std']:.3f}" if v["gap"] else ""
+            lines.append(f"| {r} | {n} | {v['lp']['mean']:.2f} ± {v['lp']['std']:.2f} (n={v['lp']['n']}) | {gap} |")
+    md.append("### budget curve\n\n" + "\n".join(lines) + f"\n\nChosen budget: {budget['chosen']} steps.\n")
+    print(md[-1])
+
 # %%
 cpu = sum(json.loads(p.read_text())["cpu_s"] for p in RESULTS.glob("*/*.json"))
 wall = sum(json.loads(p.read_text())["wall_s"] for p in RESULTS.glob("*/*.json"))
 out = {"setting": SETTING, "seeds": {t: list(v) for t, v in S["seeds"].items()}, "tables": summary,
-       "sweep": {t: {str(w): v for w, v in p.items()} for t, p in sweep.items()},
+       "sweep": {t: {str(w): v for w, v in p.items()} for t, p in sweep.items()}, "budget": budget,
        "cpu_s_all_runs": cpu, "wall_s_all_runs": wall, "seconds_this_sitting": time.perf_counter() - t0}
 RESULTS.mkdir(parents=True, exist_ok=True)
 (RESULTS / "ablation.json").write_text(json.dumps(out, indent=1))

@@ -27,6 +27,7 @@ from .downstream.target import probe_classes
 from .prepared.cache import PreparedSource
 from .prepared.prepare import prepare
 from .train.loop import pretrain
+from .train.metric_log import read_metrics
 from .train.objective import Objective
 
 
@@ -102,7 +103,8 @@ def run_row(config, scratch, dataset, evals, result_path, fraction_modes: dict, 
         state = jax.device_get(state)
         backbone = (state["params"]["backbone"], state["batch_stats"]["backbone"])
         res.setdefault("pretrain", {"final_loss": last.get("loss"),
-                                    "terms": {k: v for k, v in last.items() if k.startswith("loss_")}})
+                                    "terms": {k: v for k, v in last.items() if k.startswith("loss_")},
+                                    "records": [_kept(r) for r in read_metrics(work / "metrics.jsonl")]})
     else:
         backbone = None
     res["cpu_s"] += time.process_time() - c0
@@ -122,6 +124,26 @@ def run_row(config, scratch, dataset, evals, result_path, fraction_modes: dict, 
         res["wall_s"] += time.perf_counter() - t0
         save()
     return res
+
+
+_KEPT = ("step", "loss", "grad_norm", "vfm_rows")
+
+
+def _kept(record: dict) -> dict:
+    """What a result file keeps of a logged pretraining step: losses, gradient norms (the total
+    and each term's), L_vfm's rows and the pairs' shared segments."""
+    return {k: v for k, v in record.items() if k in _KEPT or k.startswith(("loss_", "grad_norm/", "pairs/"))}
+
+
+def vfm_gap(records: list[dict], tail: float = 0.2) -> float | None:
+    """L_vfm's distance below chance at the end of a run: the mean over the logged steps of the
+    run's last `tail` of ln(vfm_rows) - L_vfm (InfoNCE over R rows starts at ln R)."""
+    rs = [r for r in records if "loss_vfm" in r and r.get("vfm_rows", 0) > 0]
+    if not rs:
+        return None
+    last = rs[-1]["step"]
+    end = [r for r in rs if r["step"] >= (1 - tail) * last] or rs[-1:]
+    return float(np.mean([np.log(r["vfm_rows"]) - r["loss_vfm"] for r in end]))
 
 
 # ------------------------------------------------------------------------------------ tables
@@ -179,6 +201,33 @@ def format_table(cells: dict, columns: list, names: dict, ref_name: str | None =
         lines.append(f"\nΔ: paired difference to {ref_name} over the seeds both have, with its 95% interval "
                      "(Student t).")
     return "\n".join(lines)
+
+
+def budget_curves(per_seed: dict, gaps: dict, column: str = "lp_N") -> dict:
+    """The budget table's curves: base row -> {steps: {"lp": summary, "gap": summary}} from its
+    rows "<base>_<steps>" (per_seed: row -> column -> {seed: mIoU}; gaps: row -> {seed: L_vfm gap});
+    rows without a step suffix (random init) are left out."""
+    out = {}
+    for row, cols in per_seed.items():
+        base, _, steps = row.rpartition("_")
+        if not steps.isdigit() or column not in cols:
+            continue
+        by_seed = cols[column]
+        g = [v for v in gaps.get(row, {}).values() if v is not None]
+        out.setdefault(base, {})[int(steps)] = {
+            "lp": summarise({"x": [by_seed[k] for k in sorted(by_seed)]})["x"],
+            "gap": summarise({"x": g})["x"] if g else None}
+    return {b: dict(sorted(c.items())) for b, c in out.items()}
+
+
+def chosen_budget(curve: dict, within: float = 1.0) -> int:
+    """The smallest step count whose mean LP is within `within` mIoU of the next budget's (the
+    rule of the embedded ablation's budget, fixed before its runs); the largest if none is."""
+    steps = sorted(curve)
+    for a, b in zip(steps, steps[1:]):
+        if curve[b]["lp"]["mean"] - curve[a]["lp"]["mean"] <= within:
+            return a
+    return steps[-1]
 
 
 def sweep_series(sweep_runs: dict, reference_runs: dict, seed: int, column: str = "lp_N"):

@@ -117,7 +117,8 @@ def base_config() -> mlc.ConfigDict:
         num_shards=1, num_devices=0,      # data parallelism: shards of the batch over devices (0 = all)
         augment=mlc.ConfigDict(dict(rotate=True, flip=True, scale=(0.95, 1.05), image_flip=True)),
         log_every=5, checkpoint_every=50, keep_checkpoints=2, prefetch=2,
-        loader_workers=0))                # > 0: batches (kernel maps) built by that many processes
+        loader_workers=0,                 # > 0: batches (kernel maps) built by that many processes
+        term_grad_norms=True))            # log steps: each term's backbone gradient norm (one backward each)
     # linear probe: frozen backbone + frozen BN, softmax regression head; source "" = the first.
     # Adam until the full training loss stops improving: checked every check_every steps, stopped
     # after `patience` checks without a relative gain of `tolerance`, or after `steps`

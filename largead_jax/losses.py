@@ -75,22 +75,38 @@ def _l2(x):
     return x * jax.lax.rsqrt(jnp.maximum(jnp.sum(x * x, axis=-1, keepdims=True), 1e-12))  # finite grad at 0
 
 
-def _points_to_prototypes(point_feats, point_ids, protos, proto_valid, num_segments, temperature):
+def _points_to_prototypes(point_feats, point_ids, protos, proto_valid, num_segments, temperature, groups: int = 1):
     """Mean over segments of the mean over their points of -log softmax_j(<f_p, c_j>/tau)[seg(p)],
-    over the segments that have points and a valid prototype."""
+    over the segments that have points and a valid prototype.
+
+    groups: the ids form `groups` equal blocks (one per temporal pair of a shard) that never meet:
+    a point's softmax runs over the prototypes of its own block, and the result is the mean over
+    the blocks that have a segment of each block's mean over its segments (Eq. 4 and 5 contrast
+    within one pair; blocks without a segment are left out)."""
+    if num_segments % groups:
+        raise ValueError(f"{num_segments} segments do not split into {groups} equal groups")
+    size = num_segments // groups
     ok, safe = _valid_ids(point_ids, num_segments)
+    row = jnp.minimum(safe, num_segments - 1)
     logits = (point_feats @ protos.T) / temperature
-    logits = jnp.where(proto_valid[None, :], logits, _NEG)
+    valid = proto_valid[None, :]
+    if groups > 1:
+        valid = valid & ((jnp.arange(num_segments) // size)[None, :] == (row // size)[:, None])
+    logits = jnp.where(valid, logits, _NEG)
     logp = jax.nn.log_softmax(logits, axis=1)
-    pos = jnp.take_along_axis(logp, jnp.minimum(safe, num_segments - 1)[:, None], axis=1)[:, 0]
-    use = ok & proto_valid[jnp.minimum(safe, num_segments - 1)]
+    pos = jnp.take_along_axis(logp, row[:, None], axis=1)[:, 0]
+    use = ok & proto_valid[row]
     per_seg, counts = segment_mean(-pos[:, None], jnp.where(use, point_ids, -1), num_segments)
     seg_ok = counts > 0
-    return jnp.where(seg_ok, per_seg[:, 0], 0.0).sum() / jnp.maximum(seg_ok.sum(), 1)
+    if groups == 1:
+        return jnp.where(seg_ok, per_seg[:, 0], 0.0).sum() / jnp.maximum(seg_ok.sum(), 1)
+    g_sum = jnp.where(seg_ok, per_seg[:, 0], 0.0).reshape(groups, size).sum(1)
+    g_n = seg_ok.reshape(groups, size).sum(1)
+    return jnp.where(g_n > 0, g_sum / jnp.maximum(g_n, 1), 0.0).sum() / jnp.maximum((g_n > 0).sum(), 1)
 
 
 def temporal_consistency_loss(feats_t, seg_t, feats_t1, seg_t1, num_segments: int, temperature: float = 0.07,
-                              queries=None):
+                              queries=None, groups: int = 1):
     """L_tmp = L^{t->t+1} + L^{t+1->t} (Eq. 4, made symmetric as the paper says).
 
     L^{t->t+1}: each point of frame t in temporal segment i is contrasted against the mean
@@ -99,27 +115,33 @@ def temporal_consistency_loss(feats_t, seg_t, feats_t1, seg_t1, num_segments: in
     within a segment, then over the segments present in both frames.
     queries: optional (q_feats_t, q_seg_t, q_feats_t1, q_seg_t1), the points whose terms are
     averaged (e.g. a sample of each frame); the segment means always use every point.
+    groups: several pairs in one id space, as equal blocks of ids: each pair is contrasted alone
+    and the pairs' losses are averaged (see _points_to_prototypes).
     """
     c1, n1 = segment_mean(feats_t1, seg_t1, num_segments)
     c0, n0 = segment_mean(feats_t, seg_t, num_segments)
     both = (n0 > 0) & (n1 > 0)
     qf0, qs0, qf1, qs1 = (feats_t, seg_t, feats_t1, seg_t1) if queries is None else queries
-    fwd = _points_to_prototypes(qf0, qs0, c1, both, num_segments, temperature)
-    bwd = _points_to_prototypes(qf1, qs1, c0, both, num_segments, temperature)
+    fwd = _points_to_prototypes(qf0, qs0, c1, both, num_segments, temperature, groups)
+    bwd = _points_to_prototypes(qf1, qs1, c0, both, num_segments, temperature, groups)
     return fwd + bwd
 
 
-def point_to_segment_loss(feats, seg, num_segments: int, temperature: float = 0.07, queries=None):
+def point_to_segment_loss(feats, seg, num_segments: int, temperature: float = 0.07, queries=None, groups: int = 1):
     """L_p2s (Eq. 5). The paper's sum over (j, a) is ill-formed; our reading: the prototypes
     c_j are the element-wise max-pooled point features of each segment (the text says
     max-pooling), and each point a of segment i is classified over all prototypes with c_i as the
     positive; losses are averaged over the N_k points of a segment, then over the M_k segments.
     queries: optional (q_feats, q_seg), the points whose terms are averaged (prototypes always
-    pool every point).
+    pool every point). groups: as in temporal_consistency_loss.
+    The prototypes are max-pools of unit vectors, not renormalised: the reading of the text as
+    written (max-pooling, then the same InfoNCE form as Eq. 4 with its segment means, which are
+    not renormalised either); a max-pool's norm grows with the segment's spread, which sharpens
+    the softmax of large segments.
     """
     c, n = segment_max(feats, seg, num_segments)
     qf, qs = (feats, seg) if queries is None else queries
-    return _points_to_prototypes(qf, qs, c, n > 0, num_segments, temperature)
+    return _points_to_prototypes(qf, qs, c, n > 0, num_segments, temperature, groups)
 
 
 def cross_source_loss(keys_m, keys_n, valid_m, valid_n, temperature: float = 0.07, symmetric: bool = True):

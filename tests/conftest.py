@@ -37,7 +37,8 @@ def tiny_config(frames=3, steps=4):
     c.data.prepare_workers = 1
     c.model.update(arch="minkunet18", width=0.125, buckets=(16384,))
     c.pretrain.update(steps=steps, batch_size=2, image_hw=(48, 80), cameras_per_scan=1, log_every=1,
-                      checkpoint_every=2, max_points_per_scan=3000, prefetch=1)
+                      checkpoint_every=2, max_points_per_scan=3000, prefetch=1,
+                      term_grad_norms=False)  # one backward per term at every log step: tested on its own
     return c
 
 

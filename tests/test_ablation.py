@@ -7,6 +7,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+
 from largead_jax import ablation
 
 ROOT = Path(__file__).parents[1]
@@ -77,6 +79,9 @@ def test_notebook_runs_in_its_smoke_setting(tmp_path):
     assert set(out["tables"]["ablation"]["g"]) == {"lp_N", "ft_K"}
     assert out["cpu_s_all_runs"] > 0 and (tmp_path / "results" / "weight_sweep.png").stat().st_size > 1000
     assert "Δ: paired difference" in (tmp_path / "results" / "ablation.md").read_text()
+    assert out["budget"]["chosen"] == 80 and (tmp_path / "results" / "budget_curve.png").stat().st_size > 1000
+    rec = json.loads((tmp_path / "results" / "budget" / "a_80_seed0.json").read_text())["pretrain"]["records"]
+    assert rec and all("vfm_rows" in r and "loss_vfm" in r for r in rec)
     # a second sitting finds every evaluation on disk and runs nothing
     t = (tmp_path / "results" / "ablation" / "g_seed0.json").stat().st_mtime_ns
     r = subprocess.run([sys.executable, str(NOTEBOOK)], env=env, capture_output=True, text=True, timeout=600)
@@ -99,3 +104,23 @@ def test_sweep_series_puts_the_reference_at_weight_one_and_gives_its_spread():
     assert spread == (24.0, 2.0, 3)  # mean and sample sd of 22, 24, 26
     curves, spread = ablation.sweep_series(runs, {1: 7.0}, seed=0)
     assert curves == {"tmp": {0.25: 20.0, 4.0: 18.0}} and spread is None
+
+
+def test_budget_rule_curves_and_the_vfm_gap_by_hand():
+    per_seed = {"random": {"lp_N": {0: 10.0, 1: 12.0}},
+                "a_80": {"lp_N": {0: 14.0, 1: 16.0}}, "a_200": {"lp_N": {0: 17.0, 1: 19.0}},
+                "a_400": {"lp_N": {0: 18.5, 1: 19.5}}, "a_800": {"lp_N": {0: 19.0, 1: 20.0}}}
+    gaps = {"a_80": {0: 0.5, 1: 0.7}, "a_200": {0: 1.0, 1: None}}
+    curves = ablation.budget_curves(per_seed, gaps)
+    assert list(curves) == ["a"] and list(curves["a"]) == [80, 200, 400, 800]  # random init has no budget
+    assert curves["a"][80]["lp"]["mean"] == 15.0 and abs(curves["a"][80]["gap"]["mean"] - 0.6) < 1e-12
+    assert curves["a"][200]["gap"]["n"] == 1 and curves["a"][400]["gap"] is None
+    # 80 -> 200 gains 3 (> 1), 200 -> 400 gains 1.0 (within 1): the budget is 200
+    assert ablation.chosen_budget(curves["a"]) == 200
+    assert ablation.chosen_budget({80: {"lp": {"mean": 1.0}}, 200: {"lp": {"mean": 5.0}}}) == 200  # none within: last
+    recs = [{"step": s, "loss_vfm": 4.0, "vfm_rows": 100.0} for s in (10, 20, 30, 40, 50, 60, 70, 80, 90, 100)]
+    recs[-1] = {"step": 100, "loss_vfm": 3.0, "vfm_rows": 50.0}
+    # the last 20% of the run: steps 80, 90, 100
+    want = np.mean([np.log(100) - 4, np.log(100) - 4, np.log(50) - 3])
+    assert abs(ablation.vfm_gap(recs) - want) < 1e-12
+    assert ablation.vfm_gap([{"step": 1, "loss": 2.0}]) is None

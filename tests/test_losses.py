@@ -126,6 +126,30 @@ def test_point_to_segment_loss_matches_numpy(data):
                                ref, rtol=1e-5)
 
 
+def test_pairs_in_one_shard_are_contrasted_alone_and_averaged():
+    """Two temporal pairs in one id space (ids k * T + id): each pair's loss is the loss of that
+    pair alone (the other pair's segments are no negatives), and the shard's value is their mean."""
+    rng = np.random.default_rng(5)
+    T = 6
+    f0, f1 = (_l2(rng.normal(size=(2, 30, 8))).astype(np.float32) for _ in range(2))
+    s0, s1 = rng.choice([0, 1, 2, 3, -1], size=(2, 30)), rng.choice([0, 1, 2, 4, 5, -1], size=(2, 30))
+    glob = lambda s: np.concatenate([np.where(s[k] >= 0, s[k] + k * T, -1) for k in range(2)])  # noqa: E731
+    F0, F1 = f0.reshape(60, 8), f1.reshape(60, 8)
+    alone = [float(losses.temporal_consistency_loss(f0[k], s0[k], f1[k], s1[k], T)) for k in range(2)]
+    got = float(losses.temporal_consistency_loss(F0, glob(s0), F1, glob(s1), 2 * T, groups=2))
+    np.testing.assert_allclose(got, np.mean(alone), rtol=1e-5)
+    mixed = float(losses.temporal_consistency_loss(F0, glob(s0), F1, glob(s1), 2 * T))  # the old wiring differs
+    assert abs(mixed - got) > 1e-3
+    alone = [float(losses.point_to_segment_loss(f0[k], s0[k], T)) for k in range(2)]
+    got = float(losses.point_to_segment_loss(F0, glob(s0), 2 * T, groups=2))
+    np.testing.assert_allclose(got, np.mean(alone), rtol=1e-5)
+    # a pair without segments is left out of the mean
+    empty = np.where(np.arange(60) < 30, glob(s0), -1)
+    np.testing.assert_allclose(float(losses.point_to_segment_loss(F0, empty, 2 * T, groups=2)), alone[0], rtol=1e-5)
+    with pytest.raises(ValueError, match="equal groups"):
+        losses.point_to_segment_loss(F0, glob(s0), 2 * T + 1, groups=2)
+
+
 def test_cross_source_loss_matches_numpy():
     rng = np.random.default_rng(4)
     km, kn = _l2(rng.normal(size=(6, 5))), _l2(rng.normal(size=(6, 5)))

@@ -192,7 +192,7 @@ def test_synchronised_batchnorm_makes_shards_see_global_statistics(tiny_prepared
 def test_main_job_end_to_end_writes_its_outputs(tiny_prepared, tmp_path):
     from largead_jax.main import run
 
-    c = _cfg(tiny_prepared, steps=2)
+    c = _cfg(tiny_prepared, steps=2, term_grad_norms=True)
     c.probe.update(steps=50)
     c.probe.source = "nusc"
     out = run(c, tmp_path)
@@ -206,7 +206,7 @@ def test_main_job_end_to_end_writes_its_outputs(tiny_prepared, tmp_path):
     import cv2
 
     curves = cv2.imread(str(tmp_path / "pictures" / "loss_curves.png"))  # drawn from metrics.jsonl
-    assert curves is not None and curves.shape[0] > 300 and curves.std() > 10
+    assert curves is not None and curves.shape[0] > 900 and curves.std() > 10  # three panels: the term norms too
 
 
 def test_loader_yields_temporal_pairs_with_shared_ids(tiny_prepared):
@@ -301,26 +301,37 @@ def test_temporal_terms_vanish_for_identical_frames():
 # that differ between machines, on one machine: native vs pure-XLA sparse conv, XLA's ISA capped
 # at AVX and at SSE4.2 (--xla_cpu_max_isa), one thread vs two (taskset, intra-op threads 1),
 # numpy's SIMD dispatch off (NPY_DISABLE_CPU_FEATURES=X86_V3) and OpenBLAS's Sandybridge and
-# Nehalem kernels. Largest relative deviation from this curve over those runs: 4.5e-6 on every
-# loss, 1.6e-6 on grad_norm at steps 1-2 and 1.1e-3 at step 4 (Adam's first updates are
-# g / |g| per weight, so last-bit differences of tiny gradients become lr-sized steps, and the
-# gradient norm feels them first). Tolerances: 4x those. A discrete change in the prepared data
-# moves the losses by far more: the temporal segments' old CPU-dependent tie order
-# (prepared/temporal_segments.py) moved step 1's loss by 1.7e-4.
+# Nehalem kernels (this curve and the one before the loader's keyed streams: the worse of the two
+# below). Largest relative deviation, steps 1 / 2 / 3 / 4: losses 2e-7 / 2e-7 / 1.7e-6 / 1.6e-5,
+# grad_norm 1.5e-7 / 1.6e-6 / 7.1e-5 / 1.1e-3 (Adam's first updates are g / |g| per weight, so
+# last-bit differences of tiny gradients become lr-sized steps, and they grow with each step).
+# Tolerances: about 4x those. A discrete change of the prepared data is far larger: the temporal
+# segments' old CPU-dependent tie order (prepared/temporal_segments.py) moved step 1's loss by 1.7e-4.
 PINNED_CURVE = [
-    {"step": 1, "loss": 19.09557, "loss_vfm": 5.351788, "loss_tmp": 8.979013, "loss_p2s": 4.764772, "grad_norm": 14.28784},
-    {"step": 2, "loss": 18.48753, "loss_vfm": 5.407565, "loss_tmp": 8.712076, "loss_p2s": 4.367888, "grad_norm": 10.40066},
-    {"step": 3, "loss": 17.64454, "loss_vfm": 5.175834, "loss_tmp": 8.218174, "loss_p2s": 4.250526, "grad_norm": 8.667919},
-    {"step": 4, "loss": 17.7254, "loss_vfm": 5.451983, "loss_tmp": 8.144554, "loss_p2s": 4.128858, "grad_norm": 7.707345},
+    {"step": 1, "loss": 19.140587, "loss_vfm": 5.455029, "loss_tmp": 8.9877224, "loss_p2s": 4.6978359, "grad_norm": 12.528241},
+    {"step": 2, "loss": 18.47121, "loss_vfm": 5.4125862, "loss_tmp": 8.6424923, "loss_p2s": 4.416132, "grad_norm": 9.7190542},
+    {"step": 3, "loss": 17.604328, "loss_vfm": 5.2865605, "loss_tmp": 8.256815, "loss_p2s": 4.0609522, "grad_norm": 10.065668},
+    {"step": 4, "loss": 17.653605, "loss_vfm": 5.2091489, "loss_tmp": 8.3004189, "loss_p2s": 4.1440368, "grad_norm": 6.5560431},
 ]
-PINNED_RTOL = {"loss": 2e-5, "loss_vfm": 2e-5, "loss_tmp": 2e-5, "loss_p2s": 2e-5, "grad_norm": 5e-3}
+PINNED_RTOL = {1: (1e-6, 1e-6), 2: (1e-6, 1e-5), 3: (1e-5, 3e-4), 4: (7e-5, 5e-3)}  # step: (losses, grad_norm)
 
 
 def test_pinned_loss_curve_of_a_tiny_run(tiny_prepared, tmp_path):
+    """The pinned curve, and each logged step's grad_norm/<term>: at step 1 the norm over the
+    backbone's parameters (not the heads) of the gradient of weight * term at the initial
+    parameters, recomputed here with jax.grad of one shard's loss, outside the mesh and the
+    weight masking of train/step.py."""
+    import jax.numpy as jnp
+    import optax
+
+    from largead_jax.models.teachers import build_teacher
+    from largead_jax.sparse.batch import shard
+    from largead_jax.train.step import StepSpec, init_state, shard_loss
+
     c = _cfg(tiny_prepared, steps=4, lr=1e-3, checkpoint_every=4, superpixel_kind="slic", id_mode="per_image",
              max_points_per_scan=3000, image_hw=(48, 80), cameras_per_scan=1, temperature=0.07, weight_decay=1e-4,
              warmup_frac=0.1, clip_norm=1.0, max_superpixels_per_image=256, max_temporal_segments=256,
-             temporal_points_per_scan=2048, misalignment_percent=0.0, mixing="mixed")
+             temporal_points_per_scan=2048, misalignment_percent=0.0, mixing="mixed", term_grad_norms=True)
     c.pretrain.augment.update(rotate=True, flip=True, scale=(0.95, 1.05), image_flip=True)
     c.teacher.update(name="efficientnet_lite0", weights="default", endpoint="stage5")
     c.model.update(arch="minkunet18", width=0.125, embed_dim=64, buckets=(16384,))
@@ -329,8 +340,25 @@ def test_pinned_loss_curve_of_a_tiny_run(tiny_prepared, tmp_path):
     got = [json.loads(ln) for ln in (tmp_path / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in got] == [r["step"] for r in PINNED_CURVE]
     for g, want in zip(got, PINNED_CURVE):
-        for k, rtol in PINNED_RTOL.items():
+        for k in ("loss", "loss_vfm", "loss_tmp", "loss_p2s", "grad_norm"):
+            rtol = PINNED_RTOL[g["step"]][k == "grad_norm"]
             np.testing.assert_allclose(g[k], want[k], rtol=rtol, err_msg=f"step {g['step']} {k}")
+        assert {k for k in g if k.startswith("grad_norm/")} == {"grad_norm/vfm", "grad_norm/tmp", "grad_norm/p2s"}
+    teacher, tv, _, _ = build_teacher(c.teacher.name, c.teacher.weights, c.teacher.endpoint, seed=int(c.seed))
+    spec = StepSpec.from_config(c, teacher)
+    full = PretrainLoader(c, c.data.dataset_dir).batch(0)[0]  # one shard on the leading axis
+    state = init_state(shard(full, 0), tv, int(c.seed), spec=spec)
+
+    @jax.jit
+    def grad_of(weights):  # batch norm synchronises over "data": a vmap of one shard names it
+        f = lambda bb: jax.grad(lambda p: shard_loss(p, state["batch_stats"], bb, tv, weights, spec)[0])(  # noqa: E731
+            state["params"])
+        return jax.tree_util.tree_map(lambda a: a[0], jax.vmap(f, axis_name="data")(full))
+
+    for term in ("vfm", "tmp", "p2s"):
+        g = grad_of({t: jnp.float32(t == term) for t in ("vfm", "tmp", "p2s")})
+        want = float(optax.tree.norm({k: v for k, v in g.items() if k not in ("point_head", "image_head")}))
+        np.testing.assert_allclose(got[0][f"grad_norm/{term}"], want, rtol=2e-4, err_msg=term)
 
 
 def test_loader_worker_processes_deliver_the_same_batches_in_order(tiny_prepared):
@@ -343,3 +371,4 @@ def test_loader_worker_processes_deliver_the_same_batches_in_order(tiny_prepared
         assert stats == want_stats
         for x, y in zip(jax.tree_util.tree_leaves(b), jax.tree_util.tree_leaves(want)):
             np.testing.assert_array_equal(x, y)
+

@@ -6,9 +6,10 @@ points removed is returned so the caller can count it. Two crops:
 - "random": a uniform random subsample. Cheap, but it thins the scan: a network trained on it
   sees about a third of the neighbours per voxel that a full scan has at evaluation (its batch
   statistics do not transfer);
-- "spatial": the `cap` points nearest (in the ground plane) to a random centre point, drawn
-  among `candidates` (e.g. the points that a camera sees) when there are any: a contiguous
-  region at the scan's own density.
+- "spatial": the `cap` points nearest (in the ground plane) to a centre: a given one (the
+  pretraining loader places one centre in the world frame for both frames of a temporal pair),
+  else a random point drawn among `candidates` (e.g. the points that a camera sees) when there
+  are any: a contiguous region at the scan's own density.
 """
 from __future__ import annotations
 
@@ -36,27 +37,31 @@ def augment_from_config(points, rng, aug):
 CROPS = ("random", "spatial")
 
 
-def crop_indices(points: np.ndarray, cap: int, rng, mode: str = "random", candidates=None) -> np.ndarray | None:
-    """Sorted indices of the points to keep when a scan exceeds cap > 0 points, else None."""
+def crop_indices(points: np.ndarray, cap: int, rng, mode: str = "random", candidates=None,
+                 centre=None) -> np.ndarray | None:
+    """Sorted indices of the points to keep when a scan exceeds cap > 0 points, else None.
+    centre: the spatial crop's (x, y), in the coordinates of `points` (default: drawn)."""
     n = len(points)
     if not cap or n <= cap:
         return None
     if mode == "random":
         return np.sort(rng.choice(n, cap, replace=False))
     if mode == "spatial":
-        pool = np.flatnonzero(candidates) if candidates is not None and np.any(candidates) else np.arange(n)
-        centre = points[pool[rng.integers(len(pool))], :2]
+        if centre is None:
+            pool = np.flatnonzero(candidates) if candidates is not None and np.any(candidates) else np.arange(n)
+            centre = points[pool[rng.integers(len(pool))], :2]
         d = ((points[:, :2] - centre) ** 2).sum(1)
         return np.sort(np.argpartition(d, cap - 1)[:cap])
     raise ValueError(f"unknown crop {mode!r}; choose from {CROPS}")
 
 
-def crop(arrays: dict, cap: int, rng, mode: str = "random", points=None, candidates=None) -> tuple[dict, int]:
+def crop(arrays: dict, cap: int, rng, mode: str = "random", points=None, candidates=None,
+         centre=None) -> tuple[dict, int]:
     """(arrays with their first axis cropped to `cap` rows, rows removed); arrays share their
     first axis (points, features, per-point ids); `points` (default arrays["points"]) place the
     spatial crop."""
     pts = arrays["points"] if points is None else points
-    keep = crop_indices(pts, cap, rng, mode, candidates)
+    keep = crop_indices(pts, cap, rng, mode, candidates, centre)
     if keep is None:
         return arrays, 0
     return {k: v[keep] for k, v in arrays.items()}, len(pts) - len(keep)

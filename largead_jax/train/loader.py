@@ -16,6 +16,7 @@ import dataclasses
 import logging
 import queue
 import threading
+import zlib
 
 import cv2
 import numpy as np
@@ -109,12 +110,40 @@ class PretrainLoader:
         self.cdp_kind = config.loss.cdp.class_kind if "cdp" in self.objective.terms else None
         self.num_classes = self.objective.classes
 
+    # ------------------------------------------------------------------ random streams
+    def _stream(self, step: int, key: str, draw: int, *purpose: int) -> np.random.Generator:
+        """The generator of one draw of a source in a step: draw j of source `key` at `step` uses
+        the same numbers in every config of one seed, whatever the row's superpixels, losses or
+        other sources, so rows of a table see the same scans, cameras, crops and augmentation."""
+        return np.random.default_rng([self.seed, int(step), 12, zlib.crc32(key.encode()), int(draw), *purpose])
+
+    def _cameras(self, frames, rng) -> list[str]:
+        """Names of the cameras a draw uses: the same cameras in every frame of a pair."""
+        names = [c.name for c in frames[0].cameras if all(any(o.name == c.name for o in f.cameras) for f in frames[1:])]
+        if not names:
+            return []
+        pick = rng.choice(len(names), size=min(self.cams, len(names)), replace=False)
+        return [names[i] for i in pick]
+
+    def _crop_centre(self, frame, cam_names, rng):
+        """The spatial crop's centre, in the world frame (one place for both frames of a pair):
+        a point that a chosen camera sees (whatever the superpixels cover); None if the scans
+        are not spatially cropped."""
+        cap = int(self.cfg.max_points_per_scan)
+        if self.cfg.crop != "spatial" or not cap:
+            return None
+        seen = [project_points(frame.points, c.K, c.T_cam_lidar, c.hw)[0] for c in map(frame.camera, cam_names)]
+        pool = np.unique(np.concatenate(seen)) if seen else np.zeros(0, np.int64)
+        p = frame.points[pool[rng.integers(len(pool))] if len(pool) else rng.integers(frame.num_points), :3]
+        return np.asarray(frame.pose, np.float64)[:3, :3] @ p.astype(np.float64) + np.asarray(frame.pose)[:3, 3]
+
     # ------------------------------------------------------------------ one scan
-    def _scan(self, entry: SourceEntry, index: int, slot: int, rng, tmp_ids=None, tmp_slot: int = 0) -> dict:
-        """One scan's arrays. tmp_ids: its temporal segment ids (pair partners share tmp_slot,
-        so one segment has one id in both frames of the pair)."""
+    def _scan(self, entry: SourceEntry, index: int, frame, slot: int, cam_names, centre, draw, tmp_ids=None,
+              tmp_slot: int = 0) -> dict:
+        """One scan's arrays. cam_names / centre (world frame): the draw's cameras and crop
+        centre; draw(purpose): this frame's random streams. tmp_ids: its temporal segment ids
+        (pair partners share tmp_slot, so one segment has one id in both frames of the pair)."""
         pc = self.cfg
-        frame = entry.data[index]
         maps, classes = entry.data.superpixels(index, pc.superpixel_kind)
         if pc.id_mode == "per_class" and classes is None:
             raise ValueError(f"id_mode per_class needs superpixels with classes, '{pc.superpixel_kind}' has none")
@@ -124,8 +153,9 @@ class PretrainLoader:
                 raise ValueError(f"loss.cdp.class_kind '{self.cdp_kind}' has no classes (use a VFM kind such as 'seem')")
         cams = frame.cameras
         if pc.misalignment_percent:
-            cams = perturbed_cameras(frame, float(pc.misalignment_percent), rng)
-        chosen = rng.choice(len(cams), size=min(self.cams, len(cams)), replace=False) if cams else []
+            cams = perturbed_cameras(frame, float(pc.misalignment_percent), draw(0))
+        names = [c.name for c in cams]
+        chosen = [names.index(n) for n in cam_names]
         H, W = self.hw
         resized = [resize_camera(cams[ci].image, maps[ci], cams[ci].K, self.hw) for ci in chosen]
         projs = [Projection(cams[ci].name, *project_points(frame.points, K, cams[ci].T_cam_lidar, self.hw))
@@ -145,10 +175,11 @@ class PretrainLoader:
         images = np.zeros((self.cams, H, W, 3), np.uint8)
         pix_ids = np.full((self.cams, H, W), -1, np.int32)
         point_pix = np.full(frame.num_points, -1, np.int32)
+        flips = draw(1)
         for c, ((img, _, _), ids, pr) in enumerate(zip(resized, sps.pixel_ids, projs)):
             gids = np.where(ids >= 0, ids + base, -1)
             col = pr.pixels[:, 1]
-            if pc.augment.image_flip and rng.random() < 0.5:
+            if pc.augment.image_flip and flips.random() < 0.5:
                 img, gids, col = img[:, ::-1], gids[:, ::-1], W - 1 - col  # image, superpixels, pixels mirror together
             images[c], pix_ids[c] = img, gids
             if self.ppkt:  # each point's pixel in the shard's flat pixel array (first camera that sees it)
@@ -165,10 +196,15 @@ class PretrainLoader:
             tmp_dropped = len(np.unique(t[over])) if over.any() else 0
             tmp = np.where((t >= 0) & ~over, t + tmp_slot * self.tmax, -1).astype(np.int32)
         feats = entry.norm(frame.features)
+        rng = draw(2)
         pts = augment_from_config(frame.points, rng, pc.augment)
+        local = None
+        if centre is not None:  # the world centre in this frame's LiDAR coordinates (before augmentation)
+            pose = np.asarray(frame.pose, np.float64)
+            local = pose[:3, :3].T @ (centre - pose[:3, 3])
         per_point, cropped = crop(dict(points=pts, feats=feats.astype(np.float32), sp=point_ids, tmp=tmp,
                                        cls=point_cls, pix=point_pix), int(pc.max_points_per_scan), rng, pc.crop,
-                                  candidates=point_ids >= 0)
+                                  points=frame.points, centre=None if local is None else local[:2])
         return dict(per_point, images=images, pix_ids=pix_ids, dropped=sps.dropped, cropped=cropped,
                     tmp_dropped=tmp_dropped)
 
@@ -176,9 +212,10 @@ class PretrainLoader:
     def batch(self, step: int):
         """(Batch, host stats) of `step`: config.pretrain.num_shards sub-batches stacked on a
         leading axis (one per data-parallel shard), each with the same static capacities. With
-        temporal losses on, scans come in pairs (t, t+n) of one source: slots 2k and 2k+1."""
+        temporal losses on, scans come in pairs (t, t+n) of one source: slots 2k and 2k+1, one
+        set of cameras and one crop region (in the world frame) for both."""
         pc = self.cfg
-        rng = np.random.default_rng([self.seed, int(step), 11])
+        rng = np.random.default_rng([self.seed, int(step), 11])  # the sources of the draws only
         B = int(pc.batch_size)
         draws = B // 2 if self.pairs else B
         if pc.mixing == "per_batch":
@@ -190,21 +227,29 @@ class PretrainLoader:
         else:
             raise ValueError(f"unknown mixing {pc.mixing!r}: 'mixed', 'per_batch' or 'fixed'")
         per = B // self.shards
-        scans, scan_src = [], []
+        scans, scan_src, shared, seen = [], [], [], {}
         for d, s in enumerate(src):
             entry = self.sources[s]
-            if not self.pairs:
-                scans.append(self._scan(entry, int(rng.integers(len(entry.data))), d % per, rng))
+            j = seen[s] = seen.get(s, -1) + 1  # the j-th draw of this source in this step
+            pick = self._stream(step, entry.key, j)
+            if self.pairs:
+                anchor = entry.anchors[int(pick.integers(len(entry.anchors)))]
+                ids, partner, pids = entry.data.temporal(anchor)
+                items, tmp = [anchor, partner], ([ids, pids] if self.temporal else [None, None])
+            else:
+                items, tmp = [int(pick.integers(len(entry.data)))], [None]
+            frames = [entry.data[i] for i in items]
+            cam_names = self._cameras(frames, pick)
+            centre = self._crop_centre(frames[0], cam_names, pick)
+            slot = (len(items) * d) % per
+            for k, (item, frame, t) in enumerate(zip(items, frames, tmp)):
+                def draw(purpose, k=k):
+                    return self._stream(step, entry.key, j, k + 1, purpose)
+
+                scans.append(self._scan(entry, item, frame, slot + k, cam_names, centre, draw, t, slot // 2))
                 scan_src.append(s)
-                continue
-            anchor = entry.anchors[int(rng.integers(len(entry.anchors)))]
-            ids, partner, pids = entry.data.temporal(anchor)
-            if not self.temporal:
-                ids = pids = None
-            slot = (2 * d) % per
-            scans.append(self._scan(entry, anchor, slot, rng, ids, slot // 2))
-            scans.append(self._scan(entry, partner, slot + 1, rng, pids, slot // 2))
-            scan_src += [s, s]
+            if self.temporal:
+                shared.append(_shared_segments(ids, pids, scans[-2]["tmp"], scans[-1]["tmp"]))
         groups = [scans[i * per:(i + 1) * per] for i in range(self.shards)]
         buckets = tuple(self.model_cfg.buckets)
         built = [self._collate(g, buckets) for g in groups]
@@ -216,16 +261,24 @@ class PretrainLoader:
         for i, ((sb, b), g) in enumerate(zip(built, groups)):
             extra = dict(images=np.concatenate([s["images"] for s in g]), pixel_sp=np.concatenate([s["pix_ids"] for s in g]),
                          source=np.array(scan_src[i * per:(i + 1) * per], np.int32))
+            sample_rng = np.random.default_rng([self.seed, int(step), 13, i])
             if self.temporal:
-                extra["tmp_sample"] = self._sample(g, "tmp", self.tmp_points, rng)
+                extra["tmp_sample"] = self._sample(g, "tmp", self.tmp_points, sample_rng)
             if self.ppkt:
-                extra["ppkt_sample"] = self._sample(g, "pix", self.ppkt, rng)
+                extra["ppkt_sample"] = self._sample(g, "pix", self.ppkt, sample_rng)
             parts.append(b.replace(**extra))
         stats = {"bucket": top, "points": sum(len(s["points"]) for s in scans),
                  "dropped_superpixels": sum(s["dropped"] for s in scans),
                  "dropped_temporal_segments": sum(s["tmp_dropped"] for s in scans),
                  "cropped_points": sum(s["cropped"] for s in scans),
+                 "vfm_rows": float(np.mean([_vfm_rows(g) for g in groups])),
                  "sources": [self.sources[s].key for s in scan_src]}
+        if self.temporal:
+            stats["pairs/shared_segments"] = float(np.mean([a for a, _, _ in shared]))
+            frac = [a / b for a, b, _ in shared if b > 0]
+            stats["pairs/shared_fraction"] = float(np.mean(frac)) if frac else 0.0
+            frac = [a / n for a, _, n in shared if n > 0]
+            stats["pairs/aligned_fraction"] = float(np.mean(frac)) if frac else 0.0
         return stack(parts), stats
 
     def _collate(self, scans, buckets, min_points: int = 0):
@@ -307,6 +360,25 @@ class PretrainLoader:
                     pending[ahead] = ex.submit(_worker_batch, ahead)
                 yield nxt, batch, stats
                 nxt += 1
+
+
+def _vfm_rows(scans) -> int:
+    """Superpixels of a shard with pixels and points after the loader: the rows of its L_vfm
+    InfoNCE (its chance level is ln of this)."""
+    pix = np.unique(np.concatenate([s["pix_ids"].ravel() for s in scans]))
+    pts = np.unique(np.concatenate([s["sp"] for s in scans]))
+    return len(np.intersect1d(pix[pix >= 0], pts[pts >= 0]))
+
+
+def _shared_segments(ids0, ids1, kept0, kept1) -> tuple[int, int, int]:
+    """Temporal segments of a pair: (present in both frames after the loader, in both frames of
+    the prepared pair, in frame t after the loader). The first over the second is what cropping
+    left of the pair's signal (it falls with the crop's size); the first over the third says
+    whether the two crops cover one place (independent crops and cameras gave about half)."""
+    def both(a, b):
+        return len(np.intersect1d(a[a >= 0], b[b >= 0]))
+
+    return both(kept0, kept1), both(np.asarray(ids0), np.asarray(ids1)), len(np.unique(kept0[kept0 >= 0]))
 
 
 _LOADER = None

@@ -27,14 +27,15 @@ from .distributed import global_batch, replicate
 from .loader import PretrainLoader
 from .metric_log import MetricLog, read_metrics
 from .objective import loss_weights
-from .step import StepSpec, init_state, train_step
+from .step import StepSpec, init_state, term_gradient_norms, train_step
 
 log = logging.getLogger(__name__)
 
 # what a pretraining state does not depend on: the jobs after it, bookkeeping, parallelism
 _NOT_STATE = ("job", "downstream", "finetune", "robustness", "probe", "distributed", "restart", "data.prepare_workers",
               "data.dataset_dir", "pretrain.log_every", "pretrain.checkpoint_every", "pretrain.keep_checkpoints",
-              "pretrain.prefetch", "pretrain.num_devices", "pretrain.loader_workers", "model.probe_buckets")
+              "pretrain.prefetch", "pretrain.num_devices", "pretrain.loader_workers", "pretrain.term_grad_norms",
+              "model.probe_buckets")
 
 
 class NonFiniteLoss(FloatingPointError):
@@ -94,15 +95,20 @@ def _pretrain(config, workdir: Path, progress: bool, stop_after: int | None):
                 except StopIteration:
                     break
                 wait += time.perf_counter() - t_w
-                state, m = train_step(state, global_batch(batch, spec.mesh), teacher_vars, weights, spec=spec)
                 done = step + 1
+                logs = done % int(pc.log_every) == 0 or done == end
+                gb = global_batch(batch, spec.mesh)
+                # before the step: train_step donates the state
+                norms = term_gradient_norms(state, gb, teacher_vars, weights, spec) if logs and pc.term_grad_norms else {}
+                state, m = train_step(state, gb, teacher_vars, weights, spec=spec)
                 loss = float(m["loss"])  # checked every step, before anything of it is saved
                 if not math.isfinite(loss):
                     terms = {k: float(v) for k, v in m.items() if k.startswith("loss_")}
                     raise NonFiniteLoss(f"pretraining step {done}: loss {loss} ({terms}); stopped, nothing of this step "
                                         f"was saved (lower pretrain.lr, or check the data)")
-                if done % int(pc.log_every) == 0 or done == end:
+                if logs:
                     m = {k: float(v) for k, v in jax.device_get(m).items()}
+                    m.update({f"grad_norm/{k}": v for k, v in norms.items()})
                     now = time.perf_counter()
                     n_steps = done - last.get("step", start)
                     rec = {"step": done, **m, "steps_per_s": n_steps / (now - t_prev),

@@ -5,6 +5,7 @@ Segment id spaces per shard (the loader lays its ids out this way):
 - superpixels: scan slot s, camera c -> ids (s * C + c) * max_superpixels_per_image + id
   (per_image) or s * C * max_superpixels_per_image + class (per_class);
 - temporal segments: pair k -> ids k * max_temporal_segments + id, shared by its two frames;
+  L_tmp and L_p2s contrast each pair alone (the blocks never meet) and average the pairs;
 - pixels: scan slot s, camera c, row r, column u -> ((s * C + c) * H + r) * W + u (PPKT).
 """
 from __future__ import annotations
@@ -26,6 +27,7 @@ class Objective:
     temporal_segments: int    # temporal segment ids per shard
     sources: int              # sources of the config (L_cdp pools per source and class)
     classes: int              # VFM classes of L_cdp
+    pairs: int = 1            # temporal pairs per shard: L_tmp / L_p2s contrast within each pair
 
     @classmethod
     def from_config(cls, config) -> "Objective":
@@ -35,7 +37,7 @@ class Objective:
         # L_cdp contrasts sources: with one source there is nothing to pair
         terms = tuple(t for t in TERMS if lc[t].enabled and (t != "cdp" or sources > 1))
         return cls(terms, float(pc.temperature), per * int(pc.cameras_per_scan) * int(pc.max_superpixels_per_image),
-                   per // 2 * int(pc.max_temporal_segments), sources, int(lc.cdp.num_classes))
+                   per // 2 * int(pc.max_temporal_segments), sources, int(lc.cdp.num_classes), max(per // 2, 1))
 
     @property
     def temporal(self) -> bool:
@@ -85,10 +87,12 @@ def loss_terms(point_emb, pixel_emb, batch, objective: Objective) -> dict:
         qe = point_emb[jnp.maximum(idx, 0)]
         q0, q1 = jnp.where(ok, t0[jnp.maximum(idx, 0)], -1), jnp.where(ok, t1[jnp.maximum(idx, 0)], -1)
     if "tmp" in objective.terms:  # Eq. 4 between the frames of each pair
-        terms["tmp"] = losses.temporal_consistency_loss(point_emb, t0, point_emb, t1, T, tau, queries=(qe, q0, qe, q1))
+        terms["tmp"] = losses.temporal_consistency_loss(point_emb, t0, point_emb, t1, T, tau, queries=(qe, q0, qe, q1),
+                                                        groups=objective.pairs)
     if "p2s" in objective.terms:  # Eq. 5 within each frame (prototypes "at timestamp t"), averaged
-        terms["p2s"] = 0.5 * (losses.point_to_segment_loss(point_emb, t0, T, tau, queries=(qe, q0))
-                              + losses.point_to_segment_loss(point_emb, t1, T, tau, queries=(qe, q1)))
+        g = objective.pairs
+        terms["p2s"] = 0.5 * (losses.point_to_segment_loss(point_emb, t0, T, tau, queries=(qe, q0), groups=g)
+                              + losses.point_to_segment_loss(point_emb, t1, T, tau, queries=(qe, q1), groups=g))
     if "cdp" in objective.terms:  # Eq. 10
         terms["cdp"] = cross_source_term(point_emb, batch, objective.sources, objective.classes, tau)
     if "ppkt" in objective.terms:  # point-to-pixel pairs (PPKT)

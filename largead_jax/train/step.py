@@ -149,3 +149,23 @@ def batch_gradients(state, batch, teacher_vars, weights, spec: StepSpec):
         return g, jax.lax.pmean(total, "data"), stats
 
     return _over_mesh(local, spec, (P(), P(), P()))(state, batch, teacher_vars, weights)
+
+
+_HEADS = ("point_head", "image_head")
+
+
+@jax.jit
+def _backbone_norm(grads):
+    return optax.tree.norm({k: v for k, v in grads.items() if k not in _HEADS})
+
+
+def term_gradient_norms(state, batch, teacher_vars, weights, spec: StepSpec) -> dict:
+    """{term: norm of the backbone's gradient of weight * term} on this batch, before clipping:
+    the terms' balance in an update, which the clipped sum hides. One backward per term through
+    batch_gradients (the weights are an input: one compiled program serves every term)."""
+    out = {}
+    for t in spec.objective.terms:
+        only = {k: jnp.where(k == t, v, jnp.zeros_like(v)) for k, v in weights.items()}
+        grads, _, _ = batch_gradients(state, batch, teacher_vars, only, spec=spec)
+        out[t] = float(_backbone_norm(grads))
+    return out

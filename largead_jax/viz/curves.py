@@ -26,23 +26,34 @@ def _save(fig, path, dpi) -> Path:
 
 def loss_curves(records: list[dict], path, title: str = "pretraining") -> Path:
     """Every loss term (the `loss*` keys of metrics.jsonl records) against the step; the total
-    on its own axis above the terms."""
+    on its own axis above the terms; below them, when recorded, each term's backbone gradient
+    norm (`grad_norm/<term>`) beside the total's (before clipping)."""
     plt = _pyplot()
     if not records:
         raise ValueError("no metric records to plot")
     steps = [r["step"] for r in records]
     terms = sorted({k for r in records for k in r if k.startswith("loss_")})
-    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    norms = sorted({k for r in records for k in r if k.startswith("grad_norm/")})
+    fig, axes = plt.subplots(3 if norms else 2, 1, figsize=(7, 8.5 if norms else 6), sharex=True)
+    top, bottom = axes[:2]
     top.plot(steps, [r.get("loss") for r in records], marker="o", ms=3, color="black", label="total (Eq. 12)")
     top.set_ylabel("weighted total")
     top.set_title(title)
     top.legend()
     for t in terms:
         bottom.plot(steps, [r.get(t) for r in records], marker="o", ms=3, label=t.replace("loss_", "L_"))
-    bottom.set_xlabel("step")
+    axes[-1].set_xlabel("step")
     bottom.set_ylabel("loss term (unweighted)")
     if terms:
         bottom.legend()
+    if norms:
+        g = axes[2]
+        g.plot(steps, [r.get("grad_norm") for r in records], marker="o", ms=3, color="black", label="total (all params)")
+        for t in norms:
+            g.plot(steps, [r.get(t) for r in records], marker="o", ms=3, label="L_" + t.split("/", 1)[1])
+        g.set_ylabel("backbone gradient norm\n(weighted term, unclipped)")
+        g.set_yscale("log")
+        g.legend(fontsize=8)
     return _save(fig, path, 110)
 
 
@@ -70,3 +81,32 @@ def plot_sweep(sweep: dict, path, title: str, spread: tuple | None = None) -> Pa
     ax.set_title(title)
     ax.legend()
     return _save(fig, path, 120)
+
+
+def plot_budget(curves: dict, path, title: str, reference: tuple | None = None) -> Path:
+    """The budget curve: LP mIoU (top) and the end-of-run L_vfm gap below chance (bottom)
+    against pretraining steps, mean ± sd over seeds per row (curves: row -> {steps: {"lp",
+    "gap"}}, ablation.budget_curves); reference = (mean, sd, label) drawn as a band (random init)."""
+    plt = _pyplot()
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(7, 6.5), sharex=True)
+    for row, pts in curves.items():
+        steps = sorted(pts)
+        for ax, key in ((top, "lp"), (bottom, "gap")):
+            xs = [n for n in steps if pts[n][key] is not None]
+            if xs:
+                ax.errorbar(xs, [pts[n][key]["mean"] for n in xs], yerr=[pts[n][key]["std"] for n in xs],
+                            marker="o", ms=4, capsize=3, label=row)
+    if reference is not None:
+        mean, sd, label = reference
+        top.axhspan(mean - sd, mean + sd, color="grey", alpha=0.25, label=label)
+        top.axhline(mean, color="grey", lw=1)
+    top.set_ylabel("LP mIoU (%)")
+    top.set_title(title)
+    top.legend(fontsize=8)
+    bottom.set_ylabel("ln(rows) - L_vfm at the end (nats)")
+    bottom.set_xlabel("pretraining steps")
+    bottom.set_xscale("log")
+    ticks = sorted({n for pts in curves.values() for n in pts})
+    bottom.set_xticks(ticks, [str(n) for n in ticks])
+    bottom.legend(fontsize=8)
+    return _save(fig, path, 110)

@@ -1,0 +1,93 @@
+"""Temporal pairs in the pretraining loader: both frames of a pair see one place, and rows of a
+table see the same scans, cameras, crops and augmentation (their random streams are keyed by
+seed, step and source, not by what the row changes)."""
+import ml_collections as mlc
+import numpy as np
+import pytest
+
+from largead_jax.defaults import synthetic_source
+from largead_jax.train.loader import PretrainLoader
+
+
+@pytest.fixture(scope="module")
+def two_sources(tmp_path_factory):
+    from conftest import tiny_config
+    from largead_jax.prepared.prepare import prepare
+
+    c = tiny_config()
+    c.data.sources = mlc.ConfigDict(dict(N=synthetic_source("nuscenes_like", 1, 1, 3),
+                                         K=synthetic_source("kitti_like", 1, 1, 3)))
+    root = tmp_path_factory.mktemp("pairs_data")
+    c.data.dataset_dir = str(root)
+    prepare(c, root, progress=False)
+    return c, root
+
+
+def _ablation_like(two_sources, sources="N", kind="sam", stc=True, p2s=True, points=12000):
+    """The embedded ablation's per-scan settings (configs/ablation.py, full setting)."""
+    c, _ = two_sources
+    c = c.copy_and_resolve_references()
+    for k in ("N", "K"):
+        c.data.sources[k].share = float(k in sources)
+    c.model.buckets = (16384, 32768, 65536)
+    c.pretrain.update(batch_size=2 * len(sources), cameras_per_scan=1, image_hw=(192, 320), superpixel_kind=kind,
+                      max_points_per_scan=points, crop="spatial", temporal_pairs=True, mixing="fixed")
+    c.loss.vfm.enabled = True
+    c.loss.tmp.enabled, c.loss.p2s.enabled = stc, p2s
+    return c
+
+
+def _scans(loader, steps):
+    """(source key, item, points) of every scan the loader builds in `steps`, in order."""
+    got, scan = [], loader._scan
+
+    def spy(entry, index, *a, **k):
+        out = scan(entry, index, *a, **k)
+        got.append((entry.key, index, out["points"]))
+        return out
+
+    loader._scan = spy
+    for s in steps:
+        loader.batch(s)
+    return got
+
+
+def test_the_frames_of_a_pair_see_one_place(two_sources):
+    c = _ablation_like(two_sources)
+    ld = PretrainLoader(c, c.data.dataset_dir)
+    aligned, stats = [], []
+    for (_, _, p0), (_, _, p1) in zip(*[iter(_scans(ld, range(16)))] * 2):
+        assert len(p0) == len(p1) == 12000  # cropped (nuScenes-like frames have ~30k points)
+    for s in range(16):
+        _, st = ld.batch(s)
+        stats.append(st)
+    for st in stats:
+        assert 0 < st["pairs/shared_fraction"] <= st["pairs/aligned_fraction"] <= 1
+        aligned.append(st["pairs/aligned_fraction"])
+    # the segments of frame t's crop are found in frame t+n's crop (independent crops and
+    # cameras kept about half of them on these data)
+    assert np.mean(aligned) >= 0.7
+    full = PretrainLoader(_ablation_like(two_sources, points=0), c.data.dataset_dir)
+    st = [full.batch(s)[1] for s in range(4)]
+    assert all(x["pairs/shared_fraction"] == 1.0 for x in st)  # uncropped: every shared segment is kept
+
+
+def test_rows_of_a_table_see_the_same_points(two_sources):
+    root = two_sources[0].data.dataset_dir
+    steps = range(4)
+    a = _scans(PretrainLoader(_ablation_like(two_sources, kind="slic", stc=False, p2s=False), root), steps)
+    c_sam = _scans(PretrainLoader(_ablation_like(two_sources, kind="sam", stc=False, p2s=False), root), steps)
+    f = _scans(PretrainLoader(_ablation_like(two_sources), root), steps)
+    g = _scans(PretrainLoader(_ablation_like(two_sources, sources="NK"), root), steps)
+    assert len(a) == len(c_sam) == len(f) == 8 and len(g) == 16
+    for x, y in zip(a, c_sam):  # (a) SLIC and (c) SAM: the same scans, crops and augmentation
+        assert x[:2] == y[:2]
+        np.testing.assert_array_equal(x[2], y[2])
+    for x, y in zip(a, f):      # and (f), whose losses differ
+        np.testing.assert_array_equal(x[2], y[2])
+    g_n = [x for x in g if x[0] == "N"]
+    assert len(g_n) == 8 and {x[0] for x in g} == {"N", "K"}
+    for x, y in zip(f, g_n):    # (g) adds K's pair: its N pairs are (f)'s
+        assert x[:2] == y[:2]
+        np.testing.assert_array_equal(x[2], y[2])
+    assert any(not np.array_equal(x[2], y[2]) for x, y in zip(f[::2], f[1::2]))  # the frames differ
