@@ -260,6 +260,32 @@ def test_mask_sizes_are_checked_before_anything_is_allocated(tmp_path):
     assert time.perf_counter() - t < 5
 
 
+def test_rle_counts_that_wrap_int64_or_leave_the_image_are_refused(tmp_path):
+    """Four runs of 2**62 plus h*w sum to h*w in int64: decoding them wrote past the mask
+    (a segfault, even with on_error="skip"). Every count is checked in exact integers."""
+    from largead_jax.superpixels.vfm_files import VFMFileError, load_vfm_masks
+    from largead_jax.superpixels.vfm_import import decode_rle
+
+    h, w = 4, 5
+    with pytest.raises(ValueError, match=r"RLE count 0 is 4611686018427387904, outside 0\.\.20"):
+        decode_rle({"size": [h, w], "counts": [2 ** 62] * 4 + [h * w]})
+    with pytest.raises(ValueError, match="outside 0..20"):
+        decode_rle({"size": [h, w], "counts": [-(2 ** 63), 2 ** 63 + 20]})
+    with pytest.raises(ValueError, match="not an integer"):
+        decode_rle({"size": [h, w], "counts": [10.0, 10]})
+    with pytest.raises(ValueError, match="22 RLE counts for 20 pixels"):
+        decode_rle({"size": [h, w], "counts": [0] * 22})
+    # the compressed form: a count of 9 chars (45 bits), a char outside the alphabet, a cut string
+    for bad, what in (("o" * 8 + "0", "is too long"), ("1\x7f", "is not an RLE char"), ("o", "ends early")):
+        with pytest.raises(ValueError, match=what):
+            decode_rle({"size": [h, w], "counts": bad})
+    (tmp_path / "sam").mkdir()
+    (tmp_path / "sam" / "x_000000_cam.json").write_text(
+        json.dumps([{"segmentation": {"size": [h, w], "counts": [2 ** 62] * 4 + [h * w]}}]))
+    with pytest.raises(VFMFileError, match=r"x_000000_cam\.json: RLE count 0 .* outside"):
+        load_vfm_masks(tmp_path, "sam", "x_000000", "cam", (h, w))
+
+
 def test_vfm_classes_are_checked_against_the_class_count_at_prepare_time(kitti, tmp_path):
     import cv2
 

@@ -9,13 +9,22 @@ from __future__ import annotations
 import numpy as np
 
 
+_MAX_CHARS = 7  # chars of one compressed count: 35 bits, beyond MAX_PIXELS (26 bits)
+
+
 def _counts_from_string(s: str) -> list[int]:
-    """COCO's compressed RLE string (LEB128-like, 5 bits per char, deltas from two back)."""
+    """COCO's compressed RLE string (LEB128-like, 5 bits per char, deltas from two back). Each
+    char must be one of the 64 that encode, and a count at most _MAX_CHARS long."""
     counts, p = [], 0
     while p < len(s):
         x, k, more = 0, 0, True
         while more:
+            if p >= len(s) or k >= _MAX_CHARS:
+                raise ValueError(f"compressed RLE counts: a count {'ends early' if p >= len(s) else 'is too long'} "
+                                 f"at char {p}")
             c = ord(s[p]) - 48
+            if not 0 <= c < 64:
+                raise ValueError(f"compressed RLE counts: char {s[p]!r} at {p} is not an RLE char")
             x |= (c & 0x1F) << (5 * k)
             more = bool(c & 0x20)
             p += 1
@@ -51,14 +60,30 @@ def decode_rle(rle: dict, hw: tuple[int, int] | None = None) -> np.ndarray:
         counts = counts.decode("ascii")
     if isinstance(counts, str):
         counts = _counts_from_string(counts)
-    counts = np.asarray(counts, dtype=np.int64)
-    if (counts < 0).any():
-        raise ValueError("RLE counts must be non-negative")
-    if counts.sum() != h * w:
-        raise ValueError(f"RLE counts sum to {int(counts.sum())}, expected h*w = {h * w}")
+    counts = _checked_counts(counts, h * w)
     values = np.arange(len(counts)) % 2 == 1
     flat = np.repeat(values, counts)
     return flat.reshape((w, h)).T.copy()
+
+
+def _checked_counts(counts, n: int) -> np.ndarray:
+    """The counts as int64 once each is an integer in 0..n and they sum to n, in Python's exact
+    integers: an int64 sum wraps (four runs of 2**62 plus n sum to n), and np.repeat would then
+    write past the mask it allocated."""
+    if not isinstance(counts, (list, tuple, np.ndarray)):
+        raise ValueError(f"RLE counts must be a list or a compressed string, got {type(counts).__name__}")
+    if len(counts) > n + 1:
+        raise ValueError(f"{len(counts)} RLE counts for {n} pixels")
+    total = 0
+    for k, c in enumerate(counts.tolist() if isinstance(counts, np.ndarray) else counts):
+        if isinstance(c, bool) or not isinstance(c, int):
+            raise ValueError(f"RLE count {k} is {c!r}, not an integer")
+        if not 0 <= c <= n:
+            raise ValueError(f"RLE count {k} is {c}, outside 0..{n} (h*w)")
+        total += c
+    if total != n:
+        raise ValueError(f"RLE counts sum to {total}, expected h*w = {n}")
+    return np.asarray(counts, dtype=np.int64)
 
 
 def encode_rle(mask: np.ndarray) -> dict:

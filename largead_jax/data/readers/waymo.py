@@ -25,6 +25,7 @@ names it).
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -222,10 +223,11 @@ class WaymoSource(ItemSource):
         if row is None:
             raise ReaderError(f"{lpath}: no top-LiDAR range image at {ts}")
         shape = tuple(int(v) for v in _array(row[f"{LIDAR_RI}.shape"], np.int64))
-        if len(shape) != 3 or min(shape) <= 0 or np.prod(shape) > 50_000_000:
+        # sizes in Python's exact integers: np.prod of int64 wraps, and a wrapped size passes a bound
+        if len(shape) != 3 or min(shape) <= 0 or math.prod(shape) > 50_000_000:
             raise ReaderError(f"{lpath}: range image at {ts} has shape {shape}")
         vals = _array(row[f"{LIDAR_RI}.values"], np.float32)
-        if vals.size != int(np.prod(shape)):
+        if vals.size != math.prod(shape):
             raise ReaderError(f"{lpath}: range image at {ts} has {vals.size} values for shape {shape}")
         ri = vals.reshape(shape)
         if not np.isfinite(ri).all():
@@ -249,7 +251,7 @@ class WaymoSource(ItemSource):
             path = self._file("lidar_segmentation", ctx)
             s = tuple(int(v) for v in _array(lab[f"{SEG_RI}.shape"], np.int64))
             v = _array(lab[f"{SEG_RI}.values"], np.int64)
-            if s[:2] != shape[:2] or len(s) != 3 or v.size != int(np.prod(s)):
+            if s[:2] != shape[:2] or len(s) != 3 or v.size != math.prod(s):
                 raise ReaderError(f"{path}: label image {s} does not match the range image {shape} at {ts}")
             li = v.reshape(s)
             instances, labels = li[..., 0][keep].astype(np.int32), li[..., 1][keep].astype(np.int32)
