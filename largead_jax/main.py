@@ -248,7 +248,7 @@ def main():
 
 
 EXPECTED = ("ConfigError", "CacheError", "ReaderError", "VFMFileError", "CapacityError", "CheckpointError",
-            "WorkdirBusy", "NonFiniteLoss", "NativeBuildError")
+            "WorkdirBusy", "NonFiniteLoss", "NativeBuildError", "MetricsFileError")
 
 
 @contextlib.contextmanager

@@ -82,19 +82,30 @@ def test_notebook_runs_in_its_smoke_setting(tmp_path):
     assert out["budget"]["chosen"] == 80 and (tmp_path / "results" / "budget_curve.png").stat().st_size > 1000
     rec = json.loads((tmp_path / "results" / "budget" / "a_80_seed0.json").read_text())["pretrain"]["records"]
     assert rec and all("vfm_rows" in r and "loss_vfm" in r for r in rec)
-    # a second sitting finds every evaluation on disk and runs nothing
-    t = (tmp_path / "results" / "ablation" / "g_seed0.json").stat().st_mtime_ns
-    r = subprocess.run([sys.executable, str(NOTEBOOK)], env=env, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0 and (tmp_path / "results" / "ablation" / "g_seed0.json").stat().st_mtime_ns == t
-    # a sitting restricted to another seed runs nothing missing of seed 0 (g's run, removed here),
-    # and its tables still hold seed 0's finished runs
+    # a sitting restricted to another seed runs nothing of seed 0: neither g's run (removed here)
+    # nor any other (their files are untouched), and its tables still hold seed 0's finished runs
     (tmp_path / "results" / "ablation" / "g_seed0.json").unlink()
+    before = {p: p.stat().st_mtime_ns for p in (tmp_path / "results").glob("*/*.json")}
     r = subprocess.run([sys.executable, str(NOTEBOOK)], env=dict(env, ABLATION_SEEDS="7"), capture_output=True,
                        text=True, timeout=600)
     assert r.returncode == 0 and not (tmp_path / "results" / "ablation" / "g_seed0.json").exists()
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "results").glob("*/*.json")} == before
     tables = json.loads((tmp_path / "results" / "ablation.json").read_text())["tables"]
     assert "g" not in tables["ablation"]
     assert tables["ablation"] == {k: v for k, v in out["tables"]["ablation"].items() if k != "g"}
+
+
+def test_a_run_whose_evaluations_are_on_disk_runs_nothing(tmp_path):
+    """run_row reads a finished result file back and returns it: no preparation, no pretraining
+    (the scratch folder stays empty), the file untouched."""
+    path = tmp_path / "r.json"
+    done = {"evals": {"lp_N": {"miou": 20.0}, "ft_K": {"miou": 10.0}}, "cpu_s": 1.0, "wall_s": 1.0}
+    path.write_text(json.dumps(done))
+    t = path.stat().st_mtime_ns
+    cfg = _configs()
+    got = ablation.run_row(cfg.get_config("setting=smoke,table=ablation,row=g"), tmp_path / "scratch", tmp_path / "data",
+                           (("lp", "N"), ("ft", "K")), path, cfg.FRACTION_MODE)
+    assert got == done and path.stat().st_mtime_ns == t and not (tmp_path / "scratch").exists()
 
 
 def test_sweep_series_puts_the_reference_at_weight_one_and_gives_its_spread():

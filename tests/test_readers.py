@@ -1,6 +1,7 @@
 """Readers of nuScenes, the SemanticKITTI family and Waymo v2: fixtures written in the real
 formats read back as the frames they came from; bad input fails with the file and the problem."""
 import json
+import re
 
 import numpy as np
 import pytest
@@ -199,6 +200,18 @@ def test_kitti_family_label_map_file(kitti_root, tmp_path):
     assert set(np.unique(f.labels)) <= {0, 1, 2} and (f.labels == 2).any()
     names, vehicles = class_info("semanticposs", {"label_map": str(tmp_path / "poss.yaml")})
     assert names == ("unlabeled", "road", "car") and vehicles == (2,)
+
+
+@pytest.mark.parametrize("entry, what", [("-1: 3", "-1: 3 is outside 0..65535"), ("4000000000: 1", "outside 0..65535"),
+                                         ("10: -2", "10: -2 is outside"), ("x: 1", "'x': 1 is not integer"),
+                                         ("10: 1.5", "10: 1.5 is outside")])
+def test_label_map_keys_and_classes_are_16_bit_and_non_negative(tmp_path, entry, what):
+    """A key -1 remapped raw id 65535 (the table's last row); a key of 4e9 allocated 16 GiB."""
+    from largead_jax.data.readers.kitti_format import load_label_map
+
+    (tmp_path / "m.yaml").write_text(f"learning_map:\n  0: 0\n  {entry}\n")
+    with pytest.raises(ReaderError, match=r"m\.yaml: 'learning_map' entry .*" + re.escape(what)):
+        load_label_map(tmp_path / "m.yaml")
 
 
 def test_kitti_bad_inputs(kitti_root, tmp_path):

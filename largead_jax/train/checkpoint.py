@@ -19,6 +19,7 @@ import jax
 import orbax.checkpoint as ocp
 
 from ..common.fingerprint import differences, fingerprint
+from .metric_log import read_metrics
 
 logging.getLogger("absl").setLevel(logging.WARNING)  # orbax narrates every file it writes at INFO
 log = logging.getLogger(__name__)
@@ -186,5 +187,5 @@ def trim_metrics(path: Path, last_step: int):
     """Drop metric lines (JSON per line, with a "step") past last_step."""
     if not path.exists():
         return
-    keep = [ln for ln in path.read_text().splitlines() if ln.strip() and json.loads(ln)["step"] <= last_step]
-    path.write_text("".join(ln + "\n" for ln in keep))
+    keep = [r for r in read_metrics(path) if r["step"] <= last_step]  # a cut last line goes too
+    path.write_text("".join(json.dumps(r) + "\n" for r in keep))

@@ -56,7 +56,31 @@ class MetricLog:
         self.close()
 
 
+class MetricsFileError(ValueError):
+    """A metrics.jsonl line other than the last does not parse: damage, not a cut write."""
+
+
 def read_metrics(path) -> list[dict]:
-    """The records of a metrics.jsonl, in order."""
+    """The records of a metrics.jsonl, in order. A last line cut short (a kill or a full disk in
+    mid-write) is dropped with a warning; it is logged again when its step reruns. A damaged
+    line before it is an error naming the file and the line."""
     p = Path(path)
-    return [json.loads(ln) for ln in p.read_text().splitlines() if ln.strip()] if p.exists() else []
+    if not p.exists():
+        return []
+    lines = p.read_text(errors="replace").splitlines()
+    out = []
+    for k, ln in enumerate(lines):
+        if not ln.strip():
+            continue
+        try:
+            rec = json.loads(ln)
+            if not isinstance(rec, dict) or not isinstance(rec.get("step"), int):
+                raise ValueError("not a record with an integer step")
+        except ValueError as e:
+            if k == len(lines) - 1:
+                log.warning("%s: dropped its last line, cut short (%s)", p, e)
+                continue
+            raise MetricsFileError(f"{p}: line {k + 1} is not a metrics record ({e}); remove the file to start "
+                                   "the log anew") from None
+        out.append(rec)
+    return out

@@ -46,15 +46,36 @@ def load_label_map(path) -> dict:
         data = yaml.safe_load(text)
     if not isinstance(data, dict) or "learning_map" not in data:
         raise ReaderError(f"{path}: a label map needs a 'learning_map' (raw id -> class)")
-    lm = {int(k): int(v) for k, v in data["learning_map"].items()}
+    lm = _id_map(path, data["learning_map"], "learning_map")
     names = None
     if "labels" in data and "learning_map_inv" in data:
-        inv = {int(k): int(v) for k, v in data["learning_map_inv"].items()}
+        inv = _id_map(path, data["learning_map_inv"], "learning_map_inv")
         names = [data["labels"].get(inv[c], data["labels"].get(str(inv[c]), str(c))) for c in sorted(inv)]
     split = data.get("split")
     if split is not None:
         split = {("val" if k == "valid" else k): [int(s) for s in v] for k, v in split.items()}
     return {"learning_map": lm, "names": names, "split": split}
+
+
+MAX_RAW_ID = 0xFFFF  # SemanticKITTI's label is the lower 16 bits of each uint32 (the upper: instance)
+
+
+def _id_map(path, m, key: str) -> dict:
+    """{raw id: class} with both sides integers in 0..MAX_RAW_ID: a key -1 would index the lookup
+    table's last row, and a key of 4e9 would allocate a 16 GiB table."""
+    if not isinstance(m, dict) or not m:
+        raise ReaderError(f"{path}: '{key}' must be a non-empty mapping of raw id -> class")
+    out = {}
+    for k, v in m.items():
+        try:
+            k2, v2 = int(k), int(v)
+        except (TypeError, ValueError):
+            raise ReaderError(f"{path}: '{key}' entry {k!r}: {v!r} is not integer -> integer") from None
+        if isinstance(k, float) or isinstance(v, (bool, float)) or not (0 <= k2 <= MAX_RAW_ID and 0 <= v2 <= MAX_RAW_ID):
+            raise ReaderError(f"{path}: '{key}' entry {k!r}: {v!r} is outside 0..{MAX_RAW_ID} (raw ids and classes "
+                              "are 16-bit, non-negative integers)")
+        out[k2] = v2
+    return out
 
 
 def parse_calib(path) -> dict:
