@@ -10,6 +10,11 @@ Tables (the paper's, on the three embedded sources N = nuscenes_like, K = kitti_
   few-shot fine-tuning on K and W.
 - "sources": the full model pretrained on N, K, W, N+K, N+W, K+W, N+K+W (L_cdp when two sources
   meet), LP and few-shot fine-tuning on each of the three.
+- Controls of L_cdp: "(f) on N+K+W, no CDP" (Table "ablation") and "N+K+W, no CDP" (Table
+  "sources"): the scans of (g) / N+K+W without the term. L_cdp pools superpoints by the simulated
+  SEEM's classes, which are the renderer's ground-truth classes passed through a confusion table
+  (superpixels/simulated_vfm.py): a gain from it may be label signal, which these rows separate
+  from the gain of more sources and scans.
 - "sensors": (f) and PPKT (point-wise) under 0 / 1 / 5 / 10% camera-LiDAR misalignment, LP and
   few-shot fine-tuning on N.
 - "sweep": each loss weight of (g) at 0.25 and 4 (the others at 1), LP on N, one seed.
@@ -47,8 +52,11 @@ TABLES = {
         "e": ("sam", False, True, False, False, 0.0, "N"),
         "f": _F,
         "g": ("sam", True, True, True, False, 0.0, "NKW"),
+        # control of L_cdp: (g)'s sources and scans without it, so (f) -> (g) splits into data and L_cdp
+        "f_nkw": ("sam", True, True, False, False, 0.0, "NKW"),
     },
-    "sources": {s: ("sam", True, True, len(s) > 1, False, 0.0, s) for s in ("N", "K", "W", "NK", "NW", "KW", "NKW")},
+    "sources": {**{s: ("sam", True, True, len(s) > 1, False, 0.0, s) for s in ("N", "K", "W", "NK", "NW", "KW", "NKW")},
+                "NKW_nocdp": ("sam", True, True, False, False, 0.0, "NKW")},
     "sensors": {**{f"f_{p}": _F[:5] + (float(p), "N") for p in (0, 1, 5, 10)},
                 **{f"ppkt_{p}": (None, False, False, False, True, float(p), "N") for p in (0, 1, 5, 10)}},
     "sweep": {f"{t}_{w:g}": ("sam", True, True, True, False, 0.0, "NKW") for t in ("tmp", "p2s", "cdp")
@@ -59,7 +67,8 @@ TABLES["budget"] = {"random": TABLES["ablation"]["random"],
                     **{f"{r}_{n}": TABLES["ablation"][r] for r in ("a", "c_sam") for n in BUDGETS}}
 NAMES = {"random": "random init", "random_bn": "random init, BN re-estimated", "a": "(a) SLIC", "b": "(b) SLIC+STC",
          "c_sam": "(c) VFM (SAM)", "c_seem": "(c) VFM (SEEM)", "d": "(d) VFM+STC", "e": "(e) VFM+P2S",
-         "f": "(f) VFM+STC+P2S", "g": "(g) all+CDP"}
+         "f": "(f) VFM+STC+P2S", "g": "(g) all+CDP",
+         "f_nkw": "(f) on N+K+W, no CDP", "NKW_nocdp": "N+K+W, no CDP"}
 # evaluations per table: (kind, target source)
 EVALS = {"ablation": (("lp", "N"), ("ft", "N"), ("ft", "K"), ("ft", "W")),
          "sources": tuple((k, s) for s in "NKW" for k in ("lp", "ft")),

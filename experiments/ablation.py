@@ -115,7 +115,13 @@ for table in TABLES:
                                  configs.NAMES.get(ref, ref) if ref else ("the same method at 0%" if table == "sensors"
                                                                           else None))
     md.append(f"### {table}\n\n{text}\n")
-    print(md[-1])
+    files = {r: [json.loads(p.read_text()) for p in sorted((RESULTS / table).glob(f"{r}_seed*.json"))]
+             for r in per_seed.get(table, {})}
+    for col in [c for c in COLUMNS[table] if c.startswith("lp_")]:
+        pc = ablation.per_class_table(files, col, configs.NAMES)
+        if pc:
+            md.append(f"Per-class IoU (%), {col}, mean over seeds:\n\n{pc}\n")
+    print("\n".join(md[-2:]))
 
 # %% [markdown]
 # ## Loss-weight sweep (row g, LP on N)

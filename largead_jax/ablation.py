@@ -230,6 +230,23 @@ def chosen_budget(curve: dict, within: float = 1.0) -> int:
     return steps[-1]
 
 
+def per_class_table(results: dict, column: str, names: dict) -> str:
+    """Markdown: per row, the mean over its seeds of each class's IoU (%) in `column` (results:
+    row -> [result file dicts]); shows which classes a row's mIoU comes from."""
+    rows = {r: [x["evals"][column]["per_class_iou"] for x in rs if column in x["evals"]
+                and "per_class_iou" in x["evals"][column]] for r, rs in results.items()}
+    rows = {r: v for r, v in rows.items() if v}
+    if not rows:
+        return ""
+    classes = list(next(iter(rows.values()))[0])
+    lines = ["| row | n | " + " | ".join(classes) + " |", "|---|---|" + "---|" * len(classes)]
+    for r, v in rows.items():
+        means = [100 * float(np.mean([x[c] for x in v if x.get(c) is not None])) if any(x.get(c) is not None for x in v)
+                 else float("nan") for c in classes]
+        lines.append(f"| {names.get(r, r)} | {len(v)} | " + " | ".join(f"{m:.1f}" for m in means) + " |")
+    return "\n".join(lines)
+
+
 def sweep_series(sweep_runs: dict, reference_runs: dict, seed: int, column: str = "lp_N"):
     """The loss-weight sweep's curves, term -> {weight: mIoU}, from its rows ("<term>_<weight>" ->
     column -> {seed: mIoU}); the reference row (every weight 1: (g)) enters each curve at weight 1

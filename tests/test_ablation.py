@@ -59,6 +59,11 @@ def test_rows_switch_what_they_name_and_share_the_protocol():
     # rows that are the same pretraining share one run
     assert ablation.run_key(f) != ablation.run_key(cfg.get_config("setting=full,table=ablation,row=f,seed=2"))
     assert ablation.run_key(cfg.get_config("setting=full,table=sources,row=N,seed=3")) == ablation.run_key(f)
+    # the L_cdp controls: (g)'s sources and batch without the term, one run for both tables
+    g, ctl = cfg.get_config("setting=full,table=ablation,row=g"), cfg.get_config("setting=full,table=ablation,row=f_nkw")
+    assert g.loss.cdp.enabled and not ctl.loss.cdp.enabled and ctl.pretrain.batch_size == g.pretrain.batch_size == 6
+    assert {k: v.share for k, v in ctl.data.sources.items()} == {"N": 1.0, "K": 1.0, "W": 1.0}
+    assert ablation.run_key(ctl) == ablation.run_key(cfg.get_config("setting=full,table=sources,row=NKW_nocdp"))
     # the two random rows share one run directory, so only random init is fine-tuned
     rnd, rbn = (cfg.get_config(f"setting=full,table=ablation,row={r},seed=1") for r in ("random", "random_bn"))
     assert ablation.run_key(rnd) == ablation.run_key(rbn)
@@ -135,3 +140,13 @@ def test_budget_rule_curves_and_the_vfm_gap_by_hand():
     want = np.mean([np.log(100) - 4, np.log(100) - 4, np.log(50) - 3])
     assert abs(ablation.vfm_gap(recs) - want) < 1e-12
     assert ablation.vfm_gap([{"step": 1, "loss": 2.0}]) is None
+
+
+def test_per_class_table_averages_each_class_over_seeds():
+    files = {"a": [{"evals": {"lp_N": {"per_class_iou": {"road": 0.5, "car": None}}}},
+                   {"evals": {"lp_N": {"per_class_iou": {"road": 0.7, "car": 0.2}}}}],
+             "b": [{"evals": {"ft_N": {}}}]}  # no LP: left out
+    text = ablation.per_class_table(files, "lp_N", {"a": "(a) SLIC"})
+    assert text.splitlines()[0] == "| row | n | road | car |"
+    assert text.splitlines()[2] == "| (a) SLIC | 2 | 60.0 | 20.0 |"  # car: its one seed with a value
+    assert len(text.splitlines()) == 3
