@@ -97,8 +97,11 @@ def export_openpcdet(checkpoint, out, step=None) -> dict:
     arch = meta.get("config", {}).get("model.arch")
     if arch is not None and arch != "voxelnet":
         raise ValueError(f"{checkpoint}: a {arch} checkpoint; OpenPCDet export takes model.arch='voxelnet' ones")
-    sd = openpcdet_state_dict(params, stats)
     out = Path(out)
+    if out.suffix.lower() != ".pth":  # OUT.yaml goes beside it: an OUT named .yaml would be overwritten
+        raise ValueError(f"{out}: the output must end in .pth (the config fragment is written beside it as "
+                         f"{out.with_suffix('.yaml').name})")
+    sd = openpcdet_state_dict(params, stats)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp")
     torch.save({"model_state": {k: torch.from_numpy(np.array(v)) for k, v in sd.items()}, "epoch": 0,

@@ -16,11 +16,16 @@ def nusc_frames():
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _compilation_cache(tmp_path_factory):
-    """Programs compiled by one test are reused by the next (tests build several identical steps)."""
+def _compilation_cache(tmp_path_factory, request):
+    """Programs compiled by one test are reused by the next (tests build several identical steps),
+    in either pytest-xdist worker: the workers' temporary folders share a parent, which holds the
+    cache (JAX's persistent cache is made to be shared between processes)."""
     import jax
 
-    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
+    base = tmp_path_factory.getbasetemp()
+    path = (base.parent if hasattr(request.config, "workerinput") else base) / "jax_cache"  # an xdist worker
+    path.mkdir(exist_ok=True)
+    jax.config.update("jax_compilation_cache_dir", str(path))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     yield
 

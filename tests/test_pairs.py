@@ -16,7 +16,7 @@ def two_sources(tmp_path_factory):
 
     c = tiny_config()
     c.data.sources = mlc.ConfigDict(dict(N=synthetic_source("nuscenes_like", 1, 1, 3),
-                                         K=synthetic_source("kitti_like", 1, 1, 3)))
+                                         K=synthetic_source("kitti_like", 1, 1, 2)))
     root = tmp_path_factory.mktemp("pairs_data")
     c.data.dataset_dir = str(root)
     prepare(c, root, progress=False)

@@ -40,16 +40,20 @@ def test_image_flip_keeps_point_pixel_pairs(tiny_prepared):
     c.pretrain.augment.image_flip = True
     ld = PretrainLoader(c, c.data.dataset_dir)
     entry = ld.sources[0]
+    frame = entry.data[0]
+    cams = [frame.cameras[0].name]
+    c2 = _cfg(tiny_prepared, max_points_per_scan=0)
+    c2.pretrain.augment.image_flip = False
+    ld2 = PretrainLoader(c2, c2.data.dataset_dir)
     flips = 0
     for seed in range(6):
-        rng = np.random.default_rng(seed)
-        sc = ld._scan(entry, 0, 0, rng)
+        def draw(purpose, seed=seed):
+            return np.random.default_rng([seed, purpose])
+
+        sc = ld._scan(entry, 0, frame, 0, cams, None, draw)
         point_ids, pix_ids = sc["sp"], sc["pix_ids"]
         # recompute the unflipped assignment with the same draws: the ids must agree
-        c2 = _cfg(tiny_prepared, max_points_per_scan=0)
-        c2.pretrain.augment.image_flip = False
-        ld2 = PretrainLoader(c2, c2.data.dataset_dir)
-        sc2 = ld2._scan(ld2.sources[0], 0, 0, np.random.default_rng(seed))
+        sc2 = ld2._scan(ld2.sources[0], 0, frame, 0, cams, None, draw)
         ids2, pix2 = sc2["sp"], sc2["pix_ids"]
         np.testing.assert_array_equal(point_ids, ids2)  # same superpoints, flipped or not
         flips += not np.array_equal(pix_ids, pix2)
@@ -70,19 +74,15 @@ def test_resized_intrinsics_keep_pixels_on_the_same_surface(tiny_prepared):
     assert (f.labels[idx] == sem[pix[:, 0], pix[:, 1]]).mean() > 0.8
 
 
-def test_pretrain_runs_logs_and_learns(tiny_prepared, tmp_path):
-    c = _cfg(tiny_prepared, steps=6, lr=3e-3)
-    state, last = pretrain(c, tmp_path, progress=False)
-    lines = [json.loads(ln) for ln in (tmp_path / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in lines] == [1, 2, 3, 4, 5, 6]
-    assert all(np.isfinite(r["loss_vfm"]) and r["dropped_superpixels"] == 0 for r in lines)
-    assert all(np.isfinite(r["loss_tmp"]) and r["loss_tmp"] > 0 and r["loss_p2s"] > 0 for r in lines)
-    assert int(state["step"]) == 6 and sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["4", "6"]
-
-
 def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tiny_prepared, tmp_path):
     c = _cfg(tiny_prepared, steps=4)
     full, _ = pretrain(c, tmp_path / "a", progress=False)
+    # the uninterrupted run logs every step's terms and keeps its last two checkpoints
+    lines = [json.loads(ln) for ln in (tmp_path / "a" / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in lines] == [1, 2, 3, 4]
+    assert all(np.isfinite(r["loss_vfm"]) and r["dropped_superpixels"] == 0 for r in lines)
+    assert all(np.isfinite(r["loss_tmp"]) and r["loss_tmp"] > 0 and r["loss_p2s"] > 0 for r in lines)
+    assert int(full["step"]) == 4 and sorted(p.name for p in (tmp_path / "a" / "checkpoints").iterdir()) == ["2", "4"]
     pretrain(c, tmp_path / "b", progress=False, stop_after=3)  # "killed" after step 3, checkpoint at 2
     with open(tmp_path / "b" / "metrics.jsonl", "a") as f:  # and killed mid-write of step 4's line
         f.write('{"step": 4, "loss": 1')

@@ -190,5 +190,9 @@ def test_export_command_writes_the_pth_and_refuses_other_archs(tmp_path):
     assert len(state) == len(export.openpcdet_state_dict(v["params"], v["batch_stats"]))
     assert "POINT_CLOUD_RANGE: [-4.8, -4.8, -5.0, 4.8, 4.8, 3.0]" in (tmp_path / "out" / "vn.yaml").read_text()
     assert export.main(["--to", "openpcdet", str(tmp_path / "minkunet18"), str(tmp_path / "m.pth")]) == 1
+    # an OUT the .yaml fragment would overwrite is refused before anything is written
+    for name in ("vn.yaml", "vn.pt"):
+        assert export.main(["--to", "openpcdet", str(tmp_path / "voxelnet"), str(tmp_path / "o2" / name)]) == 1
+    assert not (tmp_path / "o2").exists()
     assert not (tmp_path / "m.pth").exists()
     assert export.main(["--to", "openpcdet", str(tmp_path / "nothing"), str(tmp_path / "m.pth")]) == 1
