@@ -241,6 +241,11 @@ def main():
             i, n = (int(v) for v in flags.shard.split("/"))
         except ValueError:
             raise SystemExit(f"error: --shard {flags.shard!r}: expected i/n") from None
+        if not 0 <= i < n:
+            raise SystemExit(f"error: --shard {flags.shard!r}: expected i/n with n >= 1 and 0 <= i < n")
+        if (i, n) != (0, 1) and config.job != "prepare":
+            raise SystemExit(f"error: --shard {flags.shard!r} splits the preparation only (--config.job=prepare), "
+                             f"not a {config.job!r} job")
         with reported_errors():
             run(config, workdir, (i, n))
 

@@ -279,6 +279,16 @@ def test_a_full_disk_names_the_file_and_the_job_ends_in_a_few_lines(tmp_path, mo
     assert "pretrain.steps: -1" in r.stderr and "pretrain.lr: nan" in r.stderr
 
 
+@pytest.mark.parametrize("shard, what", [("0/0", "n >= 1 and 0 <= i < n"), ("1/2", "splits the preparation only")])
+def test_a_bad_shard_is_one_error_line_before_any_work(tmp_path, shard, what):
+    r = subprocess.run([sys.executable, "-m", "largead_jax.main", f"--config={ROOT / 'configs' / 'multisource.py'}:smoke",
+                        f"--workdir={tmp_path / 'w'}", f"--shard={shard}"], capture_output=True, text=True, timeout=300)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "xla_bridge" not in ln and "libtpu" not in ln]
+    assert r.returncode != 0 and lines == [lines[0]] and lines[0].startswith("error: --shard") and what in lines[0], \
+        r.stderr[-2000:]
+    assert not (tmp_path / "w").exists()  # nothing prepared
+
+
 # ---------------------------------------------------------------------- checkpoints running code
 class _Evil:
     def __init__(self, marker):
