@@ -47,6 +47,14 @@ def tiny_config(frames=3, steps=4):
     return c
 
 
+def tiny_cfg(tiny_prepared, **pretrain):
+    """A copy of the tiny prepared config with `pretrain` settings changed."""
+    c, _ = tiny_prepared
+    c = c.copy_and_resolve_references()
+    c.pretrain.update(**pretrain)
+    return c
+
+
 @pytest.fixture(scope="session")
 def tiny_prepared(tmp_path_factory):
     from largead_jax.prepared.prepare import prepare

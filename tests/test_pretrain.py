@@ -4,16 +4,10 @@ import jax
 import numpy as np
 import pytest
 
+from conftest import tiny_cfg as _cfg
 from largead_jax.data.projection import project_points
 from largead_jax.train.loader import PretrainLoader, resize_camera
 from largead_jax.train.loop import pretrain
-
-
-def _cfg(tiny_prepared, **pretrain):
-    c, root = tiny_prepared
-    c = c.copy_and_resolve_references()
-    c.pretrain.update(**pretrain)
-    return c
 
 
 def test_loader_batches_are_static_deterministic_and_pairs_stay_right(tiny_prepared):

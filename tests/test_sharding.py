@@ -4,14 +4,8 @@ norm, loss weights as an input."""
 import jax
 import numpy as np
 
+from conftest import tiny_cfg as _cfg
 from largead_jax.train.loader import PretrainLoader
-
-
-def _cfg(tiny_prepared, **pretrain):
-    c, root = tiny_prepared
-    c = c.copy_and_resolve_references()
-    c.pretrain.update(**pretrain)
-    return c
 
 
 def test_loss_weights_are_an_input_of_one_compiled_step(tiny_prepared):
