@@ -16,16 +16,13 @@ def nusc_frames():
 
 
 @pytest.fixture(scope="session", autouse=True)
-def _compilation_cache(tmp_path_factory, request):
-    """Programs compiled by one test are reused by the next (tests build several identical steps),
-    in either pytest-xdist worker: the workers' temporary folders share a parent, which holds the
-    cache (JAX's persistent cache is made to be shared between processes)."""
+def _compilation_cache(tmp_path_factory):
+    """Programs compiled by one test are reused by the next (tests build several identical steps).
+    One cache per xdist worker: a suite run with one cache shared by both workers took 40.5 CPU-min
+    against 33 for the run before it, on 2 cores (the other changes between them were small)."""
     import jax
 
-    base = tmp_path_factory.getbasetemp()
-    path = (base.parent if hasattr(request.config, "workerinput") else base) / "jax_cache"  # an xdist worker
-    path.mkdir(exist_ok=True)
-    jax.config.update("jax_compilation_cache_dir", str(path))
+    jax.config.update("jax_compilation_cache_dir", str(tmp_path_factory.mktemp("jax_cache")))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     yield
 
@@ -64,3 +61,15 @@ def tiny_prepared(tmp_path_factory):
     c.data.dataset_dir = str(root)
     prepare(c, root, progress=False)
     return c, root
+
+
+# The longest files first (measured on 2 cores): pytest-xdist hands whole files to the workers in
+# collection order, so a long file collected late would run alone at the end of the suite.
+_LONG_FIRST = ("test_pretrain.py", "test_downstream.py", "test_sharding.py", "test_ablation.py",
+               "test_multiprocess.py", "test_faults.py", "test_detection.py", "test_sparse.py",
+               "test_accelerator_path.py", "test_teachers.py", "test_panoptic.py", "test_pairs.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: k for k, name in enumerate(_LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's own order is kept
