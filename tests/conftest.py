@@ -62,14 +62,3 @@ def tiny_prepared(tmp_path_factory):
     prepare(c, root, progress=False)
     return c, root
 
-
-# The longest files first (measured on 2 cores): pytest-xdist hands whole files to the workers in
-# collection order, so a long file collected late would run alone at the end of the suite.
-_LONG_FIRST = ("test_pretrain.py", "test_downstream.py", "test_sharding.py", "test_ablation.py",
-               "test_multiprocess.py", "test_faults.py", "test_detection.py", "test_sparse.py",
-               "test_accelerator_path.py", "test_teachers.py", "test_panoptic.py", "test_pairs.py")
-
-
-def pytest_collection_modifyitems(config, items):
-    rank = {name: k for k, name in enumerate(_LONG_FIRST)}
-    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: a file's own order is kept

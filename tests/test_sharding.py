@@ -3,7 +3,6 @@ suite's longest, and pytest-xdist balances per file): one vs two devices, synchr
 norm, loss weights as an input."""
 import jax
 import numpy as np
-import pytest
 
 from conftest import tiny_cfg as _cfg
 from largead_jax.train.loader import PretrainLoader
@@ -54,7 +53,6 @@ def _step_parts(c, devices):
     return spec, tv, replicate(loss_weights(c, spec.objective), spec.mesh), batch, state
 
 
-@pytest.mark.slow  # CI: test_multiprocess (one process with a 2-device mesh) and the synchronised-BN test below
 def test_two_device_step_equals_one_device_step(tiny_prepared):
     """The same global batch (2 shards) on a 1-device and a 2-device mesh gives the same step."""
     from largead_jax.train.step import batch_gradients
