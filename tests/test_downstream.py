@@ -21,6 +21,13 @@ def test_fraction_subsets_by_scene_and_by_scan():
     assert fraction_subset(items, 1, "scenes")[1]["scenes_kept"] == ["scene-0000"]   # k = 100
     assert fraction_subset(items, 5, "scans")[1]["k"] == 20
     assert len(fraction_subset(items, 100, "scenes")[0]) == 36
+    # fractions that are not 1/k are taken as asked, not rounded to 1/k (75% was 100%, 40% was 50%)
+    for pct, n_scenes in ((75, 9), (40, 5), (30, 4)):  # round(12 * pct / 100) of the 12 scenes
+        idx, rec = fraction_subset(items, pct, "scenes")
+        assert len(rec["scenes_kept"]) == n_scenes and rec["k"] is None and len(idx) == 3 * n_scenes
+        assert rec["percent_taken"] == pytest.approx(100 * n_scenes / 12)
+    idx, rec = fraction_subset(items, 75, "scans")
+    assert len(idx) == 27 and idx[:4] == [0, 1, 2, 4] and rec["percent_taken"] == 75.0
     with pytest.raises(ValueError, match="fraction"):
         fraction_subset(items, 0, "scenes")
     with pytest.raises(ValueError, match="mode"):

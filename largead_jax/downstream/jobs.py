@@ -63,7 +63,8 @@ def downstream(config, root, backbones: dict, workdir, job: str, progress: bool 
 def format_eval(result: dict) -> str:
     f = result["label_fraction"]
     lines = [f"{result['job']} on {result['source']}: {f['percent']:g}% labels ({f['frames']} of {f['frames_total']} "
-             f"train scans: every {f['k']}-th {'scene' if f['mode'] == 'scenes' else 'scan'}, from the first)"]
+             f"train scans: " + (f"every {f['k']}-th {f['mode'][:-1]}" if f.get("k") else
+                                 f"{f['percent_taken']:.1f}% of the {f['mode']}, spread") + ", from the first)"]
     classes = list(next(iter(result["models"].values()))["per_class_iou"])
     lines.append(f"{'model':<14}{'mIoU':>7}" + "".join(f"{c[:9]:>10}" for c in classes))
     for m, r in result["models"].items():
