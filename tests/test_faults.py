@@ -279,12 +279,19 @@ def test_a_full_disk_names_the_file_and_the_job_ends_in_a_few_lines(tmp_path, mo
     assert "pretrain.steps: -1" in r.stderr and "pretrain.lr: nan" in r.stderr
 
 
-@pytest.mark.parametrize("shard, what", [("0/0", "n >= 1 and 0 <= i < n"), ("1/2", "splits the preparation only")])
-def test_a_bad_shard_is_one_error_line_before_any_work(tmp_path, shard, what):
-    r = subprocess.run([sys.executable, "-m", "largead_jax.main", f"--config={ROOT / 'configs' / 'multisource.py'}:smoke",
-                        f"--workdir={tmp_path / 'w'}", f"--shard={shard}"], capture_output=True, text=True, timeout=300)
+@pytest.mark.parametrize("variant, args, what", [
+    ("smoke", ["--shard=0/0"], "error: --shard '0/0': expected i/n with n >= 1 and 0 <= i < n"),
+    ("smoke", ["--shard=1/2"], "splits the preparation only"),
+    ("smoke", ["--config.pretrain.stepz=5"],
+     "--config.pretrain.stepz: no such config key ('stepz' Did you mean \"steps\""),
+    ("smoke", ["--config.pretrain.steps=abc"], "--config.pretrain.steps=abc: invalid literal for int()"),
+    ("smok", [], "unknown config variant 'smok': this config takes ['smoke']")])
+def test_a_bad_flag_is_one_error_line_before_any_work(tmp_path, variant, args, what):
+    config = f"--config={ROOT / 'configs' / 'multisource.py'}:{variant}"
+    r = subprocess.run([sys.executable, "-m", "largead_jax.main", config, f"--workdir={tmp_path / 'w'}", *args],
+                       capture_output=True, text=True, timeout=300)
     lines = [ln for ln in r.stderr.splitlines() if ln.strip() and "xla_bridge" not in ln and "libtpu" not in ln]
-    assert r.returncode != 0 and lines == [lines[0]] and lines[0].startswith("error: --shard") and what in lines[0], \
+    assert r.returncode != 0 and lines == [lines[0]] and lines[0].startswith("error:") and what in lines[0], \
         r.stderr[-2000:]
     assert not (tmp_path / "w").exists()  # nothing prepared
 
@@ -342,3 +349,4 @@ def test_a_tensor_view_outside_its_storage_is_refused(tmp_path):
     path.write_bytes(data[: -len(tail)] + struct.pack("<q", 2) + np.arange(2, dtype=np.float32).tobytes())
     with pytest.raises(CheckpointError, match="short.pth.*outside its storage"):
         load_state_dict(path, prefer_torch=False)
+

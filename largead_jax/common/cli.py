@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import sys
 
 from absl import app, flags
 from ml_collections import config_flags
@@ -22,4 +23,26 @@ def run(fn, extra_flags=None):
         logging.getLogger().setLevel(logging.INFO)
         fn(config.value, flags.FLAGS.workdir, flags.FLAGS)
 
-    app.run(_main)
+    app.run(_main, flags_parser=_parse_flags)
+
+
+def _parse_flags(argv):
+    """absl's flag parsing, with a bad flag (an unknown config key or variant, a value of the
+    wrong type) reported as one `error:` line instead of absl's traceback of the config file."""
+    try:
+        return flags.FLAGS(argv)
+    except flags.Error as e:
+        lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+        why = next((ln for ln in reversed(lines) if "Error: " in ln), lines[0] if lines else type(e).__name__)
+        flag = lines[0].split(":", 1)[0] if lines else ""
+        print(f"error: {flag}: {why}" if flag and flag not in why else f"error: {why}", file=sys.stderr)
+        sys.exit(2)
+    except (AttributeError, KeyError) as e:  # ml_collections: an override of a key the config lacks
+        inner = e
+        while inner.args and isinstance(inner.args[0], BaseException):
+            inner = inner.args[0]
+        text = " ".join(str(inner.args[0] if inner.args else inner).split())
+        key = text.split("'")[1] if text.count("'") >= 2 else ""
+        bad = next((a.split("=")[0] for a in argv[1:] if key and a.split("=")[0].endswith("." + key)), "--config")
+        print(f"error: {bad}: no such config key ({text})", file=sys.stderr)
+        sys.exit(2)
