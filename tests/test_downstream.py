@@ -75,6 +75,7 @@ def test_downstream_job_writes_eval_json_and_picture(tiny_prepared, tmp_path, jo
     ev = json.loads((tmp_path / "eval.json").read_text())
     assert ev["job"] == job and list(ev["models"]) == ["random_init"]
     assert 0.0 <= ev["miou"] <= 1.0 and "road" in ev["per_class_iou"]
+    assert ev["label_fraction"].pop("percent_taken") == pytest.approx(200 / 3)  # every 2nd of 3 scans
     assert ev["label_fraction"] == {"percent": 50.0, "k": 2, "mode": "scans", "frames": 2, "frames_total": 3}
     assert (tmp_path / "pictures" / "prediction_random_init.png").exists()
 
