@@ -86,7 +86,7 @@ SETTINGS = {
                   # one evaluation of each kind, to keep CI short
                   evals={"ablation": (("lp", "N"), ("ft", "K")), "sources": (("lp", "K"),), "sensors": (("lp", "N"),),
                          "sweep": (("lp", "N"),), "budget": (("lp", "N"),)}),
-    # the README's tables: 5 seeds for "ablation", 3 for the others
+    # the tables of docs/results/ablation.md: 5 seeds for "ablation", 3 for the others
     "full": dict(seeds={"ablation": (0, 1, 2, 3, 4), "sources": (0, 1, 2), "sensors": (0, 1, 2), "sweep": (0,),
                         "budget": (0, 1, 2)},
                  rows=None, steps=80, arch="minkunet18", width=0.25, scenes=(10, 5, 6), points=12000,

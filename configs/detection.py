@@ -9,7 +9,7 @@ The checkpoint must be a VoxelNet one: leaving it empty pretrains the VoxelNet i
 every LargeAD loss (resuming), as `--config.job=pretrain` on this config does. The embedded train
 split has 48 scans: 5, 10 and 20% of them (every 20th, 10th, 5th scan) leave 3, 5 and 10.
 
-Variants: `smoke` (CI: seconds); `small` (the README's table on 2 CPU cores: VoxelNet x0.25,
+Variants: `smoke` (CI: seconds); `small` (the table of docs/results/detection.md on 2 CPU cores: VoxelNet x0.25,
 neck (32, 64) and head 32 (the dense BEV convs were most of a CPU step), 200 fine-tuning steps
 per model; not exportable, OpenPCDet needs width 1).
 """

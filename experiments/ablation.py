@@ -21,7 +21,7 @@
 #
 # Run as a script or open with jupytext:
 #
-#     ABLATION_SETTING=full python experiments/ablation.py      # smoke (CI) | full (the README's tables)
+#     ABLATION_SETTING=full python experiments/ablation.py      # smoke (CI) | full (docs/results/ablation.md's tables)
 #
 # Environment: ABLATION_RESULTS = folder of the per-run result files and the tables (default
 # docs/ablation/<setting> for full, a temporary folder for smoke: keep them, they are the

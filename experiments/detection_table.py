@@ -1,4 +1,4 @@
-"""The README's detection table from the eval.json of detection runs that differ only in their
+"""The detection table of docs/results/detection.md from the eval.json of detection runs that differ only in their
 seed: per model and label fraction the mean ± sd of mAP and NDS (in %) over the seeds, and the
 pretrained row's paired difference to random init with its 95% interval.
 

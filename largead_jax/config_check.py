@@ -26,8 +26,11 @@ def _get(config, dotted):
     return v
 
 
-_INT_MIN = {  # integer fields and their smallest allowed value
-    "seed": 0, "pretrain.steps": 1, "pretrain.batch_size": 1, "pretrain.log_every": 1, "pretrain.checkpoint_every": 1,
+SEED_MAX = 2**32 - 1   # numpy's SeedSequence words; a larger seed overflowed after prepare
+COUNT_MAX = 2**31 - 1  # every count and size is an int32 somewhere on the device
+_INT_MIN = {  # integer fields and their smallest allowed value (at most COUNT_MAX, or _INT_MAX's)
+    "seed": 0, "robustness.seed": 0, "pretrain.steps": 1, "pretrain.batch_size": 1, "pretrain.log_every": 1,
+    "pretrain.checkpoint_every": 1,
     "pretrain.keep_checkpoints": 1, "pretrain.prefetch": 1, "pretrain.cameras_per_scan": 1,
     "pretrain.max_superpixels_per_image": 1, "pretrain.max_temporal_segments": 1, "pretrain.temporal_points_per_scan": 1,
     "pretrain.max_points_per_scan": 0, "pretrain.num_shards": 1, "pretrain.num_devices": 0, "pretrain.loader_workers": 0, "model.embed_dim": 1,
@@ -36,9 +39,15 @@ _INT_MIN = {  # integer fields and their smallest allowed value
     "probe.patience": 1, "probe.max_train_frames": 0, "panoptic.min_points": 1, "detection.max_objects": 1,
     "detection.min_radius": 0, "detection.max_boxes": 1, "detection.head": 1, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
     "data.prepare_workers": 1, "loss.cdp.num_classes": 1, "loss.ppkt.points_per_scan": 1,
+    "data.slic.n_segments": 1, "data.temporal.frames": 2, "data.temporal.iterations": 1,
+    "data.temporal.min_cluster_size": 2, "data.temporal.min_samples": 1,
+    "distributed.num_processes": 1, "distributed.process_id": 0,
 }
+_INT_MAX = {"seed": SEED_MAX, "robustness.seed": SEED_MAX, "data.slic.n_segments": 100_000, "data.temporal.frames": 100,
+            "data.prepare_workers": 1024, "pretrain.cameras_per_scan": 64}
 _FLOAT_RANGE = {  # float fields: (low, high, low inclusive)
-    "pretrain.lr": (0, math.inf, False), "pretrain.temperature": (0, math.inf, False),
+    # InfoNCE's temperature: logits / t must stay finite in float32 (cosines lie in [-1, 1])
+    "pretrain.lr": (0, math.inf, False), "pretrain.temperature": (1e-3, 100, True),
     "pretrain.clip_norm": (0, math.inf, False), "pretrain.weight_decay": (0, math.inf, True),
     "pretrain.warmup_frac": (0, 1, True), "pretrain.misalignment_percent": (0, 100, True),
     "model.width": (0, math.inf, False), "finetune.lr": (0, math.inf, False),
@@ -49,7 +58,15 @@ _FLOAT_RANGE = {  # float fields: (low, high, low inclusive)
     "detection.gaussian_overlap": (0, 1, False), "detection.loc_weight": (0, math.inf, True),
     "detection.score_threshold": (0, 1, True),
     **{f"loss.{t}.weight": (0, math.inf, True) for t in TERMS},
+    "data.slic.compactness": (0, math.inf, False), "data.slic.sigma": (0, math.inf, True),
+    "data.temporal.distance": (0, math.inf, False), "data.temporal.voxel": (0, math.inf, False),
+    "data.temporal.max_range": (0, math.inf, True), "data.temporal.max_tilt_deg": (0, 90, False),
 }
+MAX_IMAGE_SIDE = 8192  # pixels: beyond every automotive camera (Waymo's 1920, nuScenes' 1600)
+# tuple fields, each checked as a whole below
+_TUPLES = ("pretrain.image_hw", "model.voxel_size", "model.buckets", "model.probe_buckets", "model.point_range",
+           "detection.code_weights", "detection.fractions", "detection.neck", "panoptic.fractions",
+           "pretrain.augment.scale", "finetune.augment.scale")
 _CHOICES = {
     "model.arch": ARCHS, "model.grid": ("cylindrical", "cartesian"), "teacher.name": TEACHERS,
     "pretrain.id_mode": ("per_image", "per_class"), "pretrain.mixing": ("mixed", "per_batch", "fixed"),
@@ -73,9 +90,9 @@ def problems(config) -> list[str]:
     if config.job not in JOBS:
         out.append(f"job: {config.job!r} is not one of {JOBS}")
     for key, low in _INT_MIN.items():
-        v = _get(config, key)
-        if not _number(v, True) or v < low:
-            out.append(f"{key}: {v!r} must be an integer >= {low}")
+        v, high = _get(config, key), _INT_MAX.get(key, COUNT_MAX)
+        if not _number(v, True) or not low <= v <= high:
+            out.append(f"{key}: {v!r} must be an integer in [{low}, {high}]")
     for key, (lo, hi, incl) in _FLOAT_RANGE.items():
         v = _get(config, key)
         ok = _number(v, False) and (v >= lo if incl else v > lo) and v <= hi
@@ -101,16 +118,29 @@ def problems(config) -> list[str]:
             teacher_stride(config.teacher.name, config.teacher.endpoint)
         except KeyError:
             out.append(f"teacher.endpoint: {config.teacher.endpoint!r} is not an endpoint of {config.teacher.name}")
-    for key in ("pretrain.image_hw", "model.voxel_size", "model.buckets", "model.probe_buckets"):
+    v = tuple(config.model.voxel_size)
+    if not v or not all(_number(x, False) and x > 0 for x in v):
+        out.append(f"model.voxel_size: {v} must be positive numbers")
+    hw = tuple(pc.image_hw)
+    if len(hw) != 2 or not all(_number(x, True) and 1 <= x <= MAX_IMAGE_SIDE for x in hw):
+        out.append(f"pretrain.image_hw: {hw} must be (height, width), each in [1, {MAX_IMAGE_SIDE}]")
+    for key in ("model.buckets", "model.probe_buckets", "detection.neck"):
         v = tuple(_get(config, key))
-        if not v or not all(_number(x, key.endswith("buckets") or key.endswith("hw")) and x > 0 for x in v):
-            out.append(f"{key}: {v} must be positive {'integers' if key.endswith(('buckets', 'hw')) else 'numbers'}")
-    if len(tuple(pc.image_hw)) != 2:
-        out.append(f"pretrain.image_hw: {tuple(pc.image_hw)} must be (height, width)")
+        if not v or not all(_number(x, True) and 1 <= x <= COUNT_MAX for x in v):
+            out.append(f"{key}: {v} must be integers in [1, {COUNT_MAX}]")
+    for key in ("pretrain.augment.scale", "finetune.augment.scale"):
+        v = tuple(_get(config, key))
+        if len(v) != 2 or not all(_number(x, False) for x in v) or not 0 < v[0] <= v[1] <= 10:
+            out.append(f"{key}: {v} must be (low, high) with 0 < low <= high <= 10")
+    dc = config.distributed
+    if _number(dc.process_id, True) and _number(dc.num_processes, True) and dc.process_id >= dc.num_processes:
+        out.append(f"distributed.process_id: {dc.process_id} must be below distributed.num_processes "
+                   f"{dc.num_processes}")
     if config.job == "detection" and config.model.arch != "voxelnet":
         out.append(f"model.arch: detection runs CenterPoint on a VoxelNet; set model.arch='voxelnet' (is "
                    f"{config.model.arch!r}; configs/detection.py does)")
-    if len(tuple(config.detection.code_weights)) != 10:
+    cw = tuple(config.detection.code_weights)
+    if len(cw) != 10 or not all(_number(w, False) and w >= 0 for w in cw):
         out.append(f"detection.code_weights: {tuple(config.detection.code_weights)} must be 10 weights (offset x y, z, "
                    "log l w h, cos sin, vx vy)")
     fr = tuple(config.detection.fractions)
@@ -148,6 +178,9 @@ def _sources(config) -> list[str]:
             out.append(f"data.sources.{key}.name: unknown source {name!r}")
         elif not s.root:
             out.append(f"data.sources.{key}.root: {name} reads a dataset on disk; set its folder")
+        seed = s.options.get("seed", 0) if hasattr(s.options, "get") else 0
+        if not _number(seed, True) or not 0 <= seed <= SEED_MAX:
+            out.append(f"data.sources.{key}.options.seed: {seed!r} must be an integer in [0, {SEED_MAX}]")
         if not _number(s.share, False) or s.share < 0:
             out.append(f"data.sources.{key}.share: {s.share!r} must be a number >= 0")
         if s.on_error not in ("raise", "skip"):
@@ -187,6 +220,8 @@ def _batch_shapes(config) -> list[str]:
 def validate(config) -> None:
     """Raise ConfigError listing every problem of `config`."""
     found = problems(config)
+    if len(found) == 1:
+        raise ConfigError(f"invalid config: {found[0]}")
     if found:
         raise ConfigError("invalid config:\n  " + "\n  ".join(found))
 

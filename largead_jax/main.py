@@ -25,7 +25,7 @@ import logging
 import os
 from pathlib import Path
 
-from .common.lock import hold
+from .common.lock import hold, hold_data
 from .config_check import JOBS, check_capacities, validate
 from .data.sources import class_info
 from .prepared.cache import PreparedSource
@@ -52,6 +52,11 @@ def _run(config, workdir: Path, shard) -> dict:
     if not is_prepared(config, workdir):
         log.info("preparing data under %s", workdir / "data")
     root = prepare(config, workdir)  # skips every finished item
+    with hold_data(root):  # read from here on: no other job may re-prepare it meanwhile
+        return _after_prepare(config, workdir, root)
+
+
+def _after_prepare(config, workdir: Path, root: Path) -> dict:
     check_capacities(config, root)  # before pretraining: a later stage that cannot fit fails now
     report = data_report(root, config, teacher_stride=teacher_stride(config))
     write_report(report, workdir / "data_report.json")

@@ -158,3 +158,47 @@ def test_the_small_detection_variant_is_the_readme_tables_setting():
     c.detection.head = 0
     with pytest.raises(ConfigError, match="detection.head"):
         validate(c)
+
+
+def _numeric_keys(config):
+    from largead_jax.common.fingerprint import flatten
+
+    def num(x):
+        return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+    return sorted(k for k, v in flatten(config).items()
+                  if (num(v) or (isinstance(v, list) and v and all(num(x) for x in v))) and not k.startswith("data.sources."))
+
+
+def test_every_numeric_key_of_every_config_has_a_range():
+    """A new numeric setting without a range would accept 0, NaN or 1e30: each one of every
+    shipped config (and the base) is covered by a rule of config_check."""
+    from largead_jax import config_check as cc
+    from largead_jax.defaults import base_config
+
+    ruled = set(cc._INT_MIN) | set(cc._FLOAT_RANGE) | set(cc._TUPLES)
+    configs = [base_config()] + [_load(n).get_config() for n in ("multisource", "ablation", "detection", "panoptic")]
+    unruled = sorted({k for c in configs for k in _numeric_keys(c)} - ruled)
+    assert unruled == []
+
+
+@pytest.mark.parametrize("key, value, what", [
+    ("pretrain.augment.scale", (0.0, 0.0), "0 < low <= high <= 10"), ("data.slic.n_segments", 0, "in [1, 100000]"),
+    ("data.temporal.voxel", -0.1, "(0, inf]"), ("data.temporal.distance", float("nan"), "(0, inf]"),
+    ("data.temporal.frames", 0, "in [2, 100]"), ("data.temporal.min_cluster_size", 0, "in [2, "),
+    ("pretrain.image_hw", (100000, 288), "each in [1, 8192]"), ("pretrain.temperature", 1e-30, "[0.001, 100]"),
+    ("seed", 2**64, "in [0, 4294967295]"), ("seed", -1, "in [0, 4294967295]"),
+    ("robustness.seed", 2**32, "in [0, 4294967295]"), ("distributed.process_id", 3, "below distributed.num_processes"),
+])
+def test_meaningless_numbers_are_refused_by_name(key, value, what):
+    from largead_jax.config_check import problems
+
+    c = _load("multisource").get_config()
+    node = c
+    *path, last = key.split(".")
+    for k in path:
+        node = node[k]
+    node[last] = value
+    found = [p for p in problems(c) if p.startswith(key)]
+    assert len(found) == 1 and what in found[0], found
+    assert problems(_load("multisource").get_config()) == []

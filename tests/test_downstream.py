@@ -1,6 +1,7 @@
 """Downstream jobs: label fractions, fine-tuning (resumable), linear probing, the robustness
 benchmark and the prediction picture."""
 import json
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -64,6 +65,21 @@ def test_finetune_resumes_exactly(tiny_prepared, tmp_path):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
     lines = [json.loads(s) for s in (tmp_path / "b" / "finetune" / "m" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in lines] == [1, 2, 3, 4] and all(np.isfinite(r["loss"]) for r in lines)
+    # the same config on other data (here: two prepared items swapped): refused, not taken as done
+    import shutil
+
+    from largead_jax.train.checkpoint import CheckpointError
+
+    other = Path(shutil.copytree(c.data.dataset_dir, tmp_path / "other_data"))
+    done = other / Path(src.dir).relative_to(c.data.dataset_dir) / "done"
+    a, b = (done / f"{src.items[i]}.json" for i in (0, 1))
+    a_text = a.read_text()
+    a.write_text(b.read_text())
+    b.write_text(a_text)
+    src2 = PreparedSource(other, "train", c.data.sources.nusc.name)
+    assert src2.digest([0, 1]) != src.digest([0, 1]) and src2.digest([2]) == src.digest([2])
+    with pytest.raises(CheckpointError, match="these keys differ:\n    data_digest: "):
+        finetune(c, src2, [0, 1], src.stats(), None, 12, tmp_path / "a", "m", progress=False)
 
 
 @pytest.mark.parametrize("job", ["finetune", "linear_probe"])

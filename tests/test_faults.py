@@ -100,16 +100,15 @@ def test_checkpoints_of_another_config_are_refused_then_moved_aside_on_request(t
 
     c, work, _ = trained
     work = _copy(work, tmp_path / "w")
-    for key, value, shown in (("pretrain.lr", 2e-3, "pretrain.lr: 0.001 -> 0.002"),
-                              ("model.width", 0.25, "model.width: 0.125 -> 0.25")):
+    for key, value, shown in (("pretrain.lr", 2e-3, "pretrain.lr: 0.001 -> 0.002"), ("seed", 1, "seed: 0 -> 1")):
         c2 = c.copy_and_resolve_references()
-        section, field = key.split(".")
-        c2[section][field] = value
+        *path, field = key.split(".")
+        (c2[path[0]] if path else c2)[field] = value
         with pytest.raises(CheckpointError) as e:
             pretrain(c2, work, progress=False)
         assert shown in str(e.value) and "--config.restart=True" in str(e.value) and str(work) in str(e.value)
     c2 = c.copy_and_resolve_references()
-    c2.pretrain.lr, c2.restart = 2e-3, True
+    c2.seed, c2.restart = 1, True  # another seed: the same compiled step as the fixture's run
     state, last = pretrain(c2, work, progress=False)
     assert int(state["step"]) == 2 and last["step"] == 2
     stale = sorted(p.name for p in work.iterdir() if ".stale-" in p.name)
@@ -131,6 +130,90 @@ def test_a_damaged_latest_checkpoint_falls_back_to_the_newest_intact_one(trained
     assert last["step"] == 2  # step 2 was redone from the intact step 1 ...
     for x, y in zip(jax_leaves(state), jax_leaves(again)):  # ... and ends where the uninterrupted run did
         np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("fault", [OSError(errno.EIO, "Input/output error"), MemoryError(),
+                                   ValueError("UNAVAILABLE: the network filesystem did not answer")])
+def test_a_transient_read_error_moves_nothing(trained, tmp_path, monkeypatch, fault):
+    """A flaky filesystem or a lack of memory is not damage: the run stops with one message and
+    every checkpoint, the metrics and any earlier damaged copy stay where they are."""
+    from largead_jax.train.checkpoint import CheckpointError, Checkpointer
+    from largead_jax.train.loop import pretrain
+
+    c, work, _ = trained
+    work = _copy(work, tmp_path / "w")
+    tree = lambda: sorted(str(p.relative_to(work)) for p in work.rglob("*") if not p.name.startswith(".lock"))  # noqa: E731
+    before = tree()
+    metrics = (work / "metrics.jsonl").read_bytes()
+
+    def flaky(self, like, step):
+        raise fault
+
+    monkeypatch.setattr(Checkpointer, "_restore_step", flaky)
+    with pytest.raises(CheckpointError, match=r"checkpoints/2: could not be read .*nothing was moved"):
+        pretrain(c, work, progress=False)
+    assert tree() == before
+    assert (work / "metrics.jsonl").read_bytes() == metrics
+
+
+def test_damage_is_kept_and_readers_of_another_workdir_move_nothing(trained, tmp_path):
+    """Export and a downstream job's backbone pass over a damaged step of another job's folder
+    without touching it; its owner sets it aside, next to (never over) an earlier damaged copy;
+    a run whose checkpoints are all damaged keeps its metrics when it starts over."""
+    from largead_jax.train.checkpoint import CheckpointError, Checkpointer, load_backbone
+
+    _, work, state = trained
+    work = _copy(work, tmp_path / "w")
+    ck = work / "checkpoints"
+    (ck / "2" / "state" / "manifest.ocdbt").unlink()
+    before = sorted(str(p.relative_to(work)) for p in work.rglob("*"))
+    params, _, meta = load_backbone(ck)
+    assert meta["step"] == 1 and sorted(str(p.relative_to(work)) for p in work.rglob("*")) == before
+    (work / "checkpoints.damaged" / "2").mkdir(parents=True)
+    (work / "checkpoints.damaged" / "2" / "earlier").write_text("an earlier damaged copy")
+    with Checkpointer(ck, 1, 3) as owner:
+        owner.restore(state)
+    assert (work / "checkpoints.damaged" / "2" / "earlier").exists() and (work / "checkpoints.damaged" / "2.1").is_dir()
+    (ck / "1" / "meta" / "metadata").write_text("{")
+    with pytest.raises(CheckpointError, match="no intact checkpoint left"):
+        with Checkpointer(ck, 1, 3) as owner:
+            owner.restore(state)
+    metrics = (work / "metrics.jsonl").read_text()
+    assert metrics
+    with Checkpointer(ck, 1, 3) as owner:  # the next run's resume: nothing intact, it starts over
+        assert owner.resume(state, work / "metrics.jsonl")[1:] == (None, 0)
+    kept = list(work.glob("metrics.jsonl.before-damage-*"))
+    assert len(kept) == 1 and kept[0].read_text() == metrics
+    assert sorted(p.name for p in (work / "checkpoints.damaged").iterdir()) == ["1", "2", "2.1"]
+
+
+def test_a_full_disk_while_checkpointing_is_one_error_line_and_resumes(trained, tmp_path, monkeypatch, capsys):
+    import orbax.checkpoint as ocp
+
+    from largead_jax.main import reported_errors
+    from largead_jax.train.loop import pretrain
+
+    import shutil
+
+    c3, work, _ = trained
+    work = _copy(work, tmp_path / "w")
+    shutil.rmtree(work / "checkpoints" / "2")  # step 2 is to be written again
+
+    def full(self, step, *a, **k):  # what tensorstore raises when the disk fills mid-write
+        raise ValueError(f"RESOURCE_EXHAUSTED: Error writing local file \"{work}/checkpoints/2.orbax-checkpoint-tmp/"
+                         "state/d/0\": No space left on device [OS error code: 28]\n" + "tensorstore_spec ...\n" * 500)
+
+    monkeypatch.setattr(ocp.CheckpointManager, "save", full)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        with reported_errors():
+            pretrain(c3, work, progress=False)
+    err = [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
+    assert e.value.code == 1 and len(err) == 1, err[:5]
+    assert err[0].startswith("error: OSError: [Errno 28] writing checkpoint ") and "checkpoints/2: no space left" in err[0]
+    monkeypatch.undo()
+    _, last = pretrain(c3, work, progress=False)  # space freed: it resumes from step 1
+    assert last["step"] == 2 and (work / "checkpoints" / "2").is_dir()
 
 
 def jax_leaves(tree):
@@ -185,9 +268,9 @@ def test_a_probe_that_cannot_fit_fails_before_pretraining(tiny_prepared, tmp_pat
     check_capacities(c, c.data.dataset_dir)
 
 
-def _holder(workdir):
-    code = ("import sys, time; from largead_jax.common.lock import hold\n"
-            f"with hold({str(workdir)!r}):\n    print('held', flush=True); time.sleep(600)")
+def _holder(workdir, how="hold({!r})"):
+    code = ("import sys, time; from largead_jax.common.lock import hold, hold_data\n"
+            f"with {how.format(str(workdir))}:\n    print('held', flush=True); time.sleep(600)")
     p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
     assert p.stdout.readline().strip() == "held"
     return p
@@ -204,13 +287,69 @@ def test_a_second_job_on_a_workdir_stops_at_once_and_a_dead_holder_leaves_no_loc
             run(_data_config(), tmp_path)
         assert time.perf_counter() - t < 5
     finally:
-        p.send_signal(signal.SIGKILL)
-        p.wait()
-        p.stdout.close()
+        _kill(p)
     with hold(tmp_path):  # the kernel released the dead process's lock
         with hold(tmp_path):  # and it is re-entrant within a process
             pass
-    assert not (tmp_path / ".lock.owner").exists()
+    assert not list(tmp_path.glob(".lock*.owner"))  # the dead holder's note went with its lock
+
+
+def _kill(p):
+    p.send_signal(signal.SIGKILL)
+    p.wait()
+    p.stdout.close()
+
+
+def test_one_lock_protocol_for_workdirs_and_prepared_data(tmp_path):
+    """A plain job is refused where one process of a multi-process job works (and the reverse);
+    a job reading prepared data keeps a second workdir's prepare from rewriting them, while
+    another reader and a different shard of a sharded prepare go on."""
+    from largead_jax.common.lock import WorkdirBusy, hold, hold_data
+    from largead_jax.main import run
+
+    p = _holder(tmp_path / "w", "hold({!r}, tag='.process0')")
+    try:
+        with pytest.raises(WorkdirBusy, match=f"w: in use by another job \\(pid {p.pid} "):
+            run(_data_config(), tmp_path / "w")
+        with hold(tmp_path / "w", tag=".process1"):  # its partner process is welcome
+            pass
+        with pytest.raises(WorkdirBusy):
+            with hold(tmp_path / "w", tag=".process0"):
+                pass
+    finally:
+        _kill(p)
+    c = _data_config()
+    c.data.dataset_dir = str(tmp_path / "shared_data")
+    prepare(c, tmp_path / "a", progress=False, splits=("train",))
+    p = _holder(tmp_path / "shared_data", "hold_data({!r})")   # a job of workdir a reading them
+    try:
+        with pytest.raises(WorkdirBusy, match="shared_data: in use by another job .*point data.dataset_dir elsewhere"):
+            prepare(_with_dir(_data_config(seed=3), c.data.dataset_dir), tmp_path / "b", progress=False,
+                    splits=("train",))
+        with hold_data(tmp_path / "shared_data"):  # a second reader
+            pass
+    finally:
+        _kill(p)
+    p = _holder(tmp_path / "shared_data", "hold_data({!r}, writing=True)")  # a full prepare at work
+    try:
+        with pytest.raises(WorkdirBusy, match="shared_data: in use by another job"):
+            run(_with_dir(_data_config(), c.data.dataset_dir), tmp_path / "b")
+    finally:
+        _kill(p)
+    p = _holder(tmp_path / "shared_data", "hold_data({!r}, tag='.shard0of2')")
+    try:
+        with hold_data(tmp_path / "shared_data", tag=".shard1of2"):  # the other shard writes side by side
+            pass
+        with pytest.raises(WorkdirBusy):
+            with hold_data(tmp_path / "shared_data", tag=".shard0of2"):
+                pass
+    finally:
+        _kill(p)
+
+
+def _with_dir(c, d):
+    c.data.dataset_dir = d
+    return c
 
 
 def _children(pid):
@@ -285,7 +424,8 @@ def test_a_full_disk_names_the_file_and_the_job_ends_in_a_few_lines(tmp_path, mo
     ("smoke", ["--config.pretrain.stepz=5"],
      "--config.pretrain.stepz: no such config key ('stepz' Did you mean \"steps\""),
     ("smoke", ["--config.pretrain.steps=abc"], "--config.pretrain.steps=abc: invalid literal for int()"),
-    ("smok", [], "unknown config variant 'smok': this config takes ['smoke']")])
+    ("smok", [], "unknown config variant 'smok': this config takes ['smoke']"),
+    ("smoke", [f"--config.seed={2**64}"], "invalid config: seed: 18446744073709551616 must be an integer in [0, 4294967295]")])
 def test_a_bad_flag_is_one_error_line_before_any_work(tmp_path, variant, args, what):
     config = f"--config={ROOT / 'configs' / 'multisource.py'}:{variant}"
     r = subprocess.run([sys.executable, "-m", "largead_jax.main", config, f"--workdir={tmp_path / 'w'}", *args],
@@ -350,3 +490,77 @@ def test_a_tensor_view_outside_its_storage_is_refused(tmp_path):
     with pytest.raises(CheckpointError, match="short.pth.*outside its storage"):
         load_state_dict(path, prefer_torch=False)
 
+
+
+def _zip_checkpoint(path, pkl: bytes, entries=(), compress=zipfile.ZIP_STORED):
+    with zipfile.ZipFile(path, "w", compression=compress) as z:
+        z.writestr("archive/data.pkl", pkl)
+        z.writestr("archive/version", "3\n")
+        for name, data in entries:
+            z.writestr(f"archive/data/{name}", data)
+    return path
+
+
+def _tensor_pkl(numel: int, size: tuple, stride: tuple) -> bytes:
+    """data.pkl of {"w": a float tensor over storage "0"}, written opcode by opcode as torch.save
+    writes it (protocol 2), with whatever sizes the test claims."""
+    def num(n):  # LONG1: any size of integer
+        b = int(n).to_bytes((int(n).bit_length() + 8) // 8, "little", signed=True)
+        return b"\x8a" + bytes([len(b)]) + b
+
+    def text(t):
+        return b"X" + struct.pack("<I", len(t)) + t.encode()
+
+    def tup(vals):
+        return b"(" + b"".join(num(v) for v in vals) + b"t"
+
+    storage = b"(" + text("storage") + b"ctorch\nFloatStorage\n" + text("0") + text("cpu") + num(numel) + b"tQ"
+    tensor = (b"ctorch._utils\n_rebuild_tensor_v2\n(" + storage + num(0) + tup(size) + tup(stride)
+              + b"\x89ccollections\nOrderedDict\n)RtR")
+    return b"\x80\x02}" + text("w") + tensor + b"s."
+
+
+@pytest.mark.parametrize("prefer_torch", [False, True])
+def test_a_pth_that_claims_more_than_it_holds_is_refused_before_allocating(tmp_path, prefer_torch):
+    """A stride-0 view of 2**31 elements over one float, a storage claiming 2**34 elements, a
+    deflated bomb, 50,000 nested lists: CheckpointError naming the file, nothing allocated."""
+    from largead_jax.models.torch_checkpoint import CheckpointError, load_state_dict
+
+    if prefer_torch:
+        pytest.importorskip("torch")
+    one = np.ones(1, np.float32).tobytes()
+    cases = {
+        "stride0.pth": (_tensor_pkl(1, (2**31,), (0,)), [("0", one)], zipfile.ZIP_STORED, "more elements than"),
+        "claims.pth": (_tensor_pkl(2**34, (4,), (1,)), [("0", one)], zipfile.ZIP_STORED,
+                       "does not match expected size" if prefer_torch else "claims 17179869184 elements; its entry"),
+        "bomb.pth": (_tensor_pkl(2**24, (2**24,), (1,)), [("0", bytes(4 << 24))], zipfile.ZIP_DEFLATED, "zip bomb"),
+        "deep.pth": (b"\x80\x02}X\x01\x00\x00\x00w" + b"]" * 50_000 + b"a" * 49_999 + b"s.", [], zipfile.ZIP_STORED,
+                     "nested deeper than 100"),
+    }
+    for name, (pkl, entries, compress, what) in cases.items():
+        path = _zip_checkpoint(tmp_path / name, pkl, entries, compress)
+        with pytest.raises(CheckpointError, match=f"{name}.*{what}"):
+            load_state_dict(path, prefer_torch=prefer_torch)
+    legacy = tmp_path / "legacy_claims.pth"  # the legacy layout: a u64 count before each storage's bytes
+    legacy.write_bytes(_legacy({"keys": []}) + struct.pack("<q", 0))
+    torch = pytest.importorskip("torch")
+    torch.save({"w": torch.arange(4, dtype=torch.float32)}, legacy, _use_new_zipfile_serialization=False)
+    data = legacy.read_bytes()
+    tail = struct.pack("<q", 4) + np.arange(4, dtype=np.float32).tobytes()
+    legacy.write_bytes(data[: -len(tail)] + struct.pack("<q", 2**34) + tail[8:])
+    with pytest.raises(CheckpointError, match="legacy_claims.pth: storage .* claims 17179869184 elements"):
+        load_state_dict(legacy, prefer_torch=prefer_torch)
+
+
+@pytest.mark.parametrize("prefer_torch", [False, True])
+def test_a_saved_nn_parameter_loads(tmp_path, prefer_torch):
+    torch = pytest.importorskip("torch")
+    from largead_jax.models.torch_checkpoint import load_state_dict
+
+    w = torch.nn.Parameter(torch.arange(6, dtype=torch.float32).reshape(2, 3))
+    for zipped in (True, False):
+        path = tmp_path / f"p{zipped}.pth"
+        torch.save({"w": w, "b": torch.zeros(3)}, path, _use_new_zipfile_serialization=zipped)
+        sd = load_state_dict(path, prefer_torch=prefer_torch)
+        np.testing.assert_array_equal(sd["w"], np.arange(6, dtype=np.float32).reshape(2, 3))
+        assert sd["b"].shape == (3,)

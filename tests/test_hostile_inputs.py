@@ -2,6 +2,7 @@
 ReaderError naming the file or record (so on_error="skip" can skip it), sizes in headers are
 checked before anything is allocated, and table structure is checked when a source opens."""
 import json
+import re
 import shutil
 import struct
 import time
@@ -85,6 +86,65 @@ def test_points_poses_scans_and_images_are_checked(kitti, tmp_path):
         _kitti(root)[2]
 
 
+def test_kitti_scans_are_matched_to_poses_times_and_masks_by_number(kitti, tmp_path):
+    """With scan 1 removed, scan 2 keeps pose line 3, its timestamp line and its item name (and so
+    its VFM masks and its place in temporal groups); before, it took scan 1's."""
+    root = _copy(kitti, tmp_path)
+    d = root / "sequences" / "00"
+    full = _kitti(root)
+    want = full[2]
+    (d / "times.txt").write_text("".join(f"{0.1037 * k:.6f}\n" for k in range(3)))
+    for f in (d / "velodyne" / "000001.bin", d / "labels" / "000001.label", d / "image_2" / "000001.png"):
+        f.unlink()
+    src = _kitti(root)
+    assert len(src) == 2 and src.item_name(1) == "00_000002"
+    got = src[1]
+    np.testing.assert_array_equal(got.pose, want.pose)
+    assert got.item == "00_000002" and got.index == 2 and got.timestamp == pytest.approx(0.2074)
+    from largead_jax.prepared.temporal import temporal_groups
+
+    assert temporal_groups([src.item_name(i) for i in range(len(src))], 2) == []   # 0 and 2 are no pair
+    lines = (d / "poses.txt").read_text().splitlines()
+    (d / "poses.txt").write_text("\n".join(lines[:2]) + "\n")                    # no line for scan 2
+    with pytest.raises(ReaderError, match=r"000002\.bin: no pose in .*poses\.txt \(it has 2 lines; scan 2 needs line 3\)"):
+        _kitti(root)[1]
+    (d / "poses.txt").write_text("\n".join(lines) + "\n")
+    (d / "times.txt").write_text("0.0\n0.1\n")
+    with pytest.raises(ReaderError, match=r"000002\.bin: no finite timestamp in .*times\.txt"):
+        _kitti(root)[1]
+    (d / "times.txt").unlink()
+    (d / "velodyne" / "scan_b.bin").write_bytes(b"")
+    with pytest.raises(ReaderError, match=r"scan_b\.bin: a scan's name must be its number"):
+        _kitti(root)
+
+
+def test_every_metadata_file_a_reader_opens_must_be_a_regular_file(kitti, tmp_path):
+    """Calibration, poses, timestamps and label maps are checked as scans are: a pipe (a table
+    that never ends) or a folder is refused by name before it is read."""
+    import os
+
+    from largead_jax.data.readers.kitti_format import load_label_map
+
+    root = _copy(kitti, tmp_path)
+    d = root / "sequences" / "00"
+    for name, what in (("calib.txt", "calibration file"), ("poses.txt", "poses file"), ("times.txt", "timestamps")):
+        keep = d / f"{name}.keep"
+        if (d / name).exists():
+            (d / name).rename(keep)
+        os.mkfifo(d / name)
+        with pytest.raises(ReaderError, match=rf"{re.escape(name)}: {what} is not a regular file"):
+            _kitti(root)[0]
+        (d / name).unlink()
+        if keep.exists():
+            keep.rename(d / name)
+    os.mkfifo(tmp_path / "map.yaml")
+    with pytest.raises(ReaderError, match=r"map\.yaml: label-map file is not a regular file"):
+        load_label_map(tmp_path / "map.yaml")
+    (tmp_path / "deep.json").write_text("[" * 50_000 + "]" * 50_000)
+    with pytest.raises(ReaderError, match=r"deep\.json: unparsable label map"):
+        load_label_map(tmp_path / "deep.json")
+
+
 def test_skip_covers_every_failure_rewrites_its_list_and_refuses_an_all_bad_source(kitti, tmp_path, caplog):
     import logging
 
@@ -109,6 +169,32 @@ def test_skip_covers_every_failure_rewrites_its_list_and_refuses_an_all_bad_sour
         (d / "velodyne" / f"{k:06d}.bin").write_bytes(b"")
     with pytest.raises(ReaderError, match="every frame was skipped"):
         prepare(c, tmp_path / "w3", splits=("train",), progress=False)
+
+
+def test_an_item_is_redone_when_one_of_its_input_files_changes(kitti, tmp_path):
+    """A rewritten label file redoes its item only; a file that appears (times.txt, which every
+    scan of the sequence reads) redoes them all; untouched items keep their files."""
+    from largead_jax.prepared.cache import PreparedSource
+    from largead_jax.prepared.prepare import prepare
+    from test_readers import _kitti_config
+
+    root = _copy(kitti, tmp_path)
+    d = root / "sequences" / "00"
+    c = _kitti_config(root, "raise")
+    data = prepare(c, tmp_path / "w", splits=("train",), progress=False)
+    frames = data / "semantickitti" / "train" / "frames"
+    stamp = {p.name: p.stat().st_mtime_ns for p in frames.iterdir()}
+    lab = np.fromfile(d / "labels" / "000001.label", "<u4")
+    lab[:100] = 40                                               # raw 40 = road (class 9)
+    time.sleep(0.01)
+    lab.tofile(d / "labels" / "000001.label")
+    prepare(c, tmp_path / "w", splits=("train",), progress=False)
+    now = {p.name: p.stat().st_mtime_ns for p in frames.iterdir()}
+    assert [n for n in sorted(now) if now[n] != stamp[n]] == ["00_000001.npz"]
+    assert (PreparedSource(data, "train", "semantickitti")[1].labels[:100] == 9).all()
+    (d / "times.txt").write_text("".join(f"{0.1 * k:.3f}\n" for k in range(3)))
+    prepare(c, tmp_path / "w", splits=("train",), progress=False)
+    assert all(p.stat().st_mtime_ns != now[p.name] for p in frames.iterdir())
 
 
 def test_a_failure_of_any_kind_in_one_frame_is_a_skippable_reader_error(nusc, tmp_path):

@@ -88,6 +88,9 @@ def test_nuscenes_panoptic_labels(tmp_path):
     np.savez_compressed(npz, data=stuff)
     with pytest.raises(ReaderError, match="stuff classes carry instance ids"):
         load_source("nuscenes", tmp_path, "train", panoptic=True, **kw)[0]
+    np.savez_compressed(npz, data=np.zeros(1 << 24, np.uint16))  # a deflated bomb: sized before it is inflated
+    with pytest.raises(ReaderError, match=rf"{npz.name}: entry data.npy inflates to \d+ bytes, more than the labels"):
+        load_source("nuscenes", tmp_path, "train", panoptic=True, **kw)[0]
 
 
 def test_semantickitti_instances_only_on_things(tmp_path):

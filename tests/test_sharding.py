@@ -16,7 +16,7 @@ def test_loss_weights_are_an_input_of_one_compiled_step(tiny_prepared):
     from largead_jax.train.objective import loss_weights
     from largead_jax.train.step import StepSpec, init_state, train_step
 
-    c = _cfg(tiny_prepared, steps=6, lr=3e-3)  # the step of the test above: already compiled
+    c = _cfg(tiny_prepared, steps=6, lr=3e-3)
     c2 = c.copy_and_resolve_references()
     c2.loss.tmp.weight, c2.loss.p2s.weight = 3.0, 0.5
     teacher, tv, _, _ = build_teacher(c.teacher.name, c.teacher.weights, c.teacher.endpoint)
@@ -77,16 +77,17 @@ def test_two_device_step_equals_one_device_step(tiny_prepared):
 
 
 def test_synchronised_batchnorm_makes_shards_see_global_statistics(tiny_prepared):
-    """Two shards of one temporal pair each give the same step as one shard holding both pairs."""
-    from largead_jax.train.step import train_step
+    """Two shards of one temporal pair each give the batch statistics of one shard holding both
+    pairs. (The two-shard config is the test above's: its program is compiled once.)"""
+    from largead_jax.train.step import batch_gradients
 
-    c1 = _cfg(tiny_prepared, num_shards=1, batch_size=4, max_points_per_scan=1500)
-    c1.model.buckets = (32768,)  # four sparse scans in one shard
-    c2 = _cfg(tiny_prepared, num_shards=2, batch_size=4, max_points_per_scan=1500)
-    new = []
-    for c in (c1, c2):
+    stats = []
+    for shards in (1, 2):
+        c = _cfg(tiny_prepared, num_shards=shards, batch_size=4)
+        if shards == 1:
+            c.model.buckets = (32768,)  # four sparse scans in one shard
         spec, tv, w, batch, state = _step_parts(c, jax.devices()[:1])
-        new.append(train_step(state, batch, tv, w, spec=spec)[0])
+        stats.append(jax.device_get(batch_gradients(state, batch, tv, w, spec=spec))[2])
     # batch-norm running statistics depend only on the global batch's valid voxels
-    for x, y in zip(jax.tree_util.tree_leaves(new[0]["batch_stats"]), jax.tree_util.tree_leaves(new[1]["batch_stats"])):
+    for x, y in zip(jax.tree_util.tree_leaves(stats[0]), jax.tree_util.tree_leaves(stats[1])):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-4, atol=1e-5)

@@ -1,11 +1,33 @@
-"""Files written atomically and JSON read with errors that name the file."""
+"""Files written atomically, and files read only when they are regular files of a plausible
+size (a directory, a pipe, a device or a file that never ends is refused before it is opened),
+with errors that name the file."""
 from __future__ import annotations
 
 import hashlib
 import json
 import os
+import stat
 import tempfile
 from pathlib import Path
+
+MAX_FILE_BYTES = 1 << 30    # a scan, a label file, an image, a mask: more is not one frame's file
+MAX_TABLE_BYTES = 8 << 30   # a metadata table (nuScenes' sample_data.json of the full set is ~1 GiB)
+
+
+def checked_file(path, what: str, error=ValueError, limit: int = MAX_FILE_BYTES) -> Path:
+    """`path` if it is a regular file of at most `limit` bytes, else `error` naming it."""
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise error(f"{path}: missing {what}") from None
+    except OSError as e:
+        raise error(f"{path}: unreadable {what} ({e.strerror})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise error(f"{path}: {what} is not a regular file")
+    if st.st_size > limit:
+        raise error(f"{path}: {st.st_size} bytes is too large for a {what} (at most {limit})")
+    return path
 
 
 def atomic_write_bytes(path, data: bytes) -> str:
@@ -30,11 +52,12 @@ def atomic_write_bytes(path, data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
-def load_json(path, what: str, error=ValueError):
-    """Parsed JSON of `path`; a missing or corrupted file raises `error` naming it and `what`."""
+def load_json(path, what: str, error=ValueError, limit: int = MAX_TABLE_BYTES):
+    """Parsed JSON of `path`; a missing, oversized or corrupted file raises `error` naming it."""
+    path = checked_file(path, what, error, limit)
     try:
-        return json.loads(Path(path).read_text())
+        return json.loads(path.read_text())
     except FileNotFoundError:
         raise error(f"{path}: missing {what}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise error(f"{path}: corrupted {what} ({e})") from None
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
+        raise error(f"{path}: corrupted {what} ({type(e).__name__}: {e})") from None

@@ -167,7 +167,7 @@ def train_detector(config, source, indices, stats, backbone, task: DetTask, work
     model = _model(config, task, int(fc.batch_size))
     opt = FinetuneSpec(model, int(fc.steps), float(fc.lr), float(fc.head_lr_mult), float(fc.weight_decay), 0.0)
     spec = DetSpec(model, opt, tuple(float(w) for w in dc.code_weights), float(dc.loc_weight))
-    parts = {**finetune_config(config, backbone, indices), "source": source.source, "job": "detection",
+    parts = {**finetune_config(config, backbone, source, indices), "job": "detection",
              **{f"detection.{k}": str(v) for k, v in dc.items()}, "groups": str(task.groups)}
     return train_downstream(config, model, opt.optimizer(), functools.partial(detection_step, spec=spec),
                             DetLoader(config, source, indices, stats, task), backbone, workdir, name, parts, progress,

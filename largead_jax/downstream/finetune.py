@@ -138,9 +138,10 @@ def finetune_step(state, b, spec: FinetuneSpec):
             "step": state["step"] + 1}, loss
 
 
-def finetune_config(config, backbone, indices) -> dict:
-    """The flattened config a fine-tuning state depends on, with a digest of the starting
-    backbone and the label-fraction subset (its checkpoints' fingerprint)."""
+def finetune_config(config, backbone, source, indices) -> dict:
+    """The flattened config a fine-tuning state depends on, with digests of the starting
+    backbone, the label-fraction subset and the prepared items it trains on (its checkpoints'
+    fingerprint: a workdir pointed at other data retrains instead of reusing the old model)."""
     flat = flatten({"model": config.model, "finetune": config.finetune, "seed": {"seed": config.seed}})
     for k in ("finetune.log_every", "finetune.checkpoint_every", "model.probe_buckets"):
         flat.pop(k)
@@ -149,6 +150,7 @@ def finetune_config(config, backbone, indices) -> dict:
         h.update(np.asarray(leaf).tobytes())
     flat["backbone"] = h.hexdigest()[:16] if backbone is not None else "random_init"
     flat["train_indices"] = hashlib.sha256(np.asarray(list(indices), np.int64).tobytes()).hexdigest()[:16]
+    flat["source"], flat["data_digest"] = source.source, source.digest(indices)
     return flat
 
 
@@ -158,7 +160,7 @@ def finetune(config, source: PreparedSource, indices, stats, backbone, num_class
     panoptic: the panoptic model (semantic head + offset branch) on instance-labelled scans."""
     spec = FinetuneSpec.from_config(config, num_classes, panoptic)
     loader = SegLoader(config, source, indices, stats, panoptic)
-    parts = {**finetune_config(config, backbone, indices), "source": source.source, "num_classes": int(num_classes),
+    parts = {**finetune_config(config, backbone, source, indices), "num_classes": int(num_classes),
              "panoptic": spec.offset_weight}
     variables = train_downstream(config, spec.model, spec.optimizer(), functools.partial(finetune_step, spec=spec),
                                  loader, backbone, workdir, name, parts, progress, stop_after)

@@ -26,6 +26,11 @@ _DTYPES = {
     "ByteStorage": np.uint8, "BoolStorage": np.bool_,
 }
 _LEGACY_MAGIC = 0x1950A86A20F9469CFC6C
+# bounds checked before anything is decompressed or allocated (a hostile file claims sizes)
+MAX_PICKLE_BYTES = 256 << 20     # the state dict's pickle: names and shapes, not weights
+MAX_ENTRY_BYTES = 32 << 30       # one storage (ViT-g's largest is < 1 GiB)
+MAX_RATIO = 50                   # torch.save stores tensors uncompressed; a deflated entry 50x smaller is a bomb
+MAX_DEPTH = 100                  # containers nested deeper are not a state dict
 
 
 class CheckpointError(ValueError):
@@ -52,6 +57,8 @@ def _rebuild_tensor(storage, offset, size, stride, *unused):
     if not ok:
         raise CheckpointError(f"tensor view (offset {offset}, size {size}, stride {stride}) outside its storage of "
                               f"{len(storage)} elements")
+    if int(np.prod(size, dtype=object)) > len(storage):  # a stride-0 view would materialise far more than the file
+        raise CheckpointError(f"tensor view of size {size} has more elements than its storage of {len(storage)}")
     if len(size) == 0:
         return storage[offset].copy()
     item = storage.itemsize
@@ -89,8 +96,20 @@ class _Unpickler(pickle.Unpickler):
         return self._load_storage(*saved_id[1:])
 
 
+def _check_zip(z: zipfile.ZipFile, path: Path) -> None:
+    """The sizes the zip directory claims, bounded before any entry is read."""
+    for info in z.infolist():
+        limit = MAX_PICKLE_BYTES if info.filename.endswith(".pkl") else MAX_ENTRY_BYTES
+        if info.file_size > limit:
+            raise CheckpointError(f"{path}: entry {info.filename} claims {info.file_size} bytes (at most {limit})")
+        if info.file_size > (1 << 20) and info.file_size > MAX_RATIO * max(info.compress_size, 1):
+            raise CheckpointError(f"{path}: entry {info.filename} inflates {info.compress_size} bytes to "
+                                  f"{info.file_size} (a zip bomb; torch.save stores tensors uncompressed)")
+
+
 def _load_zip(path: Path) -> dict:
     with zipfile.ZipFile(path) as z:
+        _check_zip(z, path)
         names = z.namelist()
         pkl = [n for n in names if n.endswith("/data.pkl") or n == "data.pkl"]
         if not pkl:
@@ -100,12 +119,20 @@ def _load_zip(path: Path) -> dict:
 
         def load_storage(stype, key, location, numel, *rest):
             if key not in cache:
-                raw = z.read(f"{prefix}data/{key}")
-                cache[key] = np.frombuffer(raw, dtype=stype.dtype)
+                name = f"{prefix}data/{key}"
+                try:
+                    size = z.getinfo(name).file_size
+                except KeyError:
+                    raise CheckpointError(f"{path}: storage {key!r} is not in the archive") from None
+                if not isinstance(numel, int) or size != numel * stype.dtype.itemsize:
+                    raise CheckpointError(f"{path}: storage {key} claims {numel} elements; its entry holds {size} bytes")
+                cache[key] = np.frombuffer(z.read(name), dtype=stype.dtype)
             return cache[key]
 
         try:
-            return _Unpickler(io.BytesIO(z.read(pkl[0])), load_storage, path).load()
+            raw = _Unpickler(io.BytesIO(z.read(pkl[0])), load_storage, path).load()
+            _check_depth(raw, path)
+            return raw
         except CheckpointError as e:
             raise e if str(path) in str(e) else CheckpointError(f"{path}: {e}") from None
 
@@ -116,6 +143,7 @@ def _plain(f, path):
 
 
 def _load_legacy(path: Path) -> dict:
+    size = path.stat().st_size
     with open(path, "rb") as f:
         if _plain(f, path) != _LEGACY_MAGIC:
             raise CheckpointError(f"{path}: not a PyTorch checkpoint (bad magic number)")
@@ -138,8 +166,9 @@ def _load_legacy(path: Path) -> dict:
             if key not in storages:
                 raise CheckpointError(f"{path}: storage {key!r} listed but never used by the state dict")
             h = storages[key]
-            if not 0 <= n <= (1 << 34):
-                raise CheckpointError(f"{path}: storage {key} claims {n} elements")
+            left = size - f.tell()
+            if not 0 <= n * h["dtype"].itemsize <= left:
+                raise CheckpointError(f"{path}: storage {key} claims {n} elements; the file has {left} bytes left")
             raw = f.read(n * h["dtype"].itemsize)
             if len(raw) != n * h["dtype"].itemsize:
                 raise CheckpointError(f"{path}: truncated (storage {key} has {len(raw)} of {n * h['dtype'].itemsize} bytes)")
@@ -171,52 +200,86 @@ def _rebuild_any(storage, offset, size, stride, *rest):
     return _rebuild_tensor(storage, offset, size, stride)
 
 
-def _resolve(obj):
+def _resolve(obj, depth: int = 0):
+    if depth > MAX_DEPTH:
+        raise CheckpointError(f"containers nested deeper than {MAX_DEPTH} (not a state dict)")
     if isinstance(obj, _Deferred):
         return _rebuild_tensor(obj.storage.holder["array"], obj.offset, obj.size, obj.stride)
     if isinstance(obj, dict):
-        return type(obj)((k, _resolve(v)) for k, v in obj.items())
+        return type(obj)((k, _resolve(v, depth + 1)) for k, v in obj.items())
     if isinstance(obj, list):
-        return [_resolve(v) for v in obj]
+        return [_resolve(v, depth + 1) for v in obj]
     return obj
 
 
 def load_state_dict(path, prefer_torch: bool = True) -> dict:
     """{name: np.ndarray} from a PyTorch checkpoint file (a state dict, or a dict holding one
-    under 'state_dict' / 'model'). Uses torch.load(weights_only=True) when torch is installed."""
+    under 'state_dict' / 'model'). Every size the file claims is bounded before it is read.
+    A zip checkpoint goes through torch.load(weights_only=True) when torch is installed; a
+    legacy one always through this module's reader (torch would allocate a claimed storage
+    before reading it)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: checkpoint file not found")
-    sd = None
-    if prefer_torch:
-        try:
-            import torch
-        except ImportError:
-            torch = None
-        if torch is not None:
-            try:
-                raw = torch.load(path, map_location="cpu", weights_only=True)
-            except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError... for bad files
-                raise CheckpointError(f"{path}: unreadable or unsafe checkpoint ({type(e).__name__}: "
-                                      f"{str(e).splitlines()[0][:300]})") from None
-            sd = {k: (v.float().numpy() if v.dtype == torch.bfloat16 else v.numpy()) if hasattr(v, "numpy") else v
-                  for k, v in _unwrap(raw).items()}
-    if sd is None:
-        try:
-            raw = _load_zip(path) if zipfile.is_zipfile(path) else _load_legacy(path)
-        except (pickle.UnpicklingError, EOFError, struct.error, zipfile.BadZipFile, ValueError, TypeError,
-                AttributeError, IndexError, KeyError) as e:
-            if isinstance(e, CheckpointError):
-                raise
-            raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {e})") from None
-        sd = dict(_unwrap(raw))
-    return {k: np.asarray(v) for k, v in sd.items() if hasattr(v, "shape") or np.isscalar(v)}
+    is_zip = zipfile.is_zipfile(path)
+    try:
+        if is_zip:
+            with zipfile.ZipFile(path) as z:
+                _check_zip(z, path)
+        torch = _torch() if prefer_torch and is_zip else None
+        raw = _torch_load(torch, path) if torch is not None else _load_zip(path) if is_zip else _load_legacy(path)
+    except CheckpointError:
+        raise
+    except (pickle.UnpicklingError, EOFError, struct.error, zipfile.BadZipFile, ValueError, TypeError,
+            AttributeError, IndexError, KeyError, RecursionError, MemoryError) as e:
+        raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {str(e)[:300]})") from None
+    return {k: np.asarray(v) for k, v in dict(_unwrap(raw, path)).items() if hasattr(v, "shape") or np.isscalar(v)}
 
 
-def _unwrap(raw):
+def _check_depth(obj, path) -> None:
+    """Refuse containers nested deeper than MAX_DEPTH (iteratively: no recursion to exhaust)."""
+    todo = [(obj, 0)]
+    while todo:
+        o, d = todo.pop()
+        if d > MAX_DEPTH:
+            raise CheckpointError(f"{path}: containers nested deeper than {MAX_DEPTH} (not a state dict)")
+        if isinstance(o, dict):
+            todo += [(v, d + 1) for v in o.values()]
+        elif isinstance(o, (list, tuple)):
+            todo += [(v, d + 1) for v in o]
+
+
+def _torch():
+    try:
+        import torch
+    except ImportError:
+        return None
+    return torch
+
+
+def _torch_load(torch, path: Path) -> dict:
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError... for bad files
+        raise CheckpointError(f"{path}: unreadable or unsafe checkpoint ({type(e).__name__}: "
+                              f"{str(e).splitlines()[0][:300] if str(e) else ''})") from None
+    _check_depth(raw, path)
+    out = {}
+    for k, v in _unwrap(raw, path).items():
+        if isinstance(v, torch.Tensor):
+            v = v.detach()  # an nn.Parameter requires grad, and numpy() refuses those
+            if v.numel() * v.element_size() > v.untyped_storage().nbytes():
+                raise CheckpointError(f"{path}: tensor {k} of size {tuple(v.shape)} has more elements than its "
+                                      "storage (a stride-0 view)")
+            v = (v.float() if v.dtype == torch.bfloat16 else v).numpy()
+        out[k] = v
+    return out
+
+
+def _unwrap(raw, path=""):
     if isinstance(raw, dict):
         for key in ("state_dict", "model"):
             if key in raw and isinstance(raw[key], dict):
                 return raw[key]
         return raw
-    raise CheckpointError("checkpoint does not hold a state dict")
+    raise CheckpointError(f"{path}: checkpoint does not hold a state dict")

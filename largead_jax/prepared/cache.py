@@ -166,6 +166,16 @@ class PreparedSource(Sequence):
     def record(self, i: int) -> dict:
         return load_json(self.dir / "done" / f"{self.items[i]}.json", "done record")
 
+    def digest(self, indices=None) -> str:
+        """A digest of what the items (all, or `indices`) hold: their names and the sha256 of
+        every file they list. A stage trained on them keeps it in its fingerprint, so other data
+        under the same config (another root, re-prepared inputs) is never taken for its own."""
+        h = hashlib.sha256()
+        for i in range(len(self)) if indices is None else indices:
+            rec = self.record(int(i))
+            h.update(json.dumps([self.items[int(i)], rec.get("sha256", {})], sort_keys=True).encode())
+        return h.hexdigest()[:16]
+
     def __getitem__(self, i):
         if isinstance(i, slice):
             return [self[j] for j in range(*i.indices(len(self)))]

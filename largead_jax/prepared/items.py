@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,6 +13,7 @@ from ..data.readers.common import ReaderError
 from ..data.sources import load_source
 from ..superpixels.kinds import superpixel_maps
 from ..superpixels.simulated_vfm import RULES_VERSION
+from ..superpixels.vfm_files import vfm_paths
 from . import cache
 from .feature_stats import feature_sums
 
@@ -33,15 +35,40 @@ def item_fingerprint(src_cfg, kinds, slic_cfg) -> str:
                                 "versions": {"cache": cache.FORMAT_VERSION, "simulated_vfm": RULES_VERSION}}))
 
 
+def file_stamps(paths) -> dict:
+    """{path: [size, mtime in ns], or None when absent} of an item's input files: cheap to
+    compare at every prepare (hashing a dataset would read it all again)."""
+    out = {}
+    for p in paths:
+        try:
+            st = os.stat(p)
+            out[str(p)] = [st.st_size, st.st_mtime_ns]
+        except OSError:
+            out[str(p)] = None
+    return out
+
+
+def item_inputs(src, i: int, frame, kinds, vfm_dir) -> list:
+    """The dataset files item i was made from: the reader's, and the imported VFM masks."""
+    paths = list(src.inputs(i))
+    if vfm_dir:
+        for kind in (k for k in kinds if k in ("sam", "seem")):
+            for cam in frame.cameras:
+                if cam.semantic is None:  # imported, not simulated
+                    paths += vfm_paths(vfm_dir, kind, frame.item, cam.name)
+    return paths
+
+
 def record_ok(out_dir: Path, item: str, fp: str) -> bool:
-    """Whether item's done record exists, parses, was made with fingerprint `fp`, and every file
-    it lists is there with its sha256 (a damaged or deleted file makes the item be redone)."""
+    """Whether item's done record exists, parses, was made with fingerprint `fp` from input files
+    that have not changed since (size, mtime, presence), and every file it lists is there with
+    its sha256 (a damaged or deleted file, a rewritten label file or re-run masks: redone)."""
     path = Path(out_dir) / "done" / f"{item}.json"
     if not path.exists():
         return False
     try:
         rec = cache.load_json(path, "done record")
-        if rec.get("fingerprint") != fp:
+        if rec.get("fingerprint") != fp or file_stamps(rec["inputs"]) != rec["inputs"]:
             return False
         return all(cache.file_ok(Path(out_dir) / f, sha) for f, sha in rec["sha256"].items())
     except (cache.CacheError, KeyError, TypeError, AttributeError):
@@ -64,10 +91,11 @@ def item_superpixels(frame, kinds, slic_cfg=None, vfm_dir=None, num_classes: int
     return out
 
 
-def prepare_item(out_dir: Path, frame, superpixels: dict, fp: str = "") -> dict:
-    """Write one frame and its superpixels (kind -> (maps, classes)); the done record goes last."""
+def prepare_item(out_dir: Path, frame, superpixels: dict, fp: str = "", inputs: dict | None = None) -> dict:
+    """Write one frame and its superpixels (kind -> (maps, classes)); the done record goes last.
+    inputs: file_stamps of the dataset files the item was made from."""
     item = frame.item
-    shas, rec = {}, {"frame": f"frames/{item}.npz", "superpixels": {}, "fingerprint": fp}
+    shas, rec = {}, {"frame": f"frames/{item}.npz", "superpixels": {}, "fingerprint": fp, "inputs": inputs or {}}
     shas[rec["frame"]] = cache.atomic_write_bytes(out_dir / rec["frame"], cache.frame_to_bytes(frame))
     for kind, (maps, classes) in superpixels.items():
         entry = {"maps": [], "counts": [int(m.max()) + 1 if (m >= 0).any() else 0 for m in maps]}
@@ -104,10 +132,12 @@ def item_job(args):
     try:
         frame = src[i]
         sp = item_superpixels(frame, kinds, slic_cfg, src_cfg.vfm_dir or None, num_classes)
+        # stamped after the read: a file rewritten meanwhile makes the next prepare redo the item
+        inputs = file_stamps(item_inputs(src, i, frame, kinds, src_cfg.vfm_dir or None))
     except Exception as e:  # noqa: BLE001 - every failure of one frame, whatever raised it
         err = e if isinstance(e, ReaderError) else ReaderError(f"{src.describe(i)}: {type(e).__name__}: {e}")
         if src_cfg.on_error != "skip":
             raise err from (None if err is e else e)
         return {"skipped": i, "item": src.item_name(i), "error": str(err)}
-    return prepare_item(out_dir, frame, sp, fp)
+    return prepare_item(out_dir, frame, sp, fp, inputs)
 

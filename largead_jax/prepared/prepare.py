@@ -13,6 +13,7 @@ import json
 import logging
 from pathlib import Path
 
+from ..common.lock import hold_data
 from ..common.progress import progress as progress_bar
 from ..data.readers.common import ReaderError
 from ..superpixels.kinds import SUPERPIXEL_KINDS
@@ -46,8 +47,20 @@ def _write_stats(out_dir: Path) -> None:
 
 def prepare(config, workdir, shard: tuple[int, int] = (0, 1), workers: int | None = None,
             splits=("train", "val"), progress: bool = True) -> Path:
-    """Prepare every source of config.data.sources; returns the dataset folder."""
+    """Prepare every source of config.data.sources; returns the dataset folder. The folder is
+    locked while it is written: alone by a full prepare, with its kin by one shard of a sharded
+    prepare or one process of a multi-process job (common/lock.py)."""
     root = dataset_dir(config, workdir)
+    dc = config.distributed
+    if shard[1] > 1:
+        tag = f".shard{shard[0]}of{shard[1]}"
+    else:
+        tag = f".process{dc.process_id}" if dc.enabled and dc.num_processes > 1 else ""
+    with hold_data(root, writing=not tag, tag=tag):
+        return _prepare(config, root, shard, workers, splits, progress)
+
+
+def _prepare(config, root: Path, shard, workers, splits, progress) -> Path:
     kinds = tuple(config.data.superpixel_kinds)
     for k in kinds:
         if k not in SUPERPIXEL_KINDS:

@@ -12,7 +12,7 @@ by hand (custom_vjp) so that it recomputes the gathers block by block instead of
 and shares the gathered output gradient between dx and dW.
 
 On CPU the same custom_vjp calls the native kernels of native.py instead of the loops (2-3x
-faster there, see the README); the loops remain the fallback without a compiler.
+faster there, see docs/sparse_conv.md); the loops remain the fallback without a compiler.
 
 `conv` is what the layers call: one kernel map, every implementation. With
 LARGEAD_SPARSE_KERNEL=auto (the default) it chooses per platform inside the traced program

@@ -19,7 +19,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..data.readers.common import ReaderError, image_size, regular_file
+from ..common.files import checked_file
+from ..data.readers.common import ReaderError, image_size
 from .vfm_import import MAX_PIXELS, panoptic_to_ids, sam_masks_to_ids
 
 
@@ -39,10 +40,8 @@ def load_vfm_masks(vfm_dir, kind: str, item: str, camera: str, hw) -> tuple[np.n
         if not js.exists():
             raise VFMFileError(f"{js}: missing SAM masks for {item} / {camera}")
         try:
-            masks = json.loads(regular_file(js, "SAM mask list").read_text())
-        except ReaderError as e:
-            raise VFMFileError(str(e)) from None
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            masks = json.loads(checked_file(js, "SAM mask list", VFMFileError).read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
             raise VFMFileError(f"{js}: not a SAM mask list ({e})") from None
         try:
             ids = sam_masks_to_ids(masks, tuple(hw))
@@ -52,7 +51,7 @@ def load_vfm_masks(vfm_dir, kind: str, item: str, camera: str, hw) -> tuple[np.n
     if kind == "seem":
         if not png.exists():
             raise VFMFileError(f"{png}: missing panoptic id map for {item} / {camera}")
-        data = regular_file(png, "panoptic id map").read_bytes()
+        data = checked_file(png, "panoptic id map", VFMFileError).read_bytes()
         size = image_size(data)  # checked before the PNG is decoded
         if size is None:
             raise VFMFileError(f"{png}: not a PNG")
@@ -63,11 +62,9 @@ def load_vfm_masks(vfm_dir, kind: str, item: str, camera: str, hw) -> tuple[np.n
             raise VFMFileError(f"{png}: not a single-channel panoptic id map")
         if id_map.shape != tuple(hw):
             raise VFMFileError(f"{png}: id map {id_map.shape} differs from the image {tuple(hw)}")
-        if not js.exists():
-            raise VFMFileError(f"{js}: missing segments_info of {png.name}")
         try:
-            info = json.loads(js.read_text())
-        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            info = json.loads(checked_file(js, f"segments_info of {png.name}", VFMFileError).read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
             raise VFMFileError(f"{js}: not a segments_info list ({e})") from None
         try:
             return panoptic_to_ids(id_map, info)

@@ -17,7 +17,7 @@ import math
 import jax
 
 from ..common.fingerprint import fingerprint, flatten
-from ..common.lock import hold
+from ..common.lock import hold, hold_data
 from ..common.progress import progress as progress_bar
 from ..models.teachers import build_teacher
 from ..prepared.prepare import dataset_dir
@@ -52,7 +52,7 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
 
     stop_after: stop (as if killed) after that many steps of this call — for resume tests.
     """
-    with hold(workdir, process_tag()):
+    with hold(workdir, process_tag()), hold_data(dataset_dir(config, workdir)):
         return _pretrain(config, Path(workdir), progress, stop_after)
 
 
@@ -72,7 +72,7 @@ def _pretrain(config, workdir: Path, progress: bool, stop_after: int | None):
     first, _ = loader.batch(0)
     state = replicate(init_state(shard(first, 0), teacher_vars, int(config.seed), spec=spec), spec.mesh)
     metrics_path = workdir / "metrics.jsonl"
-    parts = state_config(config)
+    parts = {**state_config(config), **{f"data_digest.{s.key}": s.data.digest() for s in loader.sources}}
     with Checkpointer(workdir / "checkpoints", pc.checkpoint_every, pc.keep_checkpoints) as ckpt:
         state, meta, start = ckpt.resume(state, metrics_path, parts, bool(config.restart),
                                          owns_metrics=jax.process_index() == 0)

@@ -7,8 +7,6 @@ Sizes written in files are checked before anything is allocated for them.
 """
 from __future__ import annotations
 
-import os
-import stat
 import struct
 from collections.abc import Sequence
 from pathlib import Path
@@ -16,32 +14,22 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ...common.files import MAX_FILE_BYTES, checked_file
 from ..frame import item_name
 
 MAX_RANGE = 250.0          # metres: beyond every automotive LiDAR's range (a point 5 km away is corrupt)
 MIN_IMAGE_SIDE = 32        # pixels: smaller "camera images" are placeholders, not images
 MAX_IMAGE_PIXELS = 50_000_000
-MAX_FILE_BYTES = 1 << 30   # a scan / label / image file; more is not a frame
+MAX_TEXT_BYTES = 256 << 20  # a calibration, pose or timestamp list: text tables of one sequence
 
 
 class ReaderError(ValueError):
     """A dataset file is missing, truncated, inconsistent or undecodable."""
 
 
-def regular_file(path, what: str) -> Path:
+def regular_file(path, what: str, limit: int = MAX_FILE_BYTES) -> Path:
     """`path` if it is a regular file of a plausible size (not a directory, a device, a pipe)."""
-    path = Path(path)
-    try:
-        st = os.stat(path)
-    except FileNotFoundError:
-        raise ReaderError(f"{path}: missing {what}") from None
-    except OSError as e:
-        raise ReaderError(f"{path}: unreadable {what} ({e.strerror})") from None
-    if not stat.S_ISREG(st.st_mode):
-        raise ReaderError(f"{path}: {what} is not a regular file")
-    if st.st_size > MAX_FILE_BYTES:
-        raise ReaderError(f"{path}: {st.st_size} bytes is too large for a {what}")
-    return path
+    return checked_file(path, what, ReaderError, limit)
 
 
 def confined(root, rel: str, what: str) -> Path:
@@ -251,3 +239,8 @@ class ItemSource(Sequence):
     def describe(self, i) -> str:
         """Where frame i comes from (its file or record), for errors."""
         return f"{getattr(self, 'root', '?')}: frame {self.item_name(i)}"
+
+    def inputs(self, i) -> list[Path]:
+        """The dataset files frame i is read from (present or not): its prepared item is redone
+        when one of them changes, appears or disappears."""
+        raise NotImplementedError

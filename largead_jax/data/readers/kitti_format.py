@@ -16,8 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from ..frame import Camera, Frame
-from .common import (ItemSource, ReaderError, apply_lut, check_frame, lookup_table, read_float32, read_image, read_labels,
-                     rigid_problem)
+from .common import (MAX_TEXT_BYTES, ItemSource, ReaderError, apply_lut, check_frame, lookup_table, read_float32,
+                     read_image, read_labels, regular_file, rigid_problem)
 
 CLASS_NAMES = ("ignore", "car", "bicycle", "motorcycle", "truck", "other-vehicle", "person", "bicyclist",
                "motorcyclist", "road", "parking", "sidewalk", "other-ground", "building", "fence", "vegetation",
@@ -33,17 +33,21 @@ THING_NAMES = ("car", "bicycle", "motorcycle", "truck", "other-vehicle", "person
 
 def load_label_map(path) -> dict:
     """{"learning_map": {raw: class}, "names": [...], "split": {...}} from a YAML / JSON file."""
-    path = Path(path)
+    path = regular_file(path, "label-map file", MAX_TEXT_BYTES)
+    text = path.read_text(errors="replace")
     try:
-        text = path.read_text()
-    except FileNotFoundError:
-        raise ReaderError(f"{path}: missing label-map file") from None
-    if path.suffix == ".json":
-        data = json.loads(text)
-    else:
-        import yaml  # PyYAML comes with flax
+        if path.suffix == ".json":
+            data = json.loads(text)
+        else:
+            import yaml  # PyYAML comes with flax
 
-        data = yaml.safe_load(text)
+            data = yaml.safe_load(text)
+    except (ValueError, RecursionError) as e:  # JSONDecodeError is a ValueError
+        raise ReaderError(f"{path}: unparsable label map ({type(e).__name__})") from None
+    except Exception as e:  # yaml.YAMLError and its kin
+        if type(e).__module__.startswith("yaml"):
+            raise ReaderError(f"{path}: unparsable label map ({e})") from None
+        raise
     if not isinstance(data, dict) or "learning_map" not in data:
         raise ReaderError(f"{path}: a label map needs a 'learning_map' (raw id -> class)")
     lm = _id_map(path, data["learning_map"], "learning_map")
@@ -80,11 +84,7 @@ def _id_map(path, m, key: str) -> dict:
 
 def parse_calib(path) -> dict:
     """{"P2": (3, 4), "Tr": (4, 4)} from a KITTI calib.txt."""
-    path = Path(path)
-    try:
-        lines = path.read_text().splitlines()
-    except FileNotFoundError:
-        raise ReaderError(f"{path}: missing calibration file") from None
+    lines = regular_file(path, "calibration file", MAX_TEXT_BYTES).read_text(errors="replace").splitlines()
     rec = {}
     for ln in lines:
         if ":" in ln:
@@ -104,16 +104,42 @@ def parse_calib(path) -> dict:
     return {"P2": rec["P2"].reshape(3, 4), "Tr": Tr}
 
 
-def parse_poses(path, count: int) -> np.ndarray:
+def scan_number(path: Path) -> int:
+    """The scan's number, from its name (NNNNNN.bin): poses, timestamps, labels, images and VFM
+    masks are matched to a scan by it, never by its position among the files."""
+    if not path.stem.isdigit():
+        raise ReaderError(f"{path}: a scan's name must be its number (NNNNNN.bin)")
+    return int(path.stem)
+
+
+def parse_times(path, count: int, last_scan) -> np.ndarray:
+    """Seconds of each scan (times.txt, one per line); without the file, 0.1 s per scan number
+    (the 10 Hz of the sensor)."""
     path = Path(path)
+    if not path.exists():
+        return 0.1 * np.arange(count, dtype=np.float64)
+    try:
+        vals = np.loadtxt(regular_file(path, "timestamps", MAX_TEXT_BYTES), ndmin=1)
+    except ValueError as e:
+        raise ReaderError(f"{path}: unparsable timestamps ({e})") from None
+    if vals.ndim != 1 or len(vals) < count or not np.isfinite(vals[:count]).all():
+        raise ReaderError(f"{last_scan}: no finite timestamp in {path} (it has {len(vals)} lines; scan "
+                          f"{count - 1} needs line {count})")
+    return vals
+
+
+def parse_poses(path, count: int, last_scan=None) -> np.ndarray:
+    """The poses of scans 0..count-1 (poses.txt, 12 values per line, line k = scan k)."""
+    path = regular_file(path, "poses file", MAX_TEXT_BYTES)
     try:
         vals = np.loadtxt(path, ndmin=2)
-    except FileNotFoundError:
-        raise ReaderError(f"{path}: missing poses file") from None
     except ValueError as e:
         raise ReaderError(f"{path}: unparsable poses ({e})") from None
-    if vals.shape[1] != 12 or len(vals) < count:
-        raise ReaderError(f"{path}: {len(vals)} poses of {vals.shape[1]} values for {count} scans (12 per scan)")
+    if vals.shape[1] != 12:
+        raise ReaderError(f"{path}: poses of {vals.shape[1]} values (12 per scan)")
+    if len(vals) < count:
+        raise ReaderError(f"{last_scan or path}: no pose in {path} (it has {len(vals)} lines; scan {count - 1} "
+                          f"needs line {count})")
     P = np.tile(np.eye(4), (len(vals), 1, 1))
     P[:, :3] = vals.reshape(-1, 3, 4)
     for k, T in enumerate(P[:count]):
@@ -138,6 +164,7 @@ class KittiFormatSource(ItemSource):
     def __init__(self, root, split: str = "train", label_map=None, sequences=None, cameras: bool = True,
                  name: str = "semantickitti"):
         self.root, self.name, self.with_cameras = Path(root), name, cameras
+        self.label_map = Path(label_map) if label_map else None
         lm = load_label_map(label_map) if label_map else {"learning_map": LEARNING_MAP, "names": CLASS_NAMES,
                                                           "split": SPLITS}
         self.lut = lookup_table(lm["learning_map"])
@@ -151,30 +178,39 @@ class KittiFormatSource(ItemSource):
         for s in sequences:
             seq = f"{int(s):02d}" if str(s).isdigit() else str(s)
             d = self.root / "sequences" / seq
-            scans = sorted((d / "velodyne").glob("*.bin"))
             if not (d / "velodyne").is_dir():
                 raise ReaderError(f"{d / 'velodyne'}: missing scan folder of sequence {seq}")
-            self.items += [(seq, k, p) for k, p in enumerate(scans)]
+            self.items += [(seq, scan_number(p), p) for p in sorted((d / "velodyne").glob("*.bin"))]
         if not self.items:
             raise ReaderError(f"{self.root}/sequences: no scans in sequences {list(sequences)}")
 
     def _sequence(self, seq):
+        """(calib, LiDAR poses, timestamps) of a sequence, both indexed by scan number (line k of
+        poses.txt / times.txt belongs to scan k, so a missing scan shifts nothing)."""
         if seq not in self._seq:
             d = self.root / "sequences" / seq
             calib = parse_calib(d / "calib.txt")
-            n = len(list((d / "velodyne").glob("*.bin")))
-            poses = parse_poses(d / "poses.txt", n)
+            last = max((it for it in self.items if it[0] == seq), key=lambda it: it[1])
+            poses = parse_poses(d / "poses.txt", last[1] + 1, last[2])
+            times = parse_times(d / "times.txt", last[1] + 1, last[2])
             Tr, Tr_inv = calib["Tr"], np.linalg.inv(calib["Tr"])
-            self._seq[seq] = (calib, np.einsum("ij,njk,kl->nil", Tr_inv, poses, Tr))
+            self._seq[seq] = (calib, np.einsum("ij,njk,kl->nil", Tr_inv, poses, Tr), times)
         return self._seq[seq]
 
     def describe(self, i) -> str:
         return str(self.items[int(i)][2])
 
+    def inputs(self, i) -> list[Path]:
+        path = self.items[int(i)][2]
+        d = path.parent.parent
+        out = [path, d / "labels" / f"{path.stem}.label", d / "calib.txt", d / "poses.txt", d / "times.txt"]
+        out += [d / "image_2" / f"{path.stem}.png"] if self.with_cameras else []
+        return out + ([self.label_map] if self.label_map else [])
+
     def __getitem__(self, i) -> Frame:
         seq, k, path = self.items[int(i)]
         raw = read_float32(path, 4)
-        calib, poses = self._sequence(seq)
+        calib, poses, times = self._sequence(seq)
         d = self.root / "sequences" / seq
         labels = instances = None
         lpath = d / "labels" / f"{path.stem}.label"
@@ -188,7 +224,7 @@ class KittiFormatSource(ItemSource):
         if self.with_cameras and (d / "image_2").is_dir():
             K, T = camera_from_p2(calib["P2"], calib["Tr"], d / "calib.txt")
             cams.append(Camera("image_2", read_image(d / "image_2" / f"{path.stem}.png"), K, T))
-        frame = Frame(points=raw[:, :3], features=raw[:, 3:4], cameras=cams, pose=poses[k], timestamp=0.1 * k,
+        frame = Frame(points=raw[:, :3], features=raw[:, 3:4], cameras=cams, pose=poses[k], timestamp=float(times[k]),
                       source=self.name, labels=labels, instances=instances, sequence=seq, index=k,
                       feature_names=("intensity",))
         return check_frame(frame, path, num_classes=len(self.class_names))

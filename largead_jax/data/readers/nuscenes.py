@@ -20,6 +20,7 @@ sample_data record gives (checked from the header, before decoding).
 """
 from __future__ import annotations
 
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +28,7 @@ import numpy as np
 from ...common.files import load_json
 from ..frame import Boxes, Camera, Frame
 from .common import (ItemSource, ReaderError, apply_lut, check_frame, confined, lookup_table, read_float32, read_image,
-                     read_labels, transform)
+                     read_labels, regular_file, transform)
 
 CAMERAS = ("CAM_FRONT", "CAM_FRONT_RIGHT", "CAM_BACK_RIGHT", "CAM_BACK", "CAM_BACK_LEFT", "CAM_FRONT_LEFT")
 CLASS_NAMES = ("ignore", "barrier", "bicycle", "bus", "car", "construction_vehicle", "motorcycle", "pedestrian",
@@ -79,6 +80,7 @@ class NuScenesSource(ItemSource):
         self.root, self.version, self.with_cameras = Path(root), version, cameras
         self.tdir = tdir = self.root / version
         names = self._split_scenes(split, split_file)
+        self.tables = sorted(tdir.glob("*.json")) + ([Path(split_file)] if split_file else [])
         self.t = {name: _index(tdir / f"{name}.json", _load_table(tdir / f"{name}.json")) for name in TABLES}
         _index(tdir / "scene.json", list(self.t["scene"].values()), "name")  # scene names name the items
         self.seg, self.panoptic = {}, bool(panoptic)
@@ -160,6 +162,20 @@ class NuScenesSource(ItemSource):
     def describe(self, i) -> str:
         scene, k, sample_tok = self.items[int(i)]
         return f"{self.tdir}/sample.json: sample {sample_tok} ({scene} frame {k})"
+
+    def inputs(self, i) -> list[Path]:
+        """The tables (every frame depends on them), the scan, its labels and its images."""
+        sample_tok = self.items[int(i)][2]
+        out = list(self.tables)
+        lid = self.keyframes.get((sample_tok, "LIDAR_TOP"))
+        if lid is not None:
+            out.append(self.root / lid["filename"])
+            if lid["token"] in self.seg:
+                out.append(self.root / self.seg[lid["token"]])
+        for ch in CAMERAS if self.with_cameras else ():
+            sd = self.keyframes.get((sample_tok, ch))
+            out += [self.root / sd["filename"]] if sd is not None else []
+        return out
 
     def __getitem__(self, i) -> Frame:
         try:
@@ -258,9 +274,18 @@ def read_panoptic(path, count: int):
     point, raw category * 1000 + instance; checked against the scan's length, instances kept on
     the thing classes (a stuff point with an instance id is an error)."""
     try:
+        with zipfile.ZipFile(regular_file(path, "panoptic label file")) as zf:  # sizes bounded before inflating
+            big = [i for i in zf.infolist() if i.file_size > 8 * count + 4096]
+        if big:
+            raise ReaderError(f"{path}: entry {big[0].filename} inflates to {big[0].file_size} bytes, more than the "
+                              f"labels of {count} points can take")
         with np.load(path, allow_pickle=False) as z:
             data = np.asarray(z["data"]).astype(np.int64).ravel()
+    except zipfile.BadZipFile as e:
+        raise ReaderError(f"{path}: not a panoptic label file (BadZipFile: {e})") from None
     except (OSError, ValueError, KeyError, EOFError) as e:
+        if isinstance(e, ReaderError):
+            raise
         raise ReaderError(f"{path}: not a panoptic label file ({type(e).__name__}: {e})") from None
     if len(data) != count:
         raise ReaderError(f"{path}: {len(data)} panoptic labels for a scan of {count} points")

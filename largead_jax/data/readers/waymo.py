@@ -31,7 +31,8 @@ from pathlib import Path
 import numpy as np
 
 from ..frame import Camera, Frame
-from .common import ItemSource, ReaderError, check_frame, decode_image, rigid_problem
+from ...common.files import MAX_TABLE_BYTES
+from .common import ItemSource, ReaderError, check_frame, decode_image, regular_file, rigid_problem
 
 CLASS_NAMES = ("undefined", "car", "truck", "bus", "other_vehicle", "motorcyclist", "bicyclist", "pedestrian", "sign",
                "traffic_light", "pole", "construction_cone", "bicycle", "motorcycle", "building", "vegetation",
@@ -48,6 +49,7 @@ POSE = "[VehiclePoseComponent].world_from_vehicle.transform"
 SEG_RI = "[LiDARSegmentationLabelComponent].range_image_return1"
 IMAGE = "[CameraImageComponent].image"
 CCAL = "[CameraCalibrationComponent]"
+COMPONENTS = ("lidar", "lidar_segmentation", "lidar_calibration", "vehicle_pose", "camera_image", "camera_calibration")
 # OpenCV camera axes from Waymo's: x_cv = -y, y_cv = -z, z_cv = x
 CV_FROM_WAYMO = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], np.float64)
 
@@ -63,8 +65,7 @@ def _pq():
 def _open(path: Path, columns):
     """A parquet file checked to have `columns` (its schema is read, nothing else)."""
     pq = _pq()
-    if not path.exists():
-        raise ReaderError(f"{path}: missing parquet file")
+    regular_file(path, "parquet file", MAX_TABLE_BYTES)
     try:
         pf = pq.ParquetFile(path)
     except Exception as e:  # pyarrow raises several types for a damaged file
@@ -153,6 +154,11 @@ class WaymoSource(ItemSource):
 
     def _file(self, component, ctx) -> Path:
         return self.dir / component / f"{ctx}.parquet"
+
+    def inputs(self, i) -> list[Path]:
+        """Every component file of the frame's segment (a frame is a row of each)."""
+        ctx = self.items[int(i)][0]
+        return [self._file(c, ctx) for c in COMPONENTS]
 
     def _rows(self, component, ctx) -> _Rows | None:
         """The per-frame reader of one component of a segment (built once; None when the

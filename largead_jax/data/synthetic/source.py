@@ -55,6 +55,10 @@ class SyntheticSource(Sequence):
     def describe(self, i: int) -> str:
         return f"{self.name} {self.split}: frame {self.item_name(i)}"
 
+    def inputs(self, i: int) -> list:
+        """No file: a frame is a function of the config (its fingerprint covers it)."""
+        return []
+
     def item_name(self, i: int) -> str:
         """Frame i's prepared item name without generating it (Frame.item)."""
         s, k = divmod(int(i), self.frames_per_scene)
