@@ -328,6 +328,8 @@ def test_one_lock_protocol_for_workdirs_and_prepared_data(tmp_path):
                     splits=("train",))
         with hold_data(tmp_path / "shared_data"):  # a second reader
             pass
+        # a second job of the same config finds the data prepared: it reads them beside the first
+        assert prepare(c, tmp_path / "b", progress=False, splits=("train",)) == tmp_path / "shared_data"
     finally:
         _kill(p)
     p = _holder(tmp_path / "shared_data", "hold_data({!r}, writing=True)")  # a full prepare at work

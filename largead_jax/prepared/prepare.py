@@ -56,6 +56,10 @@ def prepare(config, workdir, shard: tuple[int, int] = (0, 1), workers: int | Non
         tag = f".shard{shard[0]}of{shard[1]}"
     else:
         tag = f".process{dc.process_id}" if dc.enabled and dc.num_processes > 1 else ""
+    if shard == (0, 1):  # nothing to write: a reader's shared lock suffices (jobs on shared data run side by side)
+        with hold_data(root, tag=tag):
+            if is_prepared(config, workdir, splits):
+                return root
     with hold_data(root, writing=not tag, tag=tag):
         return _prepare(config, root, shard, workers, splits, progress)
 
@@ -126,8 +130,12 @@ def is_prepared(config, workdir, splits=("train", "val")) -> bool:
         fp = item_fingerprint(src_cfg, tuple(config.data.superpixel_kinds), dict(config.data.slic))
         for split in splits:
             d = cache.source_dir(root, src_cfg.name, split)
-            todo, _ = _items_todo(open_source(src_cfg, split), d, (0, 1), fp)
+            src = open_source(src_cfg, split)
+            todo, _ = _items_todo(src, d, (0, 1), fp)
             if not (d / "stats.json").exists() or len(todo) > skipped_count(d):
+                return False
+            names = {src.item_name(i) for i in range(len(src))}
+            if any(p.stem not in names for p in (d / "done").glob("*.json")):  # items of another config
                 return False
             if tparams is not None and split == "train" and temporal_todo(d, tparams):
                 return False
