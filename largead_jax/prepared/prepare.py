@@ -58,7 +58,7 @@ def prepare(config, workdir, shard: tuple[int, int] = (0, 1), workers: int | Non
         tag = f".process{dc.process_id}" if dc.enabled and dc.num_processes > 1 else ""
     if shard == (0, 1):  # nothing to write: a reader's shared lock suffices (jobs on shared data run side by side)
         with hold_data(root, tag=tag):
-            if is_prepared(config, workdir, splits):
+            if is_prepared(config, workdir, splits, skipped_done=False):
                 return root
     with hold_data(root, writing=not tag, tag=tag):
         return _prepare(config, root, shard, workers, splits, progress)
@@ -120,8 +120,9 @@ def _prepare(config, root: Path, shard, workers, splits, progress) -> Path:
     return root
 
 
-def is_prepared(config, workdir, splits=("train", "val")) -> bool:
-    """Whether prepare() would find nothing to do."""
+def is_prepared(config, workdir, splits=("train", "val"), skipped_done: bool = True) -> bool:
+    """Whether prepare() would find nothing to do (skipped_done: frames skipped as bad count as
+    done; prepare itself tries them again, so a fixed frame is taken)."""
     root = dataset_dir(config, workdir)
     if not (root / "manifest.json").exists():
         return False
@@ -132,7 +133,7 @@ def is_prepared(config, workdir, splits=("train", "val")) -> bool:
             d = cache.source_dir(root, src_cfg.name, split)
             src = open_source(src_cfg, split)
             todo, _ = _items_todo(src, d, (0, 1), fp)
-            if not (d / "stats.json").exists() or len(todo) > skipped_count(d):
+            if not (d / "stats.json").exists() or len(todo) > (skipped_count(d) if skipped_done else 0):
                 return False
             names = {src.item_name(i) for i in range(len(src))}
             if any(p.stem not in names for p in (d / "done").glob("*.json")):  # items of another config
