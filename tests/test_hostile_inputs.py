@@ -430,6 +430,16 @@ def test_waymo_reads_one_row_group_per_frame(waymo, monkeypatch):
     assert len(value_reads) == 2 and all(n == 1 for _, n in value_reads)  # range image + labels, one frame each
 
 
+def test_waymo_row_group_sizes_are_bounded_before_reading(waymo, monkeypatch):
+    """The uncompressed size a parquet's metadata claims for a row group is checked before pyarrow
+    allocates it (here with the bound lowered below the fixture's real size)."""
+    from largead_jax.data.readers import waymo as W
+
+    monkeypatch.setattr(W, "MAX_ROW_GROUP_BYTES", 100)
+    with pytest.raises(ReaderError, match=r"lidar/.*\.parquet: row group 0 claims [1-9]\d{2,} uncompressed bytes"):
+        load_source("waymo", waymo, "train", cameras=False)[0]
+
+
 def test_waymo_conventions_and_cross_checks(waymo, tmp_path):
     from largead_jax.data.readers import waymo as W
 

@@ -49,6 +49,7 @@ POSE = "[VehiclePoseComponent].world_from_vehicle.transform"
 SEG_RI = "[LiDARSegmentationLabelComponent].range_image_return1"
 IMAGE = "[CameraImageComponent].image"
 CCAL = "[CameraCalibrationComponent]"
+MAX_ROW_GROUP_BYTES = 4 << 30  # one row group of a component (Waymo's are tens of frames, well under 1 GiB)
 COMPONENTS = ("lidar", "lidar_segmentation", "lidar_calibration", "vehicle_pose", "camera_image", "camera_calibration")
 # OpenCV camera axes from Waymo's: x_cv = -y, y_cv = -z, z_cv = x
 CV_FROM_WAYMO = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]], np.float64)
@@ -98,11 +99,23 @@ class _Rows:
                                       "with one timestamp)")
                 self.index[key] = (rg, row)
 
+    def _check_size(self, rg: int) -> None:
+        """The uncompressed bytes the file's metadata claims for the columns read, bounded before
+        pyarrow allocates them (a hostile file may claim any size)."""
+        meta = self.pf.metadata.row_group(rg)
+        names = {meta.column(j).path_in_schema: j for j in range(meta.num_columns)}
+        want = [j for n, j in names.items() if any(n == c or n.startswith(c + ".") for c in self.cols)]
+        size = sum(meta.column(j).total_uncompressed_size for j in want)
+        if size > MAX_ROW_GROUP_BYTES:
+            raise ReaderError(f"{self.path}: row group {rg} claims {size} uncompressed bytes for {self.cols} (at most "
+                              f"{MAX_ROW_GROUP_BYTES})")
+
     def get(self, ts, sensor):
         """The value columns of one row as pyarrow scalars, or None when absent."""
         if (ts, sensor) not in self.index:
             return None
         rg, row = self.index[(ts, sensor)]
+        self._check_size(rg)
         t = self.pf.read_row_group(rg, columns=self.cols).slice(row, 1)
         return {c: t.column(c)[0] for c in self.cols}
 
