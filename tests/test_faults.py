@@ -1,6 +1,7 @@
 """Faults an adversarial user meets: damaged caches, a workdir made by another config, two jobs on
 one workdir, nonsense configs, NaN losses, damaged checkpoints, full disks, dead parents, and
 checkpoint files that try to run code. Each gets a clear message or a repair, never garbage."""
+import contextlib
 import errno
 import io
 import json
@@ -300,6 +301,16 @@ def _kill(p):
     p.stdout.close()
 
 
+@contextlib.contextmanager
+def _held(folder, how):
+    """Another process holding `folder` as `how` says, for the block."""
+    p = _holder(folder, how)
+    try:
+        yield p
+    finally:
+        _kill(p)
+
+
 def test_one_lock_protocol_for_workdirs_and_prepared_data(tmp_path):
     """A plain job is refused where one process of a multi-process job works (and the reverse);
     a job reading prepared data keeps a second workdir's prepare from rewriting them, while
@@ -307,46 +318,31 @@ def test_one_lock_protocol_for_workdirs_and_prepared_data(tmp_path):
     from largead_jax.common.lock import WorkdirBusy, hold, hold_data
     from largead_jax.main import run
 
-    p = _holder(tmp_path / "w", "hold({!r}, tag='.process0')")
-    try:
+    data = tmp_path / "shared_data"
+    with _held(tmp_path / "w", "hold({!r}, tag='.process0')") as p:
         with pytest.raises(WorkdirBusy, match=f"w: in use by another job \\(pid {p.pid} "):
             run(_data_config(), tmp_path / "w")
         with hold(tmp_path / "w", tag=".process1"):  # its partner process is welcome
             pass
-        with pytest.raises(WorkdirBusy):
-            with hold(tmp_path / "w", tag=".process0"):
-                pass
-    finally:
-        _kill(p)
-    c = _data_config()
-    c.data.dataset_dir = str(tmp_path / "shared_data")
+        with pytest.raises(WorkdirBusy), hold(tmp_path / "w", tag=".process0"):
+            pass
+    c = _with_dir(_data_config(), str(data))
     prepare(c, tmp_path / "a", progress=False, splits=("train",))
-    p = _holder(tmp_path / "shared_data", "hold_data({!r})")   # a job of workdir a reading them
-    try:
+    with _held(data, "hold_data({!r})"):   # a job of workdir a reading them
         with pytest.raises(WorkdirBusy, match="shared_data: in use by another job .*point data.dataset_dir elsewhere"):
-            prepare(_with_dir(_data_config(seed=3), c.data.dataset_dir), tmp_path / "b", progress=False,
-                    splits=("train",))
-        with hold_data(tmp_path / "shared_data"):  # a second reader
+            prepare(_with_dir(_data_config(seed=3), str(data)), tmp_path / "b", progress=False, splits=("train",))
+        with hold_data(data):  # a second reader
             pass
         # a second job of the same config finds the data prepared: it reads them beside the first
-        assert prepare(c, tmp_path / "b", progress=False, splits=("train",)) == tmp_path / "shared_data"
-    finally:
-        _kill(p)
-    p = _holder(tmp_path / "shared_data", "hold_data({!r}, writing=True)")  # a full prepare at work
-    try:
+        assert prepare(c, tmp_path / "b", progress=False, splits=("train",)) == data
+    with _held(data, "hold_data({!r}, writing=True)"):  # a full prepare at work
         with pytest.raises(WorkdirBusy, match="shared_data: in use by another job"):
-            run(_with_dir(_data_config(), c.data.dataset_dir), tmp_path / "b")
-    finally:
-        _kill(p)
-    p = _holder(tmp_path / "shared_data", "hold_data({!r}, tag='.shard0of2')")
-    try:
-        with hold_data(tmp_path / "shared_data", tag=".shard1of2"):  # the other shard writes side by side
+            run(_with_dir(_data_config(), str(data)), tmp_path / "b")
+    with _held(data, "hold_data({!r}, tag='.shard0of2')"):
+        with hold_data(data, tag=".shard1of2"):  # the other shard writes side by side
             pass
-        with pytest.raises(WorkdirBusy):
-            with hold_data(tmp_path / "shared_data", tag=".shard0of2"):
-                pass
-    finally:
-        _kill(p)
+        with pytest.raises(WorkdirBusy), hold_data(data, tag=".shard0of2"):
+            pass
 
 
 def _with_dir(c, d):
