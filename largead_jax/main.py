@@ -21,19 +21,16 @@ from __future__ import annotations
 
 import contextlib
 import json
-import logging
 import os
 from pathlib import Path
 
 from .common.lock import hold, hold_data
-from .config_check import JOBS, check_capacities, validate
+from .config_check import check_capacities, validate
 from .data.sources import class_info
 from .prepared.cache import PreparedSource
-from .prepared.prepare import is_prepared, prepare
+from .prepared.prepare import prepare
 from .prepared.report import data_report, print_report, write_report
 from .train.distributed import maybe_initialize_distributed
-
-log = logging.getLogger(__name__)
 
 
 def run(config, workdir, shard: tuple[int, int] = (0, 1)) -> dict:
@@ -49,9 +46,7 @@ def _run(config, workdir: Path, shard) -> dict:
         return {"dataset": str(prepare(config, workdir, shard=shard))}
     if shard != (0, 1):
         raise ValueError("--shard splits the preparation only (config.job=prepare)")
-    if not is_prepared(config, workdir):
-        log.info("preparing data under %s", workdir / "data")
-    root = prepare(config, workdir)  # skips every finished item
+    root = prepare(config, workdir)  # checks the data once; prepares only what is missing
     with hold_data(root):  # read from here on: no other job may re-prepare it meanwhile
         return _after_prepare(config, workdir, root)
 

@@ -60,7 +60,8 @@ def test_detection_needs_a_voxelnet_on_a_cartesian_grid():
 
 
 def test_unknown_job_is_refused(tmp_path):
-    from largead_jax.main import JOBS, run
+    from largead_jax.config_check import JOBS
+    from largead_jax.main import run
 
     assert set(JOBS) == {"prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic", "detection"}
     c = _load("multisource").get_config("smoke")

@@ -60,6 +60,7 @@ def prepare(config, workdir, shard: tuple[int, int] = (0, 1), workers: int | Non
         with hold_data(root, tag=tag):
             if is_prepared(config, workdir, splits, skipped_done=False):
                 return root
+    log.info("preparing data under %s", root)
     with hold_data(root, writing=not tag, tag=tag):
         return _prepare(config, root, shard, workers, splits, progress)
 
