@@ -1,6 +1,7 @@
 """The accelerator formulations of the sparse conv (neighbour table, Pallas kernel in interpret
 mode) against the dense conv, values and gradients; the per-platform choice inside one traced
-program (a program lowered for cuda on this CPU machine has no while loop and no CPU kernel)."""
+program (a program lowered for cuda on this CPU machine has no while loop and no CPU kernel);
+the tables of real-sized batches pair for pair, and whole networks' gradients in float64."""
 import os
 import subprocess
 import sys
@@ -16,6 +17,7 @@ from largead_jax.sparse.batch import ConvMap
 from largead_jax.sparse.kernel_map import (CENTRE, OFFSETS_2, blocks_from_pairs, downsample, neighbour_table,
                                            submanifold_pairs)
 from largead_jax.sparse.ops import conv
+from largead_jax.sparse.table import mirror
 from test_sparse import DN, G, _assert_same_value_and_grads, _dense_j, _kernel, _random_sparse, _sub_dense
 
 IMPLS = ["table", "pallas", "xla"] + (["native"] if native.available(jnp.float32) else [])
@@ -159,3 +161,113 @@ def test_the_gpu_benchmark_runs_dry_on_the_cpu(tmp_path):
     cases = last["cases"]["1scans"]
     assert cases["conv_l0_32_table"]["fwd_ms"] > 0 and cases["minkunet18_table"]["fwd_bwd_ms"] > 0
     assert cases["map_build_ms"] > 0 and "conv_l0_32_torch" in cases
+
+
+# --- full depth: every map of a real-sized batch, and gradients through whole networks ---------
+
+def _pairs_blocked(km, n_in, n_out, centre_rows=0):
+    """(in, out, offset) of a blocked map; a 3x3x3 map's centre pairs (left to a dense matmul)
+    added for its first `centre_rows` rows."""
+    real = km.offset >= 0
+    i, o = km.in_idx[real], km.out_idx[real]
+    k = np.repeat(km.offset[real], km.in_idx.shape[1]).reshape(i.shape)
+    keep = (i < n_in) & (o < n_out)
+    got = set(zip(i[keep].tolist(), o[keep].tolist(), k[keep].tolist()))
+    return got | {(r, r, CENTRE) for r in range(centre_rows)}
+
+
+def _pairs_table(t, n_in, transposed=False):
+    """The pairs a neighbour table (n_out, K) encodes; transposed: a table indexed by input."""
+    rows, k = np.nonzero(t < n_in)
+    other = t[rows, k]
+    i, o = (rows, other) if transposed else (other, rows)
+    return set(zip(i.tolist(), o.tolist(), k.tolist()))
+
+
+def _minkunet_batch(n=3000):
+    from largead_jax.data import load_source
+    from largead_jax.sparse.batch import build_batch
+
+    f = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=1, cameras=False)[0]
+    return build_batch([f.points[:n]], grid="cartesian", voxel_size=(0.2, 0.2, 0.2))
+
+
+def _voxelnet_batch():
+    from largead_jax.sparse import grid_batch as gb
+    from test_voxelnet import RANGE, VOXEL, _scan
+
+    return gb.build_grid_batch([_scan()[0]], RANGE, VOXEL, buckets=(8192, 16384, 32768))
+
+
+@pytest.mark.parametrize("which", ["minkunet", "voxelnet"])
+def test_every_table_of_a_real_batch_holds_exactly_the_blocked_maps_pairs(which):
+    # the native and loop kernels run the blocked maps, the table and Pallas kernels the tables:
+    # a pair missing or doubled in a table (its transpose, a 3x3x3 mirror, capacity padding)
+    # shows here as a set difference, at every level of a full-depth batch
+    sb = _minkunet_batch(20000) if which == "minkunet" else _voxelnet_batch()
+    cap, n = sb.capacity.voxels, sb.num_voxels
+    for l, km in enumerate(sb.sub):
+        want = _pairs_blocked(km, cap[l], cap[l], centre_rows=n[l])
+        assert _pairs_table(km.table, cap[l]) == want, f"3x3x3 table of level {l}"
+        assert _pairs_table(mirror(km.table), cap[l], transposed=True) == want, f"mirrored table of level {l}"
+    for l, km in enumerate(sb.down):
+        want = _pairs_blocked(km, cap[l], cap[l + 1])
+        assert len(want) > 0
+        assert _pairs_table(km.table, cap[l]) == want, f"strided table {l} -> {l + 1}"
+        assert _pairs_table(km.table_t, cap[l + 1], transposed=True) == want, f"transposed table {l + 1} -> {l}"
+
+
+def _network_grads(which, impl, dtype, monkeypatch):
+    """Gradients of sum(out ** 2), train mode, of a MinkUNet or VoxelNet at full depth."""
+    from largead_jax.models.minkunet import MinkUNet
+    from largead_jax.models.voxelnet import VoxelNet
+    from largead_jax.sparse.batch import point_features
+
+    monkeypatch.setenv("LARGEAD_SPARSE_KERNEL", impl)   # read when the program is traced
+    sb = _voxelnet_batch() if which == "voxelnet" else _minkunet_batch()
+    sp = jax.tree_util.tree_map(jnp.asarray, sb.arrays())
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(sb.capacity.points, 3))
+    x = jnp.asarray(point_features(pts[:sum(sb.num_points)], sb.capacity.points), dtype)
+    name = jnp.dtype(dtype).name
+    net = VoxelNet(0.25, compute_dtype=name) if which == "voxelnet" else MinkUNet(which, 0.25, compute_dtype=name)
+    v = jax.tree_util.tree_map(lambda a: a.astype(dtype), net.init(jax.random.key(0), x, sp, train=True))
+
+    def loss(p):
+        y, _ = net.apply({"params": p, "batch_stats": v["batch_stats"]}, x, sp, train=True, mutable=["batch_stats"])
+        return (y ** 2).sum()
+
+    return jax.jit(jax.grad(loss))(v["params"])
+
+
+def _worst(a, b):
+    """The largest difference of any leaf, relative to that leaf's largest entry."""
+    pairs = [(np.asarray(p), np.asarray(q)) for p, q in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b))]
+    # a conv bias ahead of a batch norm has a gradient of exactly zero, computed as rounding
+    # noise: leaves are measured against at least a millionth of the largest gradient
+    floor = 1e-6 * max(float(np.abs(q).max()) for _, q in pairs)
+    return max(float(np.abs(p - q).max()) / max(float(np.abs(q).max()), floor) for p, q in pairs)
+
+
+@pytest.mark.parametrize("which", ["minkunet34", "voxelnet"])
+def test_table_gradients_equal_the_blocked_kernels_through_a_whole_network(which, monkeypatch):
+    # in float64 rounding cannot hide a wrong pair: the table and blocked formulations agree to
+    # 1e-13 of each leaf through every conv, transposed conv and batch norm of the network
+    # (in float32 both differ from each other by ~3e-5 through 40 batch norms, native and the
+    # loop by ~1e-5: reordered sums, amplified, which is why the comparison is made here)
+    with jax.enable_x64(True):
+        table = _network_grads(which, "table", jnp.float64, monkeypatch)
+        blocked = _network_grads(which, "xla", jnp.float64, monkeypatch)
+    assert jax.tree_util.tree_structure(table) == jax.tree_util.tree_structure(blocked)
+    assert _worst(table, blocked) < 1e-9
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not native.available(jnp.float32), reason="native kernels unavailable (no C++ compiler?)")
+def test_native_and_table_gradients_agree_in_float32_through_minkunet34(monkeypatch):
+    # the native kernel is float32 only: through MinkUNet-34's 40 batch norms the two differ by
+    # reordered sums (measured 3e-5 of a leaf's largest entry, native and the loop 1e-5); a wrong
+    # pair costs orders of magnitude more
+    table = _network_grads("minkunet34", "table", jnp.float32, monkeypatch)
+    ref = _network_grads("minkunet34", "native", jnp.float32, monkeypatch)
+    assert _worst(table, ref) < 1e-3

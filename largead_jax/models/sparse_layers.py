@@ -59,7 +59,8 @@ class MaskedBatchNorm(nn.Module):
         if use_running_average:
             mean, var = ra_mean.value, ra_var.value
         else:
-            mean, var = masked_moments(x.astype(jnp.float32), mask, self.axis_names)
+            # bf16 activations get fp32 statistics; fp64 (the tests' x64 checks) keeps its own
+            mean, var = masked_moments(x.astype(jnp.promote_types(x.dtype, jnp.float32)), mask, self.axis_names)
             if not self.is_initializing():
                 ra_mean.value = self.momentum * ra_mean.value + (1 - self.momentum) * mean
                 ra_var.value = self.momentum * ra_var.value + (1 - self.momentum) * var

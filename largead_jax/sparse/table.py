@@ -23,6 +23,11 @@ import jax
 import jax.numpy as jnp
 
 
+def _acc(dtype):
+    # bf16 products accumulate in fp32; fp32 (and fp64, in the tests' x64 checks) in their own
+    return jnp.promote_types(dtype, jnp.float32)
+
+
 def _gather(x, table, dtype):
     xz = jnp.concatenate([x.astype(dtype), jnp.zeros((1, x.shape[1]), dtype)], axis=0)
     return xz.at[table].get(mode="promise_in_bounds")  # (n_out, K, C); table entries index 0..n_in
@@ -31,7 +36,8 @@ def _gather(x, table, dtype):
 def _apply(x, w, table, dtype):
     n, k = table.shape
     g = _gather(x, table, dtype).reshape(n, k * x.shape[1])
-    return jax.lax.dot(g, w.reshape(k * w.shape[1], w.shape[2]).astype(dtype), preferred_element_type=jnp.float32)
+    return jax.lax.dot(g, w.reshape(k * w.shape[1], w.shape[2]).astype(dtype),
+                   preferred_element_type=_acc(dtype))
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(4,))
@@ -50,7 +56,7 @@ def _bwd(compute_dtype, res, dy):
     dx = _apply(dy, jnp.swapaxes(w, 1, 2), table_t, dt).astype(x.dtype)
     n, k = table.shape
     g = _gather(x, table, dt).reshape(n, k * x.shape[1])
-    dw = jax.lax.dot_general(g, dy.astype(dt), (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+    dw = jax.lax.dot_general(g, dy.astype(dt), (((0,), (0,)), ((), ())), preferred_element_type=_acc(dt))
     return dx, dw.reshape(w.shape).astype(w.dtype), None, None
 
 
