@@ -17,5 +17,6 @@ def get_config(arg=None):
     c.job = "panoptic"
     c.downstream.fraction_mode = "scans"
     c.panoptic.fractions = (25.0, 50.0) if a.smoke else (5.0, 20.0)
-    c.panoptic.min_points = 10 if a.smoke else 30
+    if a.smoke:
+        c.panoptic.min_points = 10   # else the source's protocol (downstream/panoptic.min_points_rule)
     return c

@@ -61,19 +61,25 @@ def base_config() -> mlc.ConfigDict:
     # panoptic segmentation (job "panoptic"): the offset branch's loss weight; thing points whose
     # shifted positions fall in connected cluster_cell x cluster_cell cells (metres, bird's-eye
     # view) of one predicted class are one instance; label fractions to fine-tune at; the
-    # minimum segment size of the panoptic scores (semantic-kitti-api's 30 for real scans)
-    c.panoptic = mlc.ConfigDict(dict(offset_weight=1.0, cluster_cell=0.3, fractions=(1.0, 5.0), min_points=30))
+    # minimum segment size of the panoptic scores (0: the source's protocol, 15 on nuScenes,
+    # 50 on KITTI-format sets and Waymo, 30 on the embedded scenes: downstream/panoptic.py)
+    c.panoptic = mlc.ConfigDict(dict(offset_weight=1.0, cluster_cell=0.3, fractions=(1.0, 5.0), min_points=0))
     # 3D detection (job "detection", model.arch="voxelnet"): CenterPoint's class groups (by name,
-    # its six on nuScenes), target radius rules, loss weights (nuScenes' code weights: velocity
-    # at 0.2, the localisation term at 0.25) and the decoding; neck and head channels (the dense
-    # BEV convs are most of a CPU step: (32, 64) and 32 make it about 4x cheaper)
+    # its six on nuScenes), target radius rules, loss weights (OpenPCDet's nuScenes CenterPoint,
+    # whose export this backbone follows: 0.2 on cos / sin of the yaw, where CenterPoint's own
+    # configs put it on the velocity; the localisation term at 0.25) and the decoding; neck and
+    # head channels (the dense BEV convs are most of a CPU step: (32, 64) and 32 make it about
+    # 4x cheaper)
     c.detection = mlc.ConfigDict(dict(
         fractions=(5.0, 10.0, 20.0), neck=(64, 128), head=64,
         groups=(("car",), ("truck", "construction_vehicle"), ("bus", "trailer"), ("barrier",),
                 ("motorcycle", "bicycle"), ("pedestrian", "traffic_cone")),
-        max_objects=128, min_radius=2, gaussian_overlap=0.1,
-        code_weights=(1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2), loc_weight=0.25,
-        max_boxes=100, score_threshold=0.1))
+        max_objects=500, min_radius=2, gaussian_overlap=0.1,
+        code_weights=(1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2, 1.0, 1.0), loc_weight=0.25,
+        # decoding as OpenPCDet's nuScenes CenterPoint: the top max_boxes peaks per head above
+        # score_threshold, rotated BEV NMS (IoU > nms_iou suppresses; nms_iou=0 turns it off)
+        # over at most nms_pre_max of them keeping nms_post_max; then the devkit's 500 per scan
+        max_boxes=500, score_threshold=0.1, nms_iou=0.2, nms_pre_max=1000, nms_post_max=83))
     # corrupted benchmark: Robo3D's seed; CE baseline "random_init" (embedded data) or
     # "minkunet18_nuscenes_c" (the published row, for real nuScenes); max_frames 0 = every val scan
     c.robustness = mlc.ConfigDict(dict(seed=1205, baseline="random_init", max_frames=0))

@@ -72,17 +72,33 @@ def openpcdet_state_dict(params, batch_stats) -> dict:
     return {PREFIX + k: v for k, v in sd.items()}
 
 
+# OpenPCDet's nuScenes data processor (dataset_configs/nuscenes_dataset.yaml), repeated whole:
+# a list in a merged config replaces the stock list, so a fragment naming only the voxelisation
+# would drop the range mask, the shuffle and the voxel caps
+_PROCESSOR = ("        - NAME: mask_points_and_boxes_outside_range\n          REMOVE_OUTSIDE_BOXES: True\n"
+              "        - NAME: shuffle_points\n          SHUFFLE_ENABLED: {{'train': True, 'test': True}}\n"
+              "        - NAME: transform_points_to_voxels\n          VOXEL_SIZE: {vs}\n"
+              "          MAX_POINTS_PER_VOXEL: 10\n"
+              "          MAX_NUMBER_OF_VOXELS: {{'train': 60000, 'test': 60000}}\n")
+
+
 def config_fragment(meta_config: dict, checkpoint: str) -> str:
-    """The OpenPCDet YAML lines that use the exported backbone (CenterPoint on nuScenes)."""
-    pr = list(meta_config.get("model.point_range", (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)))
-    vs = list(meta_config.get("model.voxel_size", (0.1, 0.1, 0.2)))
-    return (f"# backbone pretrained by largead_jax ({checkpoint}); train with\n"
-            f"#   python train.py --cfg_file <this config> --pretrained_model <the .pth beside this file>\n"
-            f"DATA_CONFIG:\n    POINT_CLOUD_RANGE: {pr}\n"
-            f"    DATA_PROCESSOR:\n        - NAME: transform_points_to_voxels\n          VOXEL_SIZE: {vs}\n"
+    """The OpenPCDet YAML that uses the exported backbone (CenterPoint on nuScenes), to merge
+    over the stock cbgs_voxel01_res3d_centerpoint.yaml: the checkpoint's range and voxel size, and
+    the height-compressed BEV width they imply (conv_out's 128 channels x its z cells: 256 for
+    nuScenes' 41 input z cells, 128 x 3 for 61)."""
+    from .sparse.grid_batch import level_shapes
+
+    pr = [float(v) for v in meta_config.get("model.point_range", (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0))]
+    vs = [float(v) for v in meta_config.get("model.voxel_size", (0.1, 0.1, 0.2))]
+    bev = OUT * level_shapes(pr, vs)[-1][0]
+    return (f"# backbone pretrained by largead_jax ({checkpoint}); merge over OpenPCDet's\n"
+            f"# cbgs_voxel01_res3d_centerpoint.yaml and train with\n"
+            f"#   python train.py --cfg_file <the merged config> --pretrained_model <the .pth beside this file>\n"
+            f"DATA_CONFIG:\n    POINT_CLOUD_RANGE: {pr}\n    DATA_PROCESSOR:\n{_PROCESSOR.format(vs=vs)}"
             f"MODEL:\n    NAME: CenterPoint\n    VFE:\n        NAME: MeanVFE\n"
             f"    BACKBONE_3D:\n        NAME: VoxelResBackBone8x\n"
-            f"    MAP_TO_BEV:\n        NAME: HeightCompression\n        NUM_BEV_FEATURES: 256\n")
+            f"    MAP_TO_BEV:\n        NAME: HeightCompression\n        NUM_BEV_FEATURES: {bev}\n")
 
 
 def export_openpcdet(checkpoint, out, step=None) -> dict:

@@ -9,7 +9,7 @@ import pytest
 from largead_jax.data.frame import Boxes
 from largead_jax.downstream import detection as D
 from largead_jax.downstream.detection_targets import BevGrid, assign_targets, decode, draw_gaussian, gaussian_radius
-from largead_jax.models.centerpoint import focal_loss
+from largead_jax.models.centerpoint import REG_DIMS, focal_loss, reg_loss
 
 GRID = BevGrid(depth=2, ny=16, nx=20, x0=-8.0, y0=-6.4, cell_x=0.8, cell_y=0.8)
 
@@ -35,7 +35,8 @@ def test_targets_by_hand():
     b = _boxes([[0.5, -0.3, -1.0, 2.0, 4.0, 1.5, 0.3, 1.0, -2.0, 8],      # car -> channel 0
                 [30.0, 0.0, 0.0, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0, 8],        # outside the grid: left out
                 [1.0, 1.0, 0.0, 0.6, 0.8, 1.7, 0.0, 0.0, 0.0, 5]])        # not a detected class
-    t = assign_targets([b], [np.array([0, 0, -1])], GRID, 2, np.array([0, 1]), 4)
+    t, dropped = assign_targets([b], [np.array([0, 0, -1])], GRID, 2, np.array([0, 1]), 4)
+    assert dropped == 0
     fx, fy = (0.5 + 8.0) / 0.8, (-0.3 + 6.4) / 0.8                        # 10.625, 7.625
     assert t["det_mask"][0].tolist() == [1, 0, 0, 0]
     assert t["det_index"][0, 0] == 7 * 20 + 10 and t["det_group"][0, 0] == 0
@@ -43,8 +44,12 @@ def test_targets_by_hand():
                                                        np.cos(0.3), np.sin(0.3), 1.0, -2.0], rtol=1e-6)
     hm = t["det_heatmap"][0]
     assert hm[7, 10, 0] == 1.0 and hm[..., 1].max() == 0 and (hm[..., 0] == 1.0).sum() == 1
-    with pytest.raises(ValueError, match="max_objects"):
-        assign_targets([b], [np.array([0, 0, 0])], GRID, 2, np.array([0, 1]), 1)
+    # over the cap (OpenPCDet's NUM_MAX_OBJS): the first box kept, the in-grid one after it counted
+    b2 = _boxes([[0.5, -0.3, -1.0, 2.0, 4.0, 1.5, 0.3, 1.0, -2.0, 8], [-4.0, 2.0, 0.0, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0, 8],
+                 [30.0, 0.0, 0.0, 2.0, 4.0, 1.5, 0.0, 0.0, 0.0, 8]])
+    t1, dropped = assign_targets([b2], [np.array([0, 0, 0])], GRID, 2, np.array([0, 1]), 1)
+    assert dropped == 1 and t1["det_mask"][0].tolist() == [1]
+    np.testing.assert_array_equal(t1["det_heatmap"], t["det_heatmap"])   # no peak from the dropped box
 
 
 def test_decoding_inverts_the_targets():
@@ -55,7 +60,7 @@ def test_decoding_inverts_the_targets():
                      rng.uniform(-3, 3), rng.normal(), rng.normal(), 8])
     b = _boxes(rows)
     cls = np.array([0, 1, 0, 1, 1])
-    t = assign_targets([b], [cls], GRID, 2, np.array([0, 0]), 8)
+    t, _ = assign_targets([b], [cls], GRID, 2, np.array([0, 0]), 8)
     # a perfect head: logits high exactly at the peaks, the targets as regression everywhere it matters
     logits = np.where(t["det_heatmap"] == 1.0, 4.0, -6.0)
     reg = np.zeros((1, GRID.ny * GRID.nx, 10), np.float32)
@@ -79,6 +84,24 @@ def test_focal_loss_by_hand():
     target = jnp.array([[[[1.0], [0.5]]]])
     want = np.log(2) * 0.25 + np.log(2) * 0.25 * 0.5 ** 4
     assert float(focal_loss(logits, target)) == pytest.approx(want, rel=1e-5)
+
+
+def test_regression_loss_is_a_mean_per_head_summed_over_the_heads():
+    # OpenPCDet's CenterHead: per head, sum over its objects of the weighted L1 / their number;
+    # the heads add. Head 0 holds two objects with error 1 and 3 on every channel, head 1 one
+    # object with error 2: (10 + 30) / 2 + 20 = 40 at unit weights (a mean over all objects
+    # would give 60 / 3 = 20); the weights scale the channels (0.2 on yaw's cos and sin)
+    regs = [jnp.zeros((1, 2, 3, REG_DIMS)), jnp.zeros((1, 2, 3, REG_DIMS))]
+    index = jnp.array([[0, 4, 5, 0]])
+    group = jnp.array([[0, 0, 1, 0]])
+    mask = jnp.array([[1.0, 1.0, 1.0, 0.0]])
+    target = jnp.asarray(np.array([1.0, 3.0, 2.0, 100.0])[None, :, None] * np.ones((1, 4, REG_DIMS)))
+    assert float(reg_loss(regs, index, group, mask, target, (1.0,) * REG_DIMS)) == pytest.approx(40.0)
+    w = (1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 0.2, 0.2, 1.0, 1.0)
+    assert float(reg_loss(regs, index, group, mask, target, w)) == pytest.approx(40.0 * 8.4 / 10)
+    # a head without objects adds nothing, and the prediction is read from the object's own head
+    regs[1] = regs[1].at[0, 1, 2].set(2.0)          # cell 5 of head 1 predicts the target
+    assert float(reg_loss(regs, index, group, mask, target, (1.0,) * REG_DIMS)) == pytest.approx(20.0)
 
 
 def test_scene_augmentation_keeps_points_in_their_boxes():

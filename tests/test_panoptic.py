@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from largead_jax.downstream.finetune import centre_offsets
-from largead_jax.downstream.panoptic import cluster_instances
+from largead_jax.downstream.panoptic import cluster_instances, min_points_rule
 
 
 def test_cluster_instances_by_hand():
@@ -38,6 +38,15 @@ def test_centre_offsets_by_hand():
     np.testing.assert_allclose(off, [[1, 0], [-1, 0], [0, 0], [0, 0]])
 
 
+def test_the_minimum_segment_size_follows_each_datasets_evaluator():
+    # Panoptic-nuScenes' evaluate.py counts unmatched segments from 15 points, semantic-kitti-api's
+    # evaluate_panoptic.py from 50; a configured value wins; the embedded scenes take 30
+    assert min_points_rule("nuscenes", 0)[0] == 15
+    assert min_points_rule("semantickitti", 0)[0] == 50 and min_points_rule("waymo", 0)[0] == 50
+    assert min_points_rule("synthetic:nuscenes_like", 0)[0] == 30
+    assert min_points_rule("nuscenes", 7) == (7, "panoptic.min_points")
+
+
 def test_panoptic_job_end_to_end(tiny_prepared, tmp_path):
     import cv2
 
@@ -58,6 +67,7 @@ def test_panoptic_job_end_to_end(tiny_prepared, tmp_path):
     assert set(m["per_class"]) == {"road", "sidewalk", "terrain", "building", "vegetation", "pole", "traffic_sign", "car",
                                    "truck", "pedestrian", "cyclist"}
     assert ev["things"] == [8, 9, 10, 11] and m["label_fraction"]["frames"] == 2
+    assert (ev["min_points"], ev["min_points_from"]) == (5, "panoptic.min_points")
     pic = cv2.imread(str(tmp_path / "pictures" / "panoptic_random_init.png"))
     assert pic is not None and pic.std() > 5
 

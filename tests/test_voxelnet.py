@@ -196,3 +196,51 @@ def test_export_command_writes_the_pth_and_refuses_other_archs(tmp_path):
     assert not (tmp_path / "o2").exists()
     assert not (tmp_path / "m.pth").exists()
     assert export.main(["--to", "openpcdet", str(tmp_path / "nothing"), str(tmp_path / "m.pth")]) == 1
+
+
+def _merge_as_openpcdet(config: dict, new: dict) -> dict:
+    """OpenPCDet's merge of a config over another (pcdet/config.py merge_new_config): mappings
+    merge key by key, anything else (lists included) replaces what was there."""
+    for k, v in new.items():
+        if isinstance(v, dict):
+            _merge_as_openpcdet(config.setdefault(k, {}), v)
+        else:
+            config[k] = v
+    return config
+
+
+def _stock_centerpoint() -> dict:
+    """The parts of OpenPCDet's cbgs_voxel01_res3d_centerpoint.yaml (with its nuScenes dataset
+    config) that the fragment touches or must leave alone, as its documented values."""
+    return {"CLASS_NAMES": ["car", "truck"],
+            "DATA_CONFIG": {"POINT_CLOUD_RANGE": [-51.2, -51.2, -5.0, 51.2, 51.2, 3.0], "MAX_SWEEPS": 10,
+                            "DATA_PROCESSOR": [
+                                {"NAME": "mask_points_and_boxes_outside_range", "REMOVE_OUTSIDE_BOXES": True},
+                                {"NAME": "shuffle_points", "SHUFFLE_ENABLED": {"train": True, "test": True}},
+                                {"NAME": "transform_points_to_voxels", "VOXEL_SIZE": [0.1, 0.1, 0.2],
+                                 "MAX_POINTS_PER_VOXEL": 10, "MAX_NUMBER_OF_VOXELS": {"train": 60000, "test": 60000}}]},
+            "MODEL": {"NAME": "CenterPoint", "VFE": {"NAME": "MeanVFE"}, "BACKBONE_3D": {"NAME": "VoxelResBackBone8x"},
+                      "MAP_TO_BEV": {"NAME": "HeightCompression", "NUM_BEV_FEATURES": 256},
+                      "BACKBONE_2D": {"NAME": "BaseBEVBackbone", "LAYER_NUMS": [5, 5]},
+                      "DENSE_HEAD": {"NAME": "CenterHead", "SHARED_CONV_CHANNEL": 64}}}
+
+
+@pytest.mark.parametrize("z_top, voxel, bev", [(3.0, 0.2, 256), (7.0, 0.2, 384), (3.0, 0.1, 128 * 4)])
+def test_export_fragment_merges_into_openpcdets_centerpoint_config(z_top, voxel, bev):
+    import yaml
+
+    from largead_jax.export import config_fragment
+    from largead_jax.sparse.grid_batch import level_shapes
+
+    pr, vs = (-51.2, -51.2, -5.0, 51.2, 51.2, z_top), (0.1, 0.1, voxel)
+    # 41 z cells give 2 at conv_out (spconv's rule, as the grid batch computes it), 61 give 3, 81 give 4
+    assert 128 * level_shapes(pr, vs)[-1][0] == bev
+    frag = yaml.safe_load(config_fragment({"model.point_range": pr, "model.voxel_size": vs}, "ckpt"))
+    merged = _merge_as_openpcdet(_stock_centerpoint(), frag)
+    assert merged["MODEL"]["MAP_TO_BEV"]["NUM_BEV_FEATURES"] == bev
+    assert merged["DATA_CONFIG"]["POINT_CLOUD_RANGE"] == list(pr) and merged["DATA_CONFIG"]["MAX_SWEEPS"] == 10
+    stock, procs = _stock_centerpoint()["DATA_CONFIG"]["DATA_PROCESSOR"], merged["DATA_CONFIG"]["DATA_PROCESSOR"]
+    assert [p["NAME"] for p in procs] == [p["NAME"] for p in stock]      # the stock list, not a part of it
+    assert procs[2] == {**stock[2], "VOXEL_SIZE": list(vs)} and procs[:2] == stock[:2]
+    for k in ("BACKBONE_2D", "DENSE_HEAD"):
+        assert merged["MODEL"][k] == _stock_centerpoint()["MODEL"][k]

@@ -11,13 +11,14 @@ bicycle; nuScenes' 10 detection classes), in the class groups of detection.group
 six groups on nuScenes: one head per group). Training scans are augmented as a whole (rotation
 about z, flip of y, scaling; the boxes and their velocities with them) and not cropped, so that
 no box is cut. Predictions: the top detection.max_boxes peaks per group above
-detection.score_threshold.
+detection.score_threshold, rotated BEV NMS per group (box_nms.py), at most 500 per scan.
 """
 from __future__ import annotations
 
 import dataclasses
 import functools
 import json
+import logging
 from pathlib import Path
 
 import jax
@@ -30,12 +31,15 @@ from ..models.centerpoint import CenterPoint, detection_loss
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
 from ..train.scans import collate
+from .box_nms import DEVKIT_MAX_BOXES, rotated_nms
 from .detection_targets import BevGrid, assign_targets, bev_cells, decode
 from .features import apply_eval
 from .finetune import FinetuneSpec, finetune_config, train_downstream
 from .label_fraction import fraction_subset
 from .metrics import detection_scores
 from .target import probe_classes, probe_source
+
+log = logging.getLogger(__name__)
 
 
 def class_groups(names: tuple, classes: tuple, groups) -> tuple:
@@ -77,6 +81,7 @@ class DetLoader:
             raise ValueError(f"{source.dir}: no training frames in the label-fraction subset")
         self.config, self.src, self.idx, self.stats, self.task = config, source, list(indices), stats, task
         self.names = tuple(config.model.in_features)
+        self.dropped = 0   # boxes over the max_objects cap, over this loader's batches
 
     def batch(self, step: int):
         fc, dc = self.config.finetune, self.config.detection
@@ -93,8 +98,12 @@ class DetLoader:
             boxes.append(b)
         sb, batch = collate(pts, feats, self.config.model, self.config.model.buckets)
         t = self.task
-        tg = assign_targets(boxes, [t.channel_of(b.cls) for b in boxes], t.grid, len(t.channels), t.group_of,
-                            int(dc.max_objects), int(dc.min_radius), float(dc.gaussian_overlap))
+        tg, dropped = assign_targets(boxes, [t.channel_of(b.cls) for b in boxes], t.grid, len(t.channels),
+                                     t.group_of, int(dc.max_objects), int(dc.min_radius), float(dc.gaussian_overlap))
+        if dropped:
+            self.dropped += dropped
+            log.warning("detection step %d: %d boxes beyond detection.max_objects=%d per scan left out of the targets "
+                        "(%d so far)", step, dropped, int(dc.max_objects), self.dropped)
         return batch.replace(bev_cell=bev_cells(sb, t.grid), **tg)
 
     @staticmethod
@@ -188,8 +197,12 @@ class DetPredictor:
         rows = []
         for (scores, cls, boxes), g in zip(decode(hms, regs, self.task.grid, int(dc.max_boxes)), self.task.groups):
             scores, cls, boxes = (np.asarray(a)[0] for a in (scores, cls, boxes))
-            keep = scores >= float(dc.score_threshold)
-            rows += [(boxes[j], g[int(cls[j])], float(scores[j])) for j in np.flatnonzero(keep)]
+            keep = np.flatnonzero(scores >= float(dc.score_threshold))
+            if float(dc.nms_iou) > 0 and len(keep):   # per head, over its classes together (OpenPCDet's)
+                keep = keep[rotated_nms(boxes[keep], scores[keep], float(dc.nms_iou), int(dc.nms_pre_max),
+                                        int(dc.nms_post_max))]
+            rows += [(boxes[j], g[int(cls[j])], float(scores[j])) for j in keep]
+        rows = sorted(rows, key=lambda r: -r[2])[:DEVKIT_MAX_BOXES]
         if not rows:
             return Boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), np.zeros(0),
                          np.zeros(0)), np.zeros(0)

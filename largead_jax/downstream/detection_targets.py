@@ -72,16 +72,19 @@ def draw_gaussian(heatmap, cx: int, cy: int, radius: int):
 
 
 def assign_targets(boxes_per_scan, cls_per_scan, grid: BevGrid, num_classes: int, group_of, max_objects: int,
-                   min_radius: int = 2, min_overlap: float = 0.1) -> dict:
-    """Batch fields of CenterPoint's targets. boxes_per_scan: Boxes (LiDAR frame, after
-    augmentation); cls_per_scan: each box's detection class 0..num_classes-1 (heatmap channel,
-    in group order) or -1 (not detected); group_of: (num_classes,) group of each class."""
+                   min_radius: int = 2, min_overlap: float = 0.1) -> tuple[dict, int]:
+    """(batch fields of CenterPoint's targets, boxes left out). boxes_per_scan: Boxes (LiDAR
+    frame, after augmentation); cls_per_scan: each box's detection class 0..num_classes-1
+    (heatmap channel, in group order) or -1 (not detected); group_of: (num_classes,) group of
+    each class. A scan with more than `max_objects` boxes in the grid keeps its first ones, as
+    OpenPCDet's NUM_MAX_OBJS does; the rest draw no peak and no target, and are counted."""
     b = len(boxes_per_scan)
     hm = np.zeros((b, grid.ny, grid.nx, num_classes), np.float32)
     index = np.zeros((b, max_objects), np.int32)
     group = np.zeros((b, max_objects), np.int32)
     mask = np.zeros((b, max_objects), np.float32)
     target = np.zeros((b, max_objects, REG_DIMS), np.float32)
+    dropped = 0
     for s, (bx, cls) in enumerate(zip(boxes_per_scan, cls_per_scan)):
         n = 0
         for j in range(len(bx)):
@@ -93,7 +96,8 @@ def assign_targets(boxes_per_scan, cls_per_scan, grid: BevGrid, num_classes: int
             if not (0 <= cx < grid.nx and 0 <= cy < grid.ny):
                 continue
             if n >= max_objects:
-                raise ValueError(f"a scan has more than detection.max_objects={max_objects} boxes in range; raise it")
+                dropped += 1
+                continue
             w, length, h = bx.size[j]
             r = max(min_radius, int(gaussian_radius(length / grid.cell_x, w / grid.cell_y, min_overlap)))
             draw_gaussian(hm[s, :, :, cls[j]], cx, cy, r)
@@ -102,7 +106,7 @@ def assign_targets(boxes_per_scan, cls_per_scan, grid: BevGrid, num_classes: int
                             np.cos(bx.yaw[j]), np.sin(bx.yaw[j]), *np.where(np.isfinite(v), v, 0.0)]
             index[s, n], group[s, n], mask[s, n] = cy * grid.nx + cx, group_of[cls[j]], 1.0
             n += 1
-    return dict(det_heatmap=hm, det_index=index, det_group=group, det_mask=mask, det_target=target)
+    return dict(det_heatmap=hm, det_index=index, det_group=group, det_mask=mask, det_target=target), dropped
 
 
 def decode(heatmaps, regs, grid: BevGrid, k: int = 100):

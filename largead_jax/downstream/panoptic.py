@@ -30,6 +30,26 @@ from .metrics import panoptic_scores
 from .target import probe_classes, probe_source
 
 
+# The smallest unmatched segment that counts as a false positive / negative, per protocol:
+# Panoptic-nuScenes' evaluate.py (--min_inst_points 15) and semantic-kitti-api's
+# evaluate_panoptic.py (50, also the evaluator of the other KITTI-format sets and of Waymo's
+# scans here); the embedded scenes, far sparser than either, take 30. panoptic.min_points > 0
+# overrides the rule.
+MIN_POINTS = {"nuscenes": 15}
+MIN_POINTS_DEFAULT, MIN_POINTS_EMBEDDED = 50, 30
+
+
+def min_points_rule(source: str, configured: int) -> tuple[int, str]:
+    """(the minimum segment size for PQ on `source`, where it comes from)."""
+    if configured > 0:
+        return configured, "panoptic.min_points"
+    if source.startswith("synthetic:"):
+        return MIN_POINTS_EMBEDDED, "embedded scenes (this project's choice)"
+    if source in MIN_POINTS:
+        return MIN_POINTS[source], "Panoptic-nuScenes evaluate.py --min_inst_points"
+    return MIN_POINTS_DEFAULT, "semantic-kitti-api evaluate_panoptic.py"
+
+
 def cluster_instances(points, sem, offsets, things, cell: float) -> np.ndarray:
     """(N,) int32 instance ids (0 for stuff): per thing class, connected components of the
     occupied cell x cell bird's-eye-view cells of the shifted points; ids unique in the scan."""
@@ -76,6 +96,7 @@ def panoptic(config, root, backbones: dict, workdir, progress: bool = True) -> t
     stats, names = train.stats(), tuple(config.model.in_features)
     class_names = probe_classes(config)[0]
     things = thing_classes(src_cfg.name, src_cfg.options)
+    min_points, min_points_from = min_points_rule(src_cfg.name, int(pc.min_points))
     backbones = dict(backbones)
     if dc.compare_random or not backbones:
         backbones.setdefault("random_init", None)
@@ -98,13 +119,14 @@ def panoptic(config, root, backbones: dict, workdir, progress: bool = True) -> t
                 pi.append(inst)
                 gs.append(f.labels)
                 gi.append(np.where(np.isin(f.labels, things), f.instances, 0))
-            r = panoptic_scores(ps, pi, gs, gi, len(class_names), (0,), things, int(pc.min_points))
+            r = panoptic_scores(ps, pi, gs, gi, len(class_names), (0,), things, min_points)
             r["per_class"] = {class_names[c]: v for c, v in r["per_class"].items()}
             models[key] = {**r, "label_fraction": rec}
             if name not in first_scan:
                 first_scan[name] = pred.predict(f0.points, normalised_features(f0, stats, names))
     first = next(iter(models.values()))
     result = {"job": "panoptic", "source": src_cfg.name, "checkpoint": dc.checkpoint, "things": list(things),
+              "min_points": min_points, "min_points_from": min_points_from,
               **{k: first[k] for k in ("PQ", "PQ_dagger", "SQ", "RQ", "mIoU")}, "models": models}
     (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))
     print(format_panoptic(result))

@@ -107,14 +107,18 @@ def focal_loss(logits, target):
 
 
 def reg_loss(regs, index, group, mask, target, code_weights):
-    """L1 of each object's regression, read at its centre cell from its class group's head.
-    regs: list of (B, Y, X, 10); index (B, M) flat Y * X cell; group (B, M); mask (B, M)."""
+    """Weighted L1 of each object's regression, read at its centre cell from its class group's
+    head, averaged over each head's objects and summed over the heads (OpenPCDet's CenterHead
+    and CenterPoint: a per-head mean, so every head localises at full weight whatever the number
+    of heads). regs: list of (B, Y, X, 10); index (B, M) flat Y * X cell; group (B, M); mask (B, M)."""
     b, y, x, _ = regs[0].shape
     stacked = jnp.stack([r.reshape(b, y * x, REG_DIMS) for r in regs], axis=2)     # (B, YX, G, 10)
     at = jnp.take_along_axis(stacked, index[:, :, None, None], axis=1)               # (B, M, G, 10)
     pred = jnp.take_along_axis(at, group[:, :, None, None], axis=2)[:, :, 0]          # (B, M, 10)
-    err = jnp.abs(pred - target) * jnp.asarray(code_weights) * mask[..., None]
-    return err.sum() / jnp.maximum(mask.sum(), 1)
+    err = (jnp.abs(pred - target) * jnp.asarray(code_weights)).sum(-1) * mask        # (B, M)
+    heads = jax.nn.one_hot(group, len(regs), dtype=err.dtype) * mask[..., None]       # (B, M, G)
+    per_head = jnp.einsum("bm,bmg->g", err, heads) / jnp.maximum(heads.sum((0, 1)), 1.0)
+    return per_head.sum()
 
 
 def detection_loss(heatmaps, regs, b, code_weights, groups, loc_weight: float):
