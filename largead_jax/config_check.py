@@ -179,6 +179,11 @@ def _sources(config) -> list[str]:
             out.append(f"data.sources.{key}.name: unknown source {name!r}")
         elif not s.root:
             out.append(f"data.sources.{key}.root: {name} reads a dataset on disk; set its folder")
+        vfm = [k for k in ("sam", "seem") if k in tuple(config.data.superpixel_kinds)]
+        if vfm and not name.startswith("synthetic:") and not s.vfm_dir:
+            out.append(f"data.sources.{key}.vfm_dir: data.superpixel_kinds has {vfm}, whose masks a dataset source "
+                       "reads from files (superpixels/vfm_files.py); set vfm_dir, or drop them from "
+                       "data.superpixel_kinds (e.g. ('slic',))")
         seed = s.options.get("seed", 0) if hasattr(s.options, "get") else 0
         if not _number(seed, True) or not 0 <= seed <= SEED_MAX:
             out.append(f"data.sources.{key}.options.seed: {seed!r} must be an integer in [0, {SEED_MAX}]")

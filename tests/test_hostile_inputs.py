@@ -167,7 +167,7 @@ def test_skip_covers_every_failure_rewrites_its_list_and_refuses_an_all_bad_sour
     assert not (out / "skipped.json").exists() and len(list((out / "done").glob("*.json"))) == 3
     for k in range(3):
         (d / "velodyne" / f"{k:06d}.bin").write_bytes(b"")
-    with pytest.raises(ReaderError, match="every frame was skipped"):
+    with pytest.raises(ReaderError, match="the first frames cannot be read"):   # before any work (source_check)
         prepare(c, tmp_path / "w3", splits=("train",), progress=False)
 
 

@@ -412,3 +412,59 @@ def test_imported_vfm_masks_are_prepared_for_a_real_dataset(kitti_root, tmp_path
     c.data.sources.kitti.vfm_dir = ""
     with pytest.raises(ValueError, match="vfm_dir"):
         prepare(c, tmp_path / "w3", splits=("train",), progress=False)
+
+
+# ------------------------------------------------------------ errors before work (prepare's preflight)
+def test_an_empty_split_is_named_before_any_frame_is_prepared(nusc_root, tmp_path):
+    import ml_collections as mlc
+
+    from largead_jax.defaults import base_config, dataset_source
+    from largead_jax.prepared.prepare import prepare
+    from largead_jax.prepared.source_check import SourceError
+
+    (tmp_path / "splits.json").write_text(json.dumps({"train": ["scene-0001"], "val": []}))  # a mini_train-only copy
+    c = base_config()
+    c.data.sources = mlc.ConfigDict(dict(n=dataset_source("nuscenes", nusc_root,
+                                                          split_file=str(tmp_path / "splits.json"))))
+    c.data.superpixel_kinds = ("slic",)
+    with pytest.raises(SourceError, match=r"data\.sources\.n \(nuscenes at .*\): split 'val' has no frames; "
+                                          r".*options\.split_file"):
+        prepare(c, tmp_path / "w", progress=False)
+    assert not list((tmp_path / "w").rglob("*.npz"))     # train was not prepared first
+
+
+def test_a_missing_root_or_image_folder_is_named_before_any_work(kitti_root, nusc_root, tmp_path):
+    import shutil
+
+    import ml_collections as mlc
+
+    from largead_jax.defaults import dataset_source
+    from largead_jax.prepared.prepare import prepare
+    from largead_jax.prepared.source_check import SourceError
+
+    with pytest.raises(SourceError, match=r"data\.sources\.kitti .*split 'train': .*nowhere.*missing scan folder"):
+        prepare(_kitti_config(tmp_path / "nowhere", "raise"), tmp_path / "w0", progress=False)
+    root = tmp_path / "n"
+    shutil.copytree(nusc_root, root)
+    shutil.rmtree(root / "samples" / "CAM_BACK")   # a camera folder lost in the copy
+    c = _kitti_config(kitti_root, "raise")
+    for on_error in ("raise", "skip"):   # skip: none of the first SKIP_PROBE frames reads, so the source is wrong
+        c.data.sources = mlc.ConfigDict(dict(n=dataset_source("nuscenes", root, on_error=on_error,
+                                                              split_file=str(root / "splits.json"))))
+        with pytest.raises(SourceError, match=r"split 'train': the first frames? cannot be read .*CAM_BACK"):
+            prepare(c, tmp_path / f"w_{on_error}", progress=False)
+        assert not list((tmp_path / f"w_{on_error}").rglob("*.npz"))
+
+
+def test_vfm_kinds_without_their_mask_folder_fail_at_validation(kitti_root, tmp_path):
+    from largead_jax.config_check import problems
+    from largead_jax.prepared.prepare import prepare
+    from largead_jax.prepared.source_check import SourceError
+
+    c = _kitti_config(kitti_root, "raise")
+    c.data.superpixel_kinds = ("slic", "sam", "seem")
+    assert any(re.match(r"data\.sources\.kitti\.vfm_dir: .*\['sam', 'seem'\].*set vfm_dir", p) for p in problems(c))
+    c.data.sources.kitti.vfm_dir = str(tmp_path / "no_masks")
+    assert not any("vfm_dir" in p for p in problems(c))
+    with pytest.raises(SourceError, match=r"vfm_dir .*no_masks' is not a folder"):
+        prepare(c, tmp_path / "w", progress=False)

@@ -22,6 +22,7 @@ from .feature_stats import combine
 from .items import item_fingerprint, item_job, open_source, record_ok
 from .pool import run_jobs
 from .skips import record_skips, skipped_count
+from .source_check import check_sources
 from .temporal import prepare_temporal, temporal_params, temporal_todo
 
 log = logging.getLogger(__name__)
@@ -60,6 +61,7 @@ def prepare(config, workdir, shard: tuple[int, int] = (0, 1), workers: int | Non
         with hold_data(root, tag=tag):
             if is_prepared(config, workdir, splits, skipped_done=False):
                 return root
+    check_sources(config, splits)   # seconds: a bad root, an empty split named before any work
     log.info("preparing data under %s", root)
     with hold_data(root, writing=not tag, tag=tag):
         return _prepare(config, root, shard, workers, splits, progress)

@@ -1,0 +1,66 @@
+"""Before prepare does any work: every source and split the job will read is opened, counted and
+its first frame read, so that a missing root or table folder, an empty split or an unreadable
+image folder is named in the first seconds instead of after minutes of preparing other splits.
+
+Generated sources (synthetic:*) need no disk and are not read here. A source with
+on_error="skip" passes when one of its first SKIP_PROBE frames reads (its bad frames are
+prepare's counted skips); when none does, the first error is what is wrong with the source.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..data.readers.common import ReaderError
+from .items import open_source
+
+SKIP_PROBE = 3
+VFM_KINDS = ("sam", "seem")   # superpixel kinds read from a source's vfm_dir (superpixels/vfm_files.py)
+
+
+class SourceError(ReaderError):
+    """A configured source cannot be prepared: named with its config key and the way out."""
+
+
+def _where(key, s) -> str:
+    return f"data.sources.{key} ({s.name} at {s.root})"
+
+
+def _hint(name: str) -> str:
+    if name == "nuscenes":
+        return ("options.version names the v1.0-* folder; v1.0-mini's splits are mini_train / mini_val, other "
+                "versions need options.split_file (JSON of scene names per split)")
+    if name == "waymo":
+        return "the split is a folder of ROOT (training / validation); check that it holds the component folders"
+    return "options.sequences chooses the sequences of each split (the defaults are SemanticKITTI's)"
+
+
+def check_sources(config, splits=("train", "val")) -> dict:
+    """{(key, split): frames} of every disk source; raises SourceError on the first that cannot
+    be prepared."""
+    kinds = set(config.data.superpixel_kinds) & set(VFM_KINDS)
+    counts = {}
+    for key, s in sorted(config.data.sources.items()):
+        if s.name.startswith("synthetic:"):
+            continue
+        if kinds and s.vfm_dir and not Path(s.vfm_dir).is_dir():   # unset: config_check names it
+            raise SourceError(f"{_where(key, s)}: vfm_dir {s.vfm_dir!r} is not a folder; data.superpixel_kinds "
+                              f"{sorted(kinds)} are read from <vfm_dir>/<kind>/ (superpixels/vfm_files.py)")
+        for split in splits:
+            try:
+                src = open_source(s, split)
+            except (ReaderError, OSError) as e:
+                raise SourceError(f"{_where(key, s)}, split {split!r}: {e}") from None
+            counts[key, split] = n = len(src)
+            if n == 0:
+                raise SourceError(f"{_where(key, s)}: split {split!r} has no frames; {_hint(s.name)}")
+            errors = []
+            for i in range(min(n, 1 if s.on_error == "raise" else SKIP_PROBE)):
+                try:
+                    src[i]
+                    break
+                except (ReaderError, OSError) as e:
+                    errors.append(f"{src.item_name(i)}: {e}")
+            else:
+                raise SourceError(f"{_where(key, s)}, split {split!r}: the first frame{'s' * (len(errors) > 1)} "
+                                  f"cannot be read ({'; '.join(errors)})")
+    return counts
