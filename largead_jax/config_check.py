@@ -39,7 +39,7 @@ _INT_MIN = {  # integer fields and their smallest allowed value (at most COUNT_M
     "probe.patience": 1, "probe.max_train_frames": 0, "panoptic.min_points": 0, "detection.max_objects": 1,
     "detection.min_radius": 0, "detection.max_boxes": 1, "detection.head": 1, "detection.nms_pre_max": 1,
     "detection.nms_post_max": 1, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
-    "data.prepare_workers": 1, "loss.cdp.num_classes": 1, "loss.ppkt.points_per_scan": 1,
+    "data.prepare_workers": 0, "data.image_max_pixels": 0, "loss.cdp.num_classes": 1, "loss.ppkt.points_per_scan": 1,
     "data.slic.n_segments": 1, "data.temporal.frames": 2, "data.temporal.iterations": 1,
     "data.temporal.min_cluster_size": 2, "data.temporal.min_samples": 1,
     "distributed.num_processes": 1, "distributed.process_id": 0,
@@ -125,6 +125,11 @@ def problems(config) -> list[str]:
     hw = tuple(pc.image_hw)
     if len(hw) != 2 or not all(_number(x, True) and 1 <= x <= MAX_IMAGE_SIDE for x in hw):
         out.append(f"pretrain.image_hw: {hw} must be (height, width), each in [1, {MAX_IMAGE_SIDE}]")
+    else:
+        mp = config.data.image_max_pixels
+        if _number(mp, True) and 0 < mp < 0.9 * hw[0] * hw[1]:   # 0.9: the working size is rounded per side
+            out.append(f"pretrain.image_hw {hw} ({hw[0] * hw[1]} pixels) is larger than data.image_max_pixels {mp}: "
+                       "the prepared images would be enlarged for training; raise it, or 0 for full resolution")
     for key in ("model.buckets", "model.probe_buckets", "detection.neck"):
         v = tuple(_get(config, key))
         if not v or not all(_number(x, True) and 1 <= x <= COUNT_MAX for x in v):

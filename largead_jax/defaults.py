@@ -88,7 +88,13 @@ def base_config() -> mlc.ConfigDict:
     c.data.sources = mlc.ConfigDict()    # key -> synthetic_source(...) or dataset_source(...)
     c.data.superpixel_kinds = ("slic", "sam", "seem")  # prepared for every frame
     c.data.slic = mlc.ConfigDict(dict(n_segments=150, compactness=6.0, sigma=3.0))  # SLidR's
-    c.data.prepare_workers = 2
+    # prepared camera images and their superpixels (SLIC, imported SAM / SEEM masks) are made
+    # and stored at a working resolution: an image of more pixels is shrunk (aspect kept) to
+    # about this many, twice the pixels of the default pretrain.image_hw 160 x 288 (nuScenes'
+    # 1600 x 900 becomes 228 x 405, a key frame prepares in under 2 s on one core:
+    # experiments/bench_data.py); training resizes them to image_hw anyway. 0: full resolution
+    c.data.image_max_pixels = 2 * 160 * 288
+    c.data.prepare_workers = 0           # worker processes of prepare; 0: one per core this process may use
     # temporal segments (Sec. 4.3): RANSAC ground + HDBSCAN over `frames` aggregated frames
     c.data.temporal = mlc.ConfigDict(dict(enabled=True, distance=0.25, iterations=200, max_tilt_deg=20.0,
                                           min_cluster_size=20, min_samples=5, voxel=0.15, frames=2, max_range=0.0))

@@ -50,6 +50,7 @@ def test_superpixel_png_roundtrip_beyond_255():
 
 def test_prepare_roundtrip_resume_and_stats(tmp_path):
     config = _config()
+    config.data.image_max_pixels = 0   # full resolution: the raw frames back bit for bit
     root = prepare(config, tmp_path, progress=False)
     assert is_prepared(config, tmp_path)
     src = cache.PreparedSource(root, "train", "synthetic:kitti_like")
@@ -125,3 +126,41 @@ def test_feature_norm_selects_named_columns_and_refuses_unknown_ones():
     assert out.dtype == np.float32
     with pytest.raises(ValueError, match="srcA.*'elongation'"):
         FeatureNorm.from_stats(stats, ("intensity", "elongation"), "srcA")
+
+
+def test_prepared_images_and_superpixels_at_the_working_resolution(tmp_path):
+    from largead_jax.data.projection import project_points
+    from largead_jax.superpixels.kinds import working_hw
+
+    config = _config(1)
+    config.data.image_max_pixels = 60_000           # the 620 x 188 camera (116,560 pixels) is shrunk
+    root = prepare(config, tmp_path, progress=False)
+    src = cache.PreparedSource(root, "train", "synthetic:kitti_like")
+    raw = load_source("synthetic:kitti_like", split="train", num_scenes=1, frames_per_scene=1)[0]
+    got, rc = src[0], raw.cameras[0]
+    hw = working_hw(rc.hw, 60_000)
+    assert hw == (135, 445) and got.cameras[0].hw == hw
+    np.testing.assert_array_equal(got.points, raw.points)
+    for kind in ("slic", "sam", "seem"):
+        assert src.superpixels(0, kind)[0][0].shape == hw
+    # the rescaled intrinsics put each point where the shrunk image shows it: u' = (u + 0.5) s - 0.5
+    i0, _, uv0, _ = project_points(raw.points, rc.K, rc.T_cam_lidar, rc.hw)
+    i1, _, uv1, _ = project_points(got.points, got.cameras[0].K, got.cameras[0].T_cam_lidar, hw)
+    both, a, b = np.intersect1d(i0, i1, return_indices=True)
+    s = np.array([hw[1] / rc.hw[1], hw[0] / rc.hw[0]])
+    np.testing.assert_allclose(uv1[b], (uv0[a] + 0.5) * s - 0.5, atol=1e-9)
+    assert len(both) > 0.95 * len(i0)
+    # the image itself: the raw one averaged down (INTER_AREA), not cropped
+    assert abs(float(got.cameras[0].image.mean()) - float(rc.image.mean())) < 2.0
+
+
+def test_prepare_workers_0_means_every_core_the_process_may_use():
+    import subprocess
+    import sys
+
+    # a job-array slot pinned to one core gets one worker, not os.cpu_count()
+    code = ("import os; os.sched_setaffinity(0, {sorted(os.sched_getaffinity(0))[0]}); "
+            "from largead_jax.prepared.pool import usable_cores; print(usable_cores())")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "1"
+    assert base_config().data.prepare_workers == 0

@@ -188,3 +188,50 @@ def test_superpoints_per_class_pools_across_cameras(nusc_frames):
     small = superpoints(f.num_points, projs, maps, classes, id_mode="per_class", capacity=8)
     assert small.dropped == sum(len({int(c) for c in cl if c >= 8}) for cl in classes) > 0
     assert small.point_ids.max() < 8
+
+
+def test_working_resolution_keeps_aspect_and_never_enlarges():
+    from largead_jax.superpixels.kinds import working_hw
+
+    # nuScenes' 1600 x 900 at 4 x 160 x 288 = 184,320 pixels: scale sqrt(184320 / 1.44e6) = 0.3578
+    assert working_hw((900, 1600), 184_320) == (322, 572)
+    assert working_hw((375, 1242), 184_320) == (236, 781)          # KITTI's colour camera: 0.6296
+    assert working_hw((225, 400), 184_320) == (225, 400)           # the embedded cameras are below it
+    assert working_hw((900, 1600), 0) == (900, 1600)               # 0: full resolution
+
+
+def test_superpixels_at_the_working_resolution_are_the_full_ones_shrunk(tmp_path):
+    import json
+
+    import cv2
+
+    from largead_jax.data.frame import Camera, Frame
+    from largead_jax.superpixels.kinds import resize_ids, superpixel_maps
+
+    rng = np.random.default_rng(0)
+    h, w = 450, 800
+    yy, xx = np.mgrid[:h, :w]
+    img = np.zeros((h, w, 3), np.uint8)
+    img[(xx // 100 + yy // 75) % 2 == 1] = (200, 40, 40)             # a checkerboard: edges SLIC must find
+    img = np.clip(img + rng.normal(0, 4, img.shape), 0, 255).astype(np.uint8)
+    K = np.array([[400.0, 0, w / 2], [0, 400, h / 2], [0, 0, 1]])
+    cam = Camera("CAM_FRONT", img, K, np.eye(4))
+    frame = Frame(points=np.zeros((1, 3)), features=np.zeros((1, 1)), cameras=[cam], pose=np.eye(4), timestamp=0.0,
+                  source="nuscenes", sequence="s", index=0)
+    settings = dict(n_segments=48, compactness=10.0, sigma=1.0, max_pixels=200 * 355)
+    (small,), _ = superpixel_maps(frame, "slic", settings)
+    assert small.shape == (200, 355)
+    # every superpixel of the shrunk map stays inside one checker square once scaled back up
+    up = resize_ids(small, (h, w))
+    square = (yy // 75) * 8 + xx // 100
+    pure = [np.bincount(square[up == k]).max() / (up == k).sum() for k in np.unique(up)]
+    assert np.median(pure) > 0.95
+    # imported SAM masks: painted at full resolution, then shrunk by nearest neighbour
+    disc = (xx - 300) ** 2 + (yy - 200) ** 2 < 120 ** 2
+    (tmp_path / "sam").mkdir()
+    (tmp_path / "sam" / f"{frame.item}_CAM_FRONT.json").write_text(
+        json.dumps([{"segmentation": encode_rle(disc), "area": int(disc.sum())}]))
+    (m,), _ = superpixel_maps(frame, "sam", settings, vfm_dir=tmp_path)
+    assert m.shape == (200, 355)
+    want = cv2.resize(disc.astype(np.uint8), (355, 200), interpolation=cv2.INTER_NEAREST).astype(bool)
+    np.testing.assert_array_equal(m == 0, want)

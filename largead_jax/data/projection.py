@@ -24,6 +24,18 @@ class Projection:
     depth: np.ndarray       # (P,) float64
 
 
+def scaled_intrinsics(K, hw0, hw) -> np.ndarray:
+    """K of an image resized from hw0 to hw = (H, W). Pixel centres sit at integer coordinates,
+    so u' = (u + 0.5) * s - 0.5."""
+    sx, sy = hw[1] / hw0[1], hw[0] / hw0[0]
+    K2 = np.array(K, np.float64)
+    K2[0, 0] *= sx
+    K2[1, 1] *= sy
+    K2[0, 2] = (K2[0, 2] + 0.5) * sx - 0.5
+    K2[1, 2] = (K2[1, 2] + 0.5) * sy - 0.5
+    return K2
+
+
 def project_points(points: np.ndarray, K: np.ndarray, T_cam_lidar: np.ndarray, hw: tuple[int, int],
                    min_depth: float = 1.0):
     """Returns (point_idx, pixels (row, col), uv, depth) for the points that land in the image."""

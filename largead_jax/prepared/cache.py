@@ -239,13 +239,15 @@ def temporal_paths(out_dir: Path, item: str) -> tuple[Path, Path]:
 
 
 def write_temporal(out_dir: Path, item: str, partner: str, ids: np.ndarray, partner_ids: np.ndarray,
-                   params: dict, frames: dict) -> None:
-    """frames: sha256 of each frame the segments were computed from (a redone frame makes them stale)."""
+                   params: dict, frames: dict, seconds: float | None = None) -> None:
+    """frames: sha256 of each frame the segments were computed from (a redone frame makes them
+    stale); seconds: the time the segments took (the data report sums it)."""
     npz, rec = temporal_paths(out_dir, item)
     buf = io.BytesIO()
     np.savez(buf, ids=ids.astype(np.int32), partner_ids=partner_ids.astype(np.int32))
     sha = atomic_write_bytes(npz, buf.getvalue())
-    atomic_write_bytes(rec, json.dumps({"partner": partner, "params": params, "sha256": sha, "frames": frames}).encode())
+    atomic_write_bytes(rec, json.dumps({"partner": partner, "params": params, "sha256": sha, "frames": frames,
+                                        "seconds": seconds}).encode())
 
 
 def read_temporal_record(out_dir: Path, item: str) -> dict | None:

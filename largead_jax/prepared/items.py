@@ -1,17 +1,21 @@
 """One prepared item: a frame and its superpixel maps of every kind, then its done record."""
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
+import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ..common.fingerprint import fingerprint, flatten
+from ..data.projection import scaled_intrinsics
 from ..data.readers.common import ReaderError
 from ..data.sources import load_source
-from ..superpixels.kinds import superpixel_maps
+from ..superpixels.kinds import resize_ids, superpixel_maps, working_hw
 from ..superpixels.simulated_vfm import RULES_VERSION
 from ..superpixels.vfm_files import vfm_paths
 from . import cache
@@ -25,6 +29,30 @@ def open_source(src_cfg, split: str):
         return load_source(name, split=split, num_scenes=options[f"{split}_scenes"],
                            frames_per_scene=options["frames_per_scene"], seed=options["seed"])
     return load_source(name, root=src_cfg.root or None, split=split, **options)
+
+
+def superpixel_settings(config) -> dict:
+    """What the superpixel maps depend on besides the image: SLIC's parameters and the working
+    resolution (data.image_max_pixels; superpixels/kinds.working_hw)."""
+    return {**dict(config.data.slic), "max_pixels": int(config.data.image_max_pixels)}
+
+
+def stored_frame(frame, max_pixels: int):
+    """The frame as prepare stores it: each camera image larger than max_pixels shrunk to the
+    working size (superpixels/kinds.working_hw; INTER_AREA, intrinsics rescaled, renderer
+    buffers by nearest neighbour). A 1600 x 900 image is 4.3 MB raw; its 322 x 572 copy keeps
+    what training (at pretrain.image_hw) reads, in a ninth of the time and the disk."""
+    cams = []
+    for c in frame.cameras:
+        hw = working_hw(c.hw, max_pixels)
+        if hw == tuple(c.hw):
+            cams.append(c)
+            continue
+        buf = {f: None if getattr(c, f) is None else resize_ids(getattr(c, f), hw) for f in ("semantic", "instance",
+                                                                                             "part")}
+        img = cv2.resize(c.image, (hw[1], hw[0]), interpolation=cv2.INTER_AREA)
+        cams.append(dataclasses.replace(c, image=img, K=scaled_intrinsics(c.K, c.hw, hw), **buf))
+    return dataclasses.replace(frame, cameras=cams)
 
 
 def item_fingerprint(src_cfg, kinds, slic_cfg) -> str:
@@ -75,12 +103,17 @@ def record_ok(out_dir: Path, item: str, fp: str) -> bool:
         return False
 
 
-def item_superpixels(frame, kinds, slic_cfg=None, vfm_dir=None, num_classes: int | None = None) -> dict:
+def item_superpixels(frame, kinds, slic_cfg=None, vfm_dir=None, num_classes: int | None = None,
+                     seconds: dict | None = None) -> dict:
     """kind -> (id maps, classes) of one frame; VFM classes are checked against `num_classes`
-    (the L_cdp class count) here, at preparation time, not minutes into training."""
+    (the L_cdp class count) here, at preparation time, not minutes into training. seconds:
+    filled with each kind's time ("superpixels.<kind>")."""
     out = {}
     for kind in kinds:
+        t0 = time.perf_counter()
         maps, classes = superpixel_maps(frame, kind, slic_cfg, vfm_dir)
+        if seconds is not None:
+            seconds[f"superpixels.{kind}"] = time.perf_counter() - t0
         for cam, cl in zip(frame.cameras, classes or []):
             cl = np.asarray(cl)
             if num_classes is not None and len(cl) and (cl.min() < 0 or cl.max() >= num_classes):
@@ -91,9 +124,12 @@ def item_superpixels(frame, kinds, slic_cfg=None, vfm_dir=None, num_classes: int
     return out
 
 
-def prepare_item(out_dir: Path, frame, superpixels: dict, fp: str = "", inputs: dict | None = None) -> dict:
+def prepare_item(out_dir: Path, frame, superpixels: dict, fp: str = "", inputs: dict | None = None,
+                 seconds: dict | None = None) -> dict:
     """Write one frame and its superpixels (kind -> (maps, classes)); the done record goes last.
-    inputs: file_stamps of the dataset files the item was made from."""
+    inputs: file_stamps of the dataset files the item was made from; seconds: the time of each
+    stage so far (read, superpixels), kept in the record with statistics and write added."""
+    t0 = time.perf_counter()
     item = frame.item
     shas, rec = {}, {"frame": f"frames/{item}.npz", "superpixels": {}, "fingerprint": fp, "inputs": inputs or {}}
     shas[rec["frame"]] = cache.atomic_write_bytes(out_dir / rec["frame"], cache.frame_to_bytes(frame))
@@ -110,8 +146,11 @@ def prepare_item(out_dir: Path, frame, superpixels: dict, fp: str = "", inputs: 
             shas[rel] = cache.atomic_write_bytes(out_dir / rel, buf.getvalue())
             entry["classes"] = rel
         rec["superpixels"][kind] = entry
+    t1 = time.perf_counter()
     rec["feature_sums"] = feature_sums(frame)
+    t2 = time.perf_counter()
     rec["sha256"] = shas
+    rec["seconds"] = {**(seconds or {}), "statistics": t2 - t1, "write": t1 - t0}
     cache.atomic_write_bytes(out_dir / "done" / f"{item}.json", json.dumps(rec).encode())
     return rec
 
@@ -130,14 +169,19 @@ def item_job(args):
         _OPEN[key] = open_source(src_cfg, split)
     src = _OPEN[key]
     try:
+        t0 = time.perf_counter()
         frame = src[i]
-        sp = item_superpixels(frame, kinds, slic_cfg, src_cfg.vfm_dir or None, num_classes)
+        seconds = {"read": time.perf_counter() - t0}
+        sp = item_superpixels(frame, kinds, slic_cfg, src_cfg.vfm_dir or None, num_classes, seconds)
         # stamped after the read: a file rewritten meanwhile makes the next prepare redo the item
         inputs = file_stamps(item_inputs(src, i, frame, kinds, src_cfg.vfm_dir or None))
+        t0 = time.perf_counter()
+        frame = stored_frame(frame, int(slic_cfg.get("max_pixels", 0)))   # superpixels were cut at this size
+        seconds["resize"] = time.perf_counter() - t0
     except Exception as e:  # noqa: BLE001 - every failure of one frame, whatever raised it
         err = e if isinstance(e, ReaderError) else ReaderError(f"{src.describe(i)}: {type(e).__name__}: {e}")
         if src_cfg.on_error != "skip":
             raise err from (None if err is e else e)
         return {"skipped": i, "item": src.item_name(i), "error": str(err)}
-    return prepare_item(out_dir, frame, sp, fp, inputs)
+    return prepare_item(out_dir, frame, sp, fp, inputs, seconds)
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import concurrent.futures as cf
 import ctypes
+import os
 import signal
 import sys
 
@@ -16,6 +17,11 @@ def die_with_parent():
             ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)
         except OSError:
             pass
+
+
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask: a job array's slot, a cgroup)."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def run_jobs(fn, jobs: list, workers: int):

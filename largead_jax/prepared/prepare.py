@@ -19,8 +19,8 @@ from ..data.readers.common import ReaderError
 from ..superpixels.kinds import SUPERPIXEL_KINDS
 from . import cache
 from .feature_stats import combine
-from .items import item_fingerprint, item_job, open_source, record_ok
-from .pool import run_jobs
+from .items import item_fingerprint, item_job, open_source, record_ok, superpixel_settings
+from .pool import run_jobs, usable_cores
 from .skips import record_skips, skipped_count
 from .source_check import check_sources
 from .temporal import prepare_temporal, temporal_params, temporal_todo
@@ -72,11 +72,11 @@ def _prepare(config, root: Path, shard, workers, splits, progress) -> Path:
     for k in kinds:
         if k not in SUPERPIXEL_KINDS:
             raise ValueError(f"config.data.superpixel_kinds: unknown kind {k!r}; choose from {SUPERPIXEL_KINDS}")
-    slic_cfg = dict(config.data.slic)
+    slic_cfg = superpixel_settings(config)
     si, sn = shard
     if not 0 <= si < sn:
         raise ValueError(f"shard {si}/{sn}: need 0 <= i < n")
-    workers = workers or int(config.data.prepare_workers)
+    workers = workers or int(config.data.prepare_workers) or usable_cores()
     tparams = temporal_params(config)
     manifest = {"version": cache.FORMAT_VERSION, "sources": {}, "superpixel_kinds": list(kinds)}
     for key, src_cfg in sorted(config.data.sources.items()):
@@ -131,7 +131,7 @@ def is_prepared(config, workdir, splits=("train", "val"), skipped_done: bool = T
         return False
     tparams = temporal_params(config)
     for src_cfg in config.data.sources.values():
-        fp = item_fingerprint(src_cfg, tuple(config.data.superpixel_kinds), dict(config.data.slic))
+        fp = item_fingerprint(src_cfg, tuple(config.data.superpixel_kinds), superpixel_settings(config))
         for split in splits:
             d = cache.source_dir(root, src_cfg.name, split)
             src = open_source(src_cfg, split)

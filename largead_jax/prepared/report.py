@@ -10,8 +10,9 @@ from pathlib import Path
 import numpy as np
 
 from ..data.projection import project_frame
+from ..superpixels.kinds import resize_ids
 from ..superpixels.superpoints import superpoints
-from .cache import PreparedSource
+from .cache import PreparedSource, read_temporal_record
 
 
 def purity(point_ids: np.ndarray, labels: np.ndarray) -> float:
@@ -41,6 +42,7 @@ def data_report(root, config, max_frames: int = 4, teacher_stride: int | None = 
             per_img, per_frame, covered, pure, cells = [], [], [], [], []
             for i, (f, pr) in enumerate(zip(frames, projs)):
                 maps, classes = src.superpixels(i, kind)
+                maps = [resize_ids(m, c.hw) for m, c in zip(maps, f.cameras)]  # from the working resolution
                 for m in maps:
                     n = int(m.max()) + 1 if (m >= 0).any() else 0
                     per_img.append(n)
@@ -58,7 +60,28 @@ def data_report(root, config, max_frames: int = 4, teacher_stride: int | None = 
             if cells:
                 k["teacher_cells_per_superpixel"] = float(np.mean(cells))
             entry["kinds"][kind] = k
+        entry["prepare_seconds"] = prepare_seconds(root, src_cfg.name)
         out[src_cfg.name] = entry
+    return out
+
+
+def prepare_seconds(root, name: str) -> dict:
+    """Per split: each prepare stage's total seconds over the items and its mean per item
+    (read, superpixels.<kind>, statistics, write from the done records; temporal_segments per
+    pair from the temporal records). Items prepared before timings were kept are not counted."""
+    out = {}
+    for split in ("train", "val"):
+        src = PreparedSource(root, split, name)
+        totals, counts = {}, {}
+        recs = [src.record(i).get("seconds") for i in range(len(src))]
+        recs += [{"temporal_segments": r["seconds"]} for r in (read_temporal_record(src.dir, it) for it in src.items)
+                 if r is not None and r.get("seconds") is not None]
+        for rec in filter(None, recs):
+            for stage, t in rec.items():
+                totals[stage] = totals.get(stage, 0.0) + float(t)
+                counts[stage] = counts.get(stage, 0) + 1
+        out[split] = {st: {"total": totals[st], "per_item": totals[st] / counts[st], "items": counts[st]}
+                      for st in sorted(totals)}
     return out
 
 
@@ -72,6 +95,17 @@ def print_report(report: dict) -> None:
             cells = f"{k['teacher_cells_per_superpixel']:.1f}" if "teacher_cells_per_superpixel" in k else "-"
             print(f"{name:<26}{kind:<6}{k['superpixels_per_image']:>10.1f}{f'({lo}-{hi})':>11}"
                   f"{k['superpoints_per_frame']:>13.1f}{100 * k['points_in_superpixels']:>12.1f}%{pur:>8}{cells:>10}")
+    print_prepare_seconds(report)
+
+
+def print_prepare_seconds(report: dict) -> None:
+    """The per-stage prepare times of the report, one line per source and split."""
+    for name, e in report.items():
+        for split, stages in e.get("prepare_seconds", {}).items():
+            if stages:
+                parts = ", ".join(f"{st} {v['per_item']:.3f}" for st, v in stages.items())
+                total = sum(v["total"] for v in stages.values())
+                print(f"prepare {name}/{split}: {total:.1f} s in all; per item (s): {parts}")
 
 
 def write_report(report: dict, path) -> None:

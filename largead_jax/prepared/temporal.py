@@ -4,6 +4,7 @@ anchor (the first frame) and its partner (the last)."""
 from __future__ import annotations
 
 import dataclasses
+import time
 import zlib
 from pathlib import Path
 
@@ -69,9 +70,10 @@ def _temporal_job(args):
     out_dir, group, params = args
     frames = [cache.read_frame(out_dir, it) for it in group]
     seed = zlib.crc32(group[0].encode())  # RANSAC draws, deterministic per anchor
+    t0 = time.perf_counter()
     ids = temporal_segments(frames, params, seed=seed)
     cache.write_temporal(out_dir, group[0], group[-1], ids[0], ids[-1], dataclasses.asdict(params),
-                         _frame_shas(out_dir, group))
+                         _frame_shas(out_dir, group), seconds=time.perf_counter() - t0)
     return int(ids[0].max()) + 1
 
 

@@ -21,10 +21,11 @@ import zlib
 import cv2
 import numpy as np
 
-from ..data.projection import Projection, perturbed_cameras, project_points
+from ..data.projection import Projection, perturbed_cameras, project_points, scaled_intrinsics
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import FeatureNorm
 from ..sparse.batch import stack
+from ..superpixels.kinds import resize_ids
 from ..superpixels.superpoints import superpoints
 from .augment import augment_from_config, crop
 from .objective import Objective
@@ -42,25 +43,11 @@ class SourceEntry:
     anchors: list = dataclasses.field(default_factory=list)  # items with a temporal partner
 
 
-def resize_ids(ids, hw):
-    """An id map resized to hw = (H, W) by nearest neighbour (ids are labels, not intensities)."""
-    return cv2.resize(np.asarray(ids, np.int32), (hw[1], hw[0]), interpolation=cv2.INTER_NEAREST)
-
-
 def resize_camera(image, ids, K, hw):
-    """Image (area), superpixel ids (nearest) and intrinsics rescaled to hw = (H, W).
-
-    Pixel centres sit at integer coordinates, so u' = (u + 0.5) * s - 0.5."""
-    h0, w0 = image.shape[:2]
+    """Image (area), superpixel ids (nearest) and intrinsics rescaled to hw = (H, W)."""
     h, w = hw
-    sx, sy = w / w0, h / h0
     img = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA)
-    K2 = np.array(K, np.float64)
-    K2[0, 0] *= sx
-    K2[1, 1] *= sy
-    K2[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    K2[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return img, resize_ids(ids, hw), K2
+    return img, resize_ids(ids, hw), scaled_intrinsics(K, image.shape[:2], hw)
 
 
 class PretrainLoader:

@@ -19,6 +19,7 @@ from ..data.projection import project_frame
 from ..data.sources import source_dirname
 from ..data.synthetic.classes import PALETTE
 from ..prepared.cache import PreparedSource
+from ..superpixels.kinds import resize_ids
 from ..superpixels.superpoints import superpoints
 from .draw import bev, camera_overlay, depth_colours, draw_boxes, id_colours, save_png
 
@@ -28,6 +29,7 @@ def frame_pictures(frame, id_maps, out_dir, classes=None, id_mode="per_image", p
     out_dir.mkdir(parents=True, exist_ok=True)
     item = f"{source_dirname(frame.source)}_{frame.item}"
     projs = project_frame(frame)
+    id_maps = [resize_ids(m, cam.hw) for m, cam in zip(id_maps, frame.cameras)]  # stored at the working size
     written = []
     for cam, proj, ids in zip(frame.cameras, projs, id_maps):
         img = camera_overlay(cam.image, ids, proj.pixels, depth_colours(proj.depth))
