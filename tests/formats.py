@@ -25,6 +25,11 @@ NUSC_LIDAR_T = [0.943713, 0.0, 1.84023]
 NUSC_LIDAR_Q = [0.70780, -0.00649, 0.01065, -0.70631]
 
 
+# the devkit's eight attribute names (attribute.json)
+NUSC_ATTRIBUTES = ("vehicle.moving", "vehicle.stopped", "vehicle.parked", "cycle.with_rider", "cycle.without_rider",
+                   "pedestrian.sitting_lying_down", "pedestrian.standing", "pedestrian.moving")
+
+
 def _tok():
     return uuid.uuid4().hex
 
@@ -64,7 +69,8 @@ def _annotate(T, last_ann, scene, sample_tok, f, b):
     box[:3, 3] = bx.center[b]
     prev = last_ann[key]
     rec = {"token": _tok(), "sample_token": sample_tok, "instance_token": prev["instance_token"],
-           "visibility_token": "4", "attribute_tokens": [], **_pose_rec(f.pose @ box), "size": bx.size[b].tolist(),
+           "visibility_token": "4", **_pose_rec(f.pose @ box), "size": bx.size[b].tolist(),
+           "attribute_tokens": [a["token"] for a in T["attribute"] if a["name"] == bx.attribute[b]],
            "prev": prev["token"], "next": "", "num_lidar_pts": int((f.instances == bx.instance[b]).sum()),
            "num_radar_pts": 0}
     if prev["token"]:
@@ -100,6 +106,7 @@ def write_nuscenes(root, scenes: dict, version="v1.0-mini", camera_motion=0.3) -
                      "location": "singapore-onenorth"})
     T["map"].append({"token": _tok(), "log_tokens": [log], "category": "semantic_prior", "filename": "maps/fixture.png"})
     T["category"] = [{"token": _tok(), "name": name, "description": "", "index": i} for i, name in enumerate(NUSC_CATEGORIES)]
+    T["attribute"] = [{"token": _tok(), "name": name, "description": ""} for name in NUSC_ATTRIBUTES]
     last_ann = {}  # (scene, instance id) -> the instance's latest sample_annotation record
     lidar_cs = transform(NUSC_LIDAR_T, NUSC_LIDAR_Q)
     lidar_cs_tok = _tok()

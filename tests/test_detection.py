@@ -252,3 +252,33 @@ def test_detection_picture_draws_only_predictions_above_its_score(tmp_path):
     both, one, none = red_pixels(), red_pixels(scores=np.array([0.9, 0.2]), min_score=0.3), \
         red_pixels(scores=np.array([0.9, 0.2]), min_score=0.95)
     assert none == 0 and 0 < one < both
+
+
+def test_predicted_attributes_follow_openpcdets_rule():
+    from largead_jax.downstream.attributes import predicted_attribute as attr
+
+    # moving (> 0.2 m/s): vehicles and two-wheelers by kind; pedestrians keep their default
+    assert attr("car", (0.3, 0.0)) == "vehicle.moving" and attr("trailer", (0.0, -1.0)) == "vehicle.moving"
+    assert attr("bicycle", (1.0, 1.0)) == "cycle.with_rider" and attr("pedestrian", (1.0, 0.0)) == "pedestrian.moving"
+    # still: pedestrians stand, buses stop, the rest take nuScenes' most frequent attribute
+    assert attr("pedestrian", (0.1, 0.1)) == "pedestrian.standing" and attr("bus", (0.0, 0.0)) == "vehicle.stopped"
+    assert attr("car", (0.1, 0.1)) == "vehicle.parked" and attr("motorcycle", (0.0, 0.0)) == "cycle.without_rider"
+    assert attr("bus", (5.0, 0.0)) == "vehicle.moving" and attr("barrier", (3.0, 0.0)) == ""
+    assert attr("car", (np.nan, np.nan)) == "vehicle.parked"             # no velocity: still
+
+
+def test_attribute_error_scores_the_predicted_attributes():
+    from largead_jax.downstream.metrics import detection_scores
+
+    # ground truth: a moving car and a parked one; the predictions' speeds give their attributes
+    import dataclasses
+
+    two = _boxes([[0, 0, 0, 2, 4, 1.5, 0, 5, 0, 0], [10, 0, 0, 2, 4, 1.5, 0, 0, 0, 0]])
+    gt = [D.box_dicts("s", dataclasses.replace(two, attribute=np.array(["vehicle.moving", "vehicle.parked"])), ["car"])]
+    right = D.box_dicts("s", _boxes([[0, 0, 0, 2, 4, 1.5, 0, 5, 0, 0], [10, 0, 0, 2, 4, 1.5, 0, 0, 0, 0]]), ["car"],
+                        np.array([0.9, 0.8]))
+    wrong = D.box_dicts("s", _boxes([[0, 0, 0, 2, 4, 1.5, 0, 0, 0, 0], [10, 0, 0, 2, 4, 1.5, 0, 5, 0, 0]]), ["car"],
+                        np.array([0.9, 0.8]))
+    assert [p["attribute"] for p in right] == ["vehicle.moving", "vehicle.parked"]
+    assert detection_scores(gt[0], right, ["car"])["mAAE"] == pytest.approx(0.0)
+    assert detection_scores(gt[0], wrong, ["car"])["mAAE"] == pytest.approx(1.0)

@@ -83,6 +83,9 @@ def test_nuscenes_boxes_come_back_in_the_lidar_frame(nusc_root, synth, tmp_path)
         np.testing.assert_allclose(np.cos(got.yaw - w.boxes.yaw), 1.0, atol=1e-9)
         np.testing.assert_array_equal(got.cls, nuscenes.LUT[np.vectorize(TO_NUSC_RAW.get)(w.boxes.cls)])
         assert set(got.cls.tolist()) <= set(nuscenes.THING_CLASSES)
+        # attribute_tokens -> attribute.json names (the embedded boxes' simulated ones, all set)
+        np.testing.assert_array_equal(got.attribute, w.boxes.attribute)
+        assert (w.boxes.attribute != "").all() and len(set(w.boxes.attribute.tolist())) >= 2
         for b, inst in enumerate(w.boxes.instance):
             # two key frames 0.5 s apart: the devkit's velocity is the global displacement / 0.5 s,
             # in the LiDAR axes; an instance seen once has none
@@ -113,6 +116,15 @@ def test_nuscenes_boxes_come_back_in_the_lidar_frame(nusc_root, synth, tmp_path)
     src = load_source("nuscenes", root, "train", split_file=split, cameras=False, boxes=True)
     with pytest.raises(ReaderError, match=r"sample_annotation.json: annotation .* has size \[1.0, -2.0, 1.5\]"):
         src[1]
+    # the devkit refuses an annotation with two attributes; so does the reader
+    ann = json.loads((tdir / "sample_annotation.json").read_text())
+    next(a for a in ann if a["prev"])["size"] = [1.0, 2.0, 1.5]
+    kept = next(a for a in ann[1:] if a["sample_token"] == ann[0]["sample_token"] and a["instance_token"] != other["token"])
+    kept["attribute_tokens"] = kept["attribute_tokens"] * 2
+    (tdir / "sample_annotation.json").write_text(json.dumps(ann))
+    src = load_source("nuscenes", root, "train", split_file=split, cameras=False, boxes=True)
+    with pytest.raises(ReaderError, match=r"annotation .* has attribute_tokens .* \(at most one\)"):
+        src[0]
 
 
 def test_nuscenes_bad_inputs(nusc_root, tmp_path):
@@ -377,6 +389,7 @@ def test_imported_vfm_masks_are_prepared_for_a_real_dataset(kitti_root, tmp_path
 
     from largead_jax.prepared.cache import PreparedSource
     from largead_jax.prepared.prepare import prepare
+    from largead_jax.superpixels.kinds import resize_ids, working_hw
     from largead_jax.superpixels.vfm_files import VFMFileError
     from largead_jax.superpixels.vfm_import import encode_rle, sam_masks_to_ids
 
@@ -400,11 +413,13 @@ def test_imported_vfm_masks_are_prepared_for_a_real_dataset(kitti_root, tmp_path
     c.data.superpixel_kinds = ("sam", "seem")
     data = prepare(c, tmp_path / "w", splits=("train",), progress=False)
     src = PreparedSource(data, "train", "semantickitti")
+    hw = working_hw((H, W), c.data.image_max_pixels)   # stored at the working resolution, by nearest neighbour
+    assert hw == (167, 551)
     for k in range(2):
         (sam,), _ = src.superpixels(k, "sam")
-        np.testing.assert_array_equal(sam, wanted[k])
+        np.testing.assert_array_equal(sam, resize_ids(wanted[k], hw))
         (seem,), (cls,) = src.superpixels(k, "seem")
-        np.testing.assert_array_equal(seem, np.where(yy < 90, 0, 1))
+        np.testing.assert_array_equal(seem, resize_ids(np.where(yy < 90, 0, 1), hw))
         np.testing.assert_array_equal(cls, [3, 5])
     (vfm / "sam" / "00_000001_image_2.json").unlink()
     with pytest.raises(VFMFileError, match="00_000001_image_2.json: missing SAM masks"):

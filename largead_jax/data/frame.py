@@ -63,7 +63,8 @@ class Boxes:
 
     center: (M, 3) metres; size: (M, 3) as width, length, height (nuScenes' w, l, h); yaw: (M,)
     radians about z (the length axis' heading); velocity: (M, 2) m/s in the LiDAR frame's axes
-    (NaN where unknown); cls: (M,) int32 class in the source's label space; instance: (M,) int32.
+    (NaN where unknown); cls: (M,) int32 class in the source's label space; instance: (M,) int32;
+    attribute: (M,) str, the nuScenes attribute name ("vehicle.moving", ...; "" where none).
     """
 
     center: np.ndarray
@@ -72,6 +73,7 @@ class Boxes:
     velocity: np.ndarray
     cls: np.ndarray
     instance: np.ndarray
+    attribute: Optional[np.ndarray] = None
 
     def __post_init__(self):
         self.center = np.asarray(self.center, np.float64).reshape(-1, 3)
@@ -81,6 +83,8 @@ class Boxes:
         self.velocity = np.asarray(self.velocity, np.float64).reshape(m, 2)
         self.cls = np.asarray(self.cls, np.int32).reshape(m)
         self.instance = np.asarray(self.instance, np.int32).reshape(m)
+        self.attribute = np.full(m, "", "<U32") if self.attribute is None else \
+            np.asarray(self.attribute, "<U32").reshape(m)
         if not (np.isfinite(self.center).all() and np.isfinite(self.size).all() and np.isfinite(self.yaw).all()):
             raise ValueError("boxes: non-finite centres, sizes or yaws")
         if (self.size <= 0).any():
@@ -92,7 +96,7 @@ class Boxes:
     def select(self, keep) -> "Boxes":
         """The boxes where `keep` (a boolean mask or indices) holds."""
         return Boxes(*(np.asarray(a)[keep] for a in (self.center, self.size, self.yaw, self.velocity, self.cls,
-                                                      self.instance)))
+                                                      self.instance, self.attribute)))
 
 
 @dataclasses.dataclass

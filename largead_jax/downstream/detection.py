@@ -31,6 +31,7 @@ from ..models.centerpoint import CenterPoint, detection_loss
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
 from ..train.scans import collate
+from .attributes import predicted_attribute
 from .box_nms import DEVKIT_MAX_BOXES, rotated_nms
 from .detection_targets import BevGrid, assign_targets, bev_cells, decode
 from .features import apply_eval
@@ -68,7 +69,8 @@ def augment_scene(points, boxes: Boxes, rng, aug):
     M = s * M
     yaw = boxes.yaw + a
     yaw = -yaw if flip else yaw
-    b = Boxes(boxes.center @ M.T, boxes.size * s, yaw, boxes.velocity @ M[:2, :2].T, boxes.cls, boxes.instance)
+    b = Boxes(boxes.center @ M.T, boxes.size * s, yaw, boxes.velocity @ M[:2, :2].T, boxes.cls, boxes.instance,
+              boxes.attribute)
     return (points.astype(np.float64) @ M.T).astype(np.float32), b
 
 
@@ -219,15 +221,19 @@ CLASS_RANGE = {"car": 50, "truck": 50, "bus": 50, "trailer": 50, "construction_v
 
 def box_dicts(sample: str, boxes: Boxes, names, scores=None) -> list:
     """detection_scores' box records of one scan, within their class's range (CLASS_RANGE; the
-    devkit measures it from the ego vehicle, here from the sensor, which sits above it)."""
+    devkit measures it from the ego vehicle, here from the sensor, which sits above it). Ground
+    truth (scores None) keeps its annotated attribute; a prediction gets OpenPCDet's attribute
+    from its class and predicted speed (attributes.py)."""
     out = []
     for j in range(len(boxes)):
         if np.hypot(*boxes.center[j, :2]) > CLASS_RANGE.get(names[int(boxes.cls[j])], 50):
             continue
-        d = dict(sample=sample, name=names[int(boxes.cls[j])], center=boxes.center[j], size=boxes.size[j],
-                 yaw=float(boxes.yaw[j]), velocity=boxes.velocity[j])
+        name = names[int(boxes.cls[j])]
+        d = dict(sample=sample, name=name, center=boxes.center[j], size=boxes.size[j], yaw=float(boxes.yaw[j]),
+                 velocity=boxes.velocity[j], attribute=str(boxes.attribute[j]))
         if scores is not None:
             d["score"] = float(scores[j])
+            d["attribute"] = predicted_attribute(name, boxes.velocity[j])
         out.append(d)
     return out
 

@@ -28,8 +28,8 @@ from ..common.files import atomic_write_bytes, load_json as _load_json
 from ..data.frame import Boxes, Camera, Frame
 from ..data.sources import source_dirname
 
-FORMAT_VERSION = 2  # 2: frames may hold boxes
-BOX_FIELDS = ("center", "size", "yaw", "velocity", "cls", "instance")
+FORMAT_VERSION = 3  # 2: frames may hold boxes; 3: boxes hold their nuScenes attributes, images the working size
+BOX_FIELDS = ("center", "size", "yaw", "velocity", "cls", "instance", "attribute")
 
 __all__ = ["CacheError", "PreparedSource", "atomic_write_bytes", "source_dir", "read_frame"]
 
@@ -100,7 +100,7 @@ def frame_from_bytes(data: bytes, path="<bytes>") -> Frame:
             cams.append(Camera(str(name), a[f"cam{k}_image"], a[f"cam{k}_K"], a[f"cam{k}_T"],
                                semantic=a.get(f"cam{k}_semantic"), instance=a.get(f"cam{k}_instance"),
                                part=a.get(f"cam{k}_part")))
-        boxes = Boxes(*(a[f"box_{f}"] for f in BOX_FIELDS)) if "box_center" in a else None
+        boxes = Boxes(*(a.get(f"box_{f}") for f in BOX_FIELDS)) if "box_center" in a else None  # no attribute: ""
         return Frame(points=a["points"], features=a["features"], cameras=cams, pose=a["pose"],
                      timestamp=float(a["timestamp"]), source=str(a["source"]), labels=a.get("labels"),
                      instances=a.get("instances"), sequence=str(a["sequence"]), index=int(a["index"]),

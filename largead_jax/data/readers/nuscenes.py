@@ -44,7 +44,7 @@ MINI_SPLITS = {"train": ["scene-0061", "scene-0553", "scene-0655", "scene-0757",
                          "scene-1094", "scene-1100"],
                "val": ["scene-0103", "scene-0916"]}
 TABLES = ("sample", "sample_data", "calibrated_sensor", "ego_pose", "sensor", "scene")
-BOX_TABLES = ("sample_annotation", "instance", "category")
+BOX_TABLES = ("sample_annotation", "instance", "category", "attribute")
 # category name -> detection class (the devkit's category_to_detection_name; the 10 names are
 # eval classes 1..10 of CLASS_NAMES); every other category has no detection class
 DETECTION_CLASS = {"movable_object.barrier": 1, "vehicle.bicycle": 2, "vehicle.bus.bendy": 3, "vehicle.bus.rigid": 3,
@@ -225,6 +225,14 @@ class NuScenesSource(ItemSource):
                       sequence=scene, index=k, feature_names=("intensity", "ring"), boxes=boxes)
         return check_frame(frame, path, num_classes=len(CLASS_NAMES))
 
+    def _attribute(self, a, where) -> str:
+        """The annotation's attribute name, "" for none; more than one is refused (the devkit's
+        detection evaluation does the same)."""
+        toks = a.get("attribute_tokens") or []
+        if not isinstance(toks, list) or len(toks) > 1:
+            raise ReaderError(f"{where}: annotation {a['token']} has attribute_tokens {toks!r} (at most one)")
+        return self._get("attribute", toks[0], f"attribute of annotation {a['token']}")["name"] if toks else ""
+
     def _boxes(self, sample_tok, lidar_global) -> Boxes:
         """The sample's annotations of the 10 detection classes with LiDAR points, in the LiDAR
         frame: global -> ego -> LiDAR is the inverse of the LiDAR frame's pose (lidar -> ego ->
@@ -245,7 +253,8 @@ class NuScenesSource(ItemSource):
                                   "finite values > 0)")
             T = to_lidar @ self._transform("sample_annotation", a)
             v = to_lidar[:3, :3] @ self._velocity(a)
-            rows.append((T[:3, 3], size, np.arctan2(T[1, 0], T[0, 0]), v[:2], cls, self.instance_id[inst["token"]]))
+            rows.append((T[:3, 3], size, np.arctan2(T[1, 0], T[0, 0]), v[:2], cls, self.instance_id[inst["token"]],
+                         self._attribute(a, where)))
         if not rows:
             return Boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
         return Boxes(*(np.array(x) for x in zip(*rows)))

@@ -25,6 +25,24 @@ ROAD, SIDEWALK, TERRAIN, BUILDING, VEGETATION, POLE, SIGN, CAR, TRUCK, PEDESTRIA
 THING_CLASSES = (CAR, TRUCK, PEDESTRIAN, CYCLIST)
 VEHICLE_CLASSES = (CAR, TRUCK, CYCLIST)
 
+# nuScenes attribute of an embedded object from its speed (a simulated annotation, as the
+# scenes have no stopped-in-traffic or parked distinction): vehicles moving above 0.2 m/s
+# (the devkit's and OpenPCDet's threshold) else parked; pedestrians moving or standing;
+# cyclists always carry their rider.
+MOVING_SPEED = 0.2
+
+
+def simulated_attribute(cls: int, speed: float) -> str:
+    moving = speed > MOVING_SPEED
+    if cls in (CAR, TRUCK):
+        return "vehicle.moving" if moving else "vehicle.parked"
+    if cls == PEDESTRIAN:
+        return "pedestrian.moving" if moving else "pedestrian.standing"
+    if cls == CYCLIST:
+        return "cycle.with_rider"
+    return ""
+
+
 # LiDAR reflectivity per class, before incidence and noise (retro-reflective signs, bright
 # markings, dark asphalt: the contrasts real intensity channels show).
 REFLECTIVITY = np.array([0.0, 0.12, 0.22, 0.28, 0.35, 0.30, 0.45, 0.95, 0.50, 0.55, 0.25, 0.30], np.float32)

@@ -258,8 +258,9 @@ def instance_boxes(prims: Primitives, pose: np.ndarray, instances: np.ndarray):
         v = prims.velocity[sel[0], :2]
         vl = np.array([[np.cos(pose_yaw), np.sin(pose_yaw)], [-np.sin(pose_yaw), np.cos(pose_yaw)]]) @ v
         yaw = (ref - pose_yaw + np.pi) % (2 * np.pi) - np.pi
-        rows.append((centre, (hi - lo)[[1, 0, 2]], yaw, vl, prims.cls[sel[0]], i))
+        attr = C.simulated_attribute(int(prims.cls[sel[0]]), float(np.hypot(*v)))
+        rows.append((centre, (hi - lo)[[1, 0, 2]], yaw, vl, prims.cls[sel[0]], i, attr))
     if not rows:
         return Boxes(np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
-    centre, size, yaw, vel, cls, inst = (np.array(x) for x in zip(*rows))
-    return Boxes(centre, size, yaw, vel, cls, inst)
+    centre, size, yaw, vel, cls, inst, attr = (np.array(x) for x in zip(*rows))
+    return Boxes(centre, size, yaw, vel, cls, inst, attr)
