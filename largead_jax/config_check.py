@@ -76,6 +76,7 @@ _CHOICES = {
     "robustness.baseline": ("random_init", "minkunet18_nuscenes_c"), "pretrain.superpixel_kind": SUPERPIXEL_KINDS,
     "loss.cdp.class_kind": ("seem",),  # the kind whose masks carry classes
     "model.compute_dtype": ("float32", "bfloat16"),
+    "model.matmul_precision": ("default", "high", "highest"),
 }
 
 

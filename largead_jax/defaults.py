@@ -108,7 +108,12 @@ def base_config() -> mlc.ConfigDict:
                                   probe_buckets=(8192, 16384, 32768, 65536, 131072),
                                   # "bfloat16": bf16 products, fp32 accumulation and batch norm, in
                                   # the accelerator convs (sparse/table.py); the CPU kernels are fp32
-                                  compute_dtype="float32"))
+                                  compute_dtype="float32",
+                                  # precision of every float32 matmul and conv the job traces (JAX's
+                                  # default on NVIDIA GPUs is TF32, a 10-bit mantissa): "highest" is
+                                  # true fp32 (the CPU computes that either way), "high" 3-pass bf16,
+                                  # "default" the platform's fastest
+                                  matmul_precision="highest"))
     c.teacher = mlc.ConfigDict(dict(name="efficientnet_lite0", weights="default", endpoint="stage5"))
     c.pretrain = mlc.ConfigDict(dict(
         steps=200, batch_size=2, lr=1e-3, weight_decay=1e-4, warmup_frac=0.1, clip_norm=1.0,

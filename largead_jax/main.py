@@ -24,6 +24,8 @@ import json
 import os
 from pathlib import Path
 
+import jax
+
 from .common.lock import hold, hold_data
 from .config_check import check_capacities, validate
 from .data.sources import class_info
@@ -36,7 +38,8 @@ from .train.distributed import maybe_initialize_distributed
 def run(config, workdir, shard: tuple[int, int] = (0, 1)) -> dict:
     validate(config)  # before any work: every problem named at once
     dc = config.distributed
-    with hold(workdir, f".process{dc.process_id}" if dc.enabled and dc.num_processes > 1 else ""):
+    with hold(workdir, f".process{dc.process_id}" if dc.enabled and dc.num_processes > 1 else ""), \
+            jax.default_matmul_precision(str(config.model.matmul_precision)):  # read when a step is traced
         return _run(config, Path(workdir), shard)
 
 

@@ -271,3 +271,23 @@ def test_native_and_table_gradients_agree_in_float32_through_minkunet34(monkeypa
     table = _network_grads("minkunet34", "table", jnp.float32, monkeypatch)
     ref = _network_grads("minkunet34", "native", jnp.float32, monkeypatch)
     assert _worst(table, ref) < 1e-3
+
+
+def test_matmul_precision_of_the_config_reaches_the_gpu_program(tmp_path):
+    # JAX's GPU default multiplies float32 in TF32; model.matmul_precision="highest" (the default)
+    # must show in the lowered cuda program's dots, "default" must leave them at the default
+    from largead_jax.defaults import base_config
+
+    c = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    c = np.c_[np.zeros(len(c), int), c]
+    m = _sub_map(c)
+    x, W = jnp.ones((len(c), 8)), jnp.ones((27, 8, 16))
+
+    def lowered(precision):
+        with jax.default_matmul_precision(precision):
+            f = jax.jit(jax.grad(lambda x, W: conv(x, W, m, len(c), impl="table").sum(), argnums=(0, 1)))
+            return f.trace(x, W).lower(lowering_platforms=("cuda",)).as_text()
+
+    assert base_config().model.matmul_precision == "highest"
+    high, default = lowered("highest"), lowered("default")
+    assert high.count("HIGHEST") >= 3 and "HIGHEST" not in default     # forward, dx and dW
