@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+from .common.errors import ExpectedError
 from .data.sources import KITTI_FORMAT
 from .data.synthetic.profiles import PROFILES
 from .models.backbones import ARCHS
@@ -15,7 +16,7 @@ from .train.objective import TERMS
 JOBS = ("prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic", "detection")
 
 
-class ConfigError(ValueError):
+class ConfigError(ExpectedError, ValueError):
     """The config asks for something this code cannot do; the message lists every problem."""
 
 

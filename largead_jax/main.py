@@ -26,6 +26,7 @@ from pathlib import Path
 
 import jax
 
+from .common.errors import ExpectedError
 from .common.lock import hold, hold_data
 from .config_check import check_capacities, validate
 from .data.sources import class_info
@@ -255,10 +256,6 @@ def main():
     cli_run(job, extra)
 
 
-EXPECTED = ("ConfigError", "CacheError", "ReaderError", "VFMFileError", "CapacityError", "CheckpointError",
-            "WorkdirBusy", "NonFiniteLoss", "NativeBuildError", "MetricsFileError")
-
-
 @contextlib.contextmanager
 def reported_errors():
     """Expected failures (bad config, bad data, a busy workdir, a full disk) end the job with
@@ -267,7 +264,7 @@ def reported_errors():
     try:
         yield
     except BaseException as e:
-        expected = type(e).__name__ in EXPECTED or (isinstance(e, OSError) and e.filename is not None)
+        expected = isinstance(e, ExpectedError) or (isinstance(e, OSError) and e.filename is not None)
         if not expected or os.environ.get("LARGEAD_TRACEBACK") == "1":
             raise
         import sys

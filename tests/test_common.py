@@ -63,3 +63,33 @@ def test_median_ms_times_only_the_calls_after_warm_up(monkeypatch):
     assert len(calls) == 5
     with pytest.raises(ValueError, match="reps"):
         timing.median_ms(lambda: None, reps=0)
+
+
+def test_every_expected_failure_is_one_error_line(capsys):
+    # one hierarchy: the command prints any ExpectedError (and an OSError naming its file) as one
+    # line and exits 1; anything else keeps its traceback. The two checkpoint errors are two names
+    from largead_jax.common.errors import ExpectedError
+    from largead_jax.common.lock import WorkdirBusy
+    from largead_jax.config_check import ConfigError
+    from largead_jax.main import reported_errors
+    from largead_jax.models.torch_checkpoint import TorchCheckpointError
+    from largead_jax.prepared.cache import CacheError
+    from largead_jax.prepared.source_check import SourceError
+    from largead_jax.sparse.kernel_map import CapacityError
+    from largead_jax.sparse.native import NativeBuildError
+    from largead_jax.superpixels.vfm_files import VFMFileError
+    from largead_jax.train.checkpoint import CheckpointError
+    from largead_jax.train.loop import NonFiniteLoss
+    from largead_jax.train.metric_log import MetricsFileError
+
+    kinds = (ConfigError, CacheError, SourceError, VFMFileError, CapacityError, CheckpointError, TorchCheckpointError,
+             WorkdirBusy, NonFiniteLoss, NativeBuildError, MetricsFileError)
+    assert CheckpointError is not TorchCheckpointError
+    for k in kinds:
+        assert issubclass(k, ExpectedError)
+        with pytest.raises(SystemExit) as e, reported_errors():
+            raise k("the file at fault and the way out")
+        assert e.value.code == 1
+        assert capsys.readouterr().err == f"error: {k.__name__}: the file at fault and the way out\n"
+    with pytest.raises(KeyError), reported_errors():     # a bug is not an expected failure
+        raise KeyError("x")

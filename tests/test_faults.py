@@ -456,7 +456,7 @@ def _legacy(parts: dict) -> bytes:
 @pytest.mark.parametrize("prefer_torch", [False, True])
 @pytest.mark.parametrize("position", ["magic", "protocol", "sys_info", "state", "keys", "zip"])
 def test_loading_a_checkpoint_runs_no_code(tmp_path, position, prefer_torch):
-    from largead_jax.models.torch_checkpoint import CheckpointError, load_state_dict
+    from largead_jax.models.torch_checkpoint import TorchCheckpointError, load_state_dict
 
     marker = tmp_path / "ran"
     path = tmp_path / "weights.pth"
@@ -468,7 +468,7 @@ def test_loading_a_checkpoint_runs_no_code(tmp_path, position, prefer_torch):
         path.write_bytes(_legacy({position: _Evil(marker)}) + struct.pack("<q", 0))
     if prefer_torch:
         pytest.importorskip("torch")
-    with pytest.raises(CheckpointError, match="weights.pth"):
+    with pytest.raises(TorchCheckpointError, match="weights.pth"):
         load_state_dict(path, prefer_torch=prefer_torch)
     assert not marker.exists()
 
@@ -477,7 +477,7 @@ def test_a_tensor_view_outside_its_storage_is_refused(tmp_path):
     """A legacy file whose storage holds fewer elements than its tensor claims (as_strided would
     read the memory past it)."""
     torch = pytest.importorskip("torch")
-    from largead_jax.models.torch_checkpoint import CheckpointError, load_state_dict
+    from largead_jax.models.torch_checkpoint import TorchCheckpointError, load_state_dict
 
     path = tmp_path / "short.pth"
     torch.save({"w": torch.arange(4, dtype=torch.float32)}, path, _use_new_zipfile_serialization=False)
@@ -485,7 +485,7 @@ def test_a_tensor_view_outside_its_storage_is_refused(tmp_path):
     tail = struct.pack("<q", 4) + np.arange(4, dtype=np.float32).tobytes()
     assert data.endswith(tail)
     path.write_bytes(data[: -len(tail)] + struct.pack("<q", 2) + np.arange(2, dtype=np.float32).tobytes())
-    with pytest.raises(CheckpointError, match="short.pth.*outside its storage"):
+    with pytest.raises(TorchCheckpointError, match="short.pth.*outside its storage"):
         load_state_dict(path, prefer_torch=False)
 
 
@@ -521,8 +521,8 @@ def _tensor_pkl(numel: int, size: tuple, stride: tuple) -> bytes:
 @pytest.mark.parametrize("prefer_torch", [False, True])
 def test_a_pth_that_claims_more_than_it_holds_is_refused_before_allocating(tmp_path, prefer_torch):
     """A stride-0 view of 2**31 elements over one float, a storage claiming 2**34 elements, a
-    deflated bomb, 50,000 nested lists: CheckpointError naming the file, nothing allocated."""
-    from largead_jax.models.torch_checkpoint import CheckpointError, load_state_dict
+    deflated bomb, 50,000 nested lists: TorchCheckpointError naming the file, nothing allocated."""
+    from largead_jax.models.torch_checkpoint import TorchCheckpointError, load_state_dict
 
     if prefer_torch:
         pytest.importorskip("torch")
@@ -537,7 +537,7 @@ def test_a_pth_that_claims_more_than_it_holds_is_refused_before_allocating(tmp_p
     }
     for name, (pkl, entries, compress, what) in cases.items():
         path = _zip_checkpoint(tmp_path / name, pkl, entries, compress)
-        with pytest.raises(CheckpointError, match=f"{name}.*{what}"):
+        with pytest.raises(TorchCheckpointError, match=f"{name}.*{what}"):
             load_state_dict(path, prefer_torch=prefer_torch)
     legacy = tmp_path / "legacy_claims.pth"  # the legacy layout: a u64 count before each storage's bytes
     legacy.write_bytes(_legacy({"keys": []}) + struct.pack("<q", 0))
@@ -546,7 +546,7 @@ def test_a_pth_that_claims_more_than_it_holds_is_refused_before_allocating(tmp_p
     data = legacy.read_bytes()
     tail = struct.pack("<q", 4) + np.arange(4, dtype=np.float32).tobytes()
     legacy.write_bytes(data[: -len(tail)] + struct.pack("<q", 2**34) + tail[8:])
-    with pytest.raises(CheckpointError, match="legacy_claims.pth: storage .* claims 17179869184 elements"):
+    with pytest.raises(TorchCheckpointError, match="legacy_claims.pth: storage .* claims 17179869184 elements"):
         load_state_dict(legacy, prefer_torch=prefer_torch)
 
 

@@ -7,7 +7,7 @@ import pytest
 from skimage import data
 
 from largead_jax.models.efficientnet_lite import EfficientNetLite0, convert_state_dict, default_weights_path
-from largead_jax.models.torch_checkpoint import CheckpointError, load_state_dict
+from largead_jax.models.torch_checkpoint import TorchCheckpointError, load_state_dict
 
 torch = pytest.importorskip("torch")
 
@@ -29,7 +29,7 @@ def test_checkpoint_reader_refuses_arbitrary_pickles(tmp_path):
 
     p = tmp_path / "evil.pt"
     p.write_bytes(pickle.dumps({"x": np.ones(2)}))
-    with pytest.raises(CheckpointError, match="evil.pt"):
+    with pytest.raises(TorchCheckpointError, match="evil.pt"):
         load_state_dict(p, prefer_torch=False)
 
 

@@ -18,10 +18,12 @@ import socket
 import time
 from pathlib import Path
 
+from .errors import ExpectedError
+
 _HELD: dict = {}  # lock file path -> [fd, depth, exclusive]
 
 
-class WorkdirBusy(RuntimeError):
+class WorkdirBusy(ExpectedError, RuntimeError):
     """Another job holds the folder."""
 
 

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..common.errors import ExpectedError
+
 _DTYPES = {
     "FloatStorage": np.float32, "DoubleStorage": np.float64, "HalfStorage": np.float16,
     "LongStorage": np.int64, "IntStorage": np.int32, "ShortStorage": np.int16, "CharStorage": np.int8,
@@ -33,7 +35,7 @@ MAX_RATIO = 50                   # torch.save stores tensors uncompressed; a def
 MAX_DEPTH = 100                  # containers nested deeper are not a state dict
 
 
-class CheckpointError(ValueError):
+class TorchCheckpointError(ExpectedError, ValueError):
     pass
 
 
@@ -46,7 +48,7 @@ class _StorageType:
         elif name in _DTYPES:
             self.dtype = np.dtype(_DTYPES[name])
         else:
-            raise CheckpointError(f"unsupported storage type {name}")
+            raise TorchCheckpointError(f"unsupported storage type {name}")
 
 
 def _rebuild_tensor(storage, offset, size, stride, *unused):
@@ -55,10 +57,10 @@ def _rebuild_tensor(storage, offset, size, stride, *unused):
     if ok and all(n > 0 for n in size):
         ok = offset + sum((n - 1) * st for n, st in zip(size, stride)) < len(storage)
     if not ok:
-        raise CheckpointError(f"tensor view (offset {offset}, size {size}, stride {stride}) outside its storage of "
+        raise TorchCheckpointError(f"tensor view (offset {offset}, size {size}, stride {stride}) outside its storage of "
                               f"{len(storage)} elements")
     if int(np.prod(size, dtype=object)) > len(storage):  # a stride-0 view would materialise far more than the file
-        raise CheckpointError(f"tensor view of size {size} has more elements than its storage of {len(storage)}")
+        raise TorchCheckpointError(f"tensor view of size {size} has more elements than its storage of {len(storage)}")
     if len(size) == 0:
         return storage[offset].copy()
     item = storage.itemsize
@@ -79,7 +81,7 @@ class _Unpickler(pickle.Unpickler):
 
     def find_class(self, module, name):
         if self._load_storage is None:  # a header pickle holds plain values only
-            raise CheckpointError(f"{self._path}: refusing to unpickle {module}.{name} in a checkpoint header")
+            raise TorchCheckpointError(f"{self._path}: refusing to unpickle {module}.{name} in a checkpoint header")
         if module == "collections" and name == "OrderedDict":
             return collections.OrderedDict
         if module == "torch._utils" and name == "_rebuild_tensor_v2":
@@ -88,11 +90,11 @@ class _Unpickler(pickle.Unpickler):
             return _rebuild_parameter
         if module == "torch" and name.endswith("Storage"):
             return _StorageType(name)
-        raise CheckpointError(f"{self._path}: refusing to unpickle {module}.{name} (not a weights-only checkpoint)")
+        raise TorchCheckpointError(f"{self._path}: refusing to unpickle {module}.{name} (not a weights-only checkpoint)")
 
     def persistent_load(self, saved_id):
         if self._load_storage is None or not (isinstance(saved_id, tuple) and saved_id and saved_id[0] == "storage"):
-            raise CheckpointError(f"{self._path}: unexpected persistent id {saved_id!r}")
+            raise TorchCheckpointError(f"{self._path}: unexpected persistent id {saved_id!r}")
         return self._load_storage(*saved_id[1:])
 
 
@@ -101,9 +103,9 @@ def _check_zip(z: zipfile.ZipFile, path: Path) -> None:
     for info in z.infolist():
         limit = MAX_PICKLE_BYTES if info.filename.endswith(".pkl") else MAX_ENTRY_BYTES
         if info.file_size > limit:
-            raise CheckpointError(f"{path}: entry {info.filename} claims {info.file_size} bytes (at most {limit})")
+            raise TorchCheckpointError(f"{path}: entry {info.filename} claims {info.file_size} bytes (at most {limit})")
         if info.file_size > (1 << 20) and info.file_size > MAX_RATIO * max(info.compress_size, 1):
-            raise CheckpointError(f"{path}: entry {info.filename} inflates {info.compress_size} bytes to "
+            raise TorchCheckpointError(f"{path}: entry {info.filename} inflates {info.compress_size} bytes to "
                                   f"{info.file_size} (a zip bomb; torch.save stores tensors uncompressed)")
 
 
@@ -113,7 +115,7 @@ def _load_zip(path: Path) -> dict:
         names = z.namelist()
         pkl = [n for n in names if n.endswith("/data.pkl") or n == "data.pkl"]
         if not pkl:
-            raise CheckpointError(f"{path}: zip checkpoint without data.pkl")
+            raise TorchCheckpointError(f"{path}: zip checkpoint without data.pkl")
         prefix = pkl[0][: -len("data.pkl")]
         cache = {}
 
@@ -123,9 +125,9 @@ def _load_zip(path: Path) -> dict:
                 try:
                     size = z.getinfo(name).file_size
                 except KeyError:
-                    raise CheckpointError(f"{path}: storage {key!r} is not in the archive") from None
+                    raise TorchCheckpointError(f"{path}: storage {key!r} is not in the archive") from None
                 if not isinstance(numel, int) or size != numel * stype.dtype.itemsize:
-                    raise CheckpointError(f"{path}: storage {key} claims {numel} elements; its entry holds {size} bytes")
+                    raise TorchCheckpointError(f"{path}: storage {key} claims {numel} elements; its entry holds {size} bytes")
                 cache[key] = np.frombuffer(z.read(name), dtype=stype.dtype)
             return cache[key]
 
@@ -133,8 +135,8 @@ def _load_zip(path: Path) -> dict:
             raw = _Unpickler(io.BytesIO(z.read(pkl[0])), load_storage, path).load()
             _check_depth(raw, path)
             return raw
-        except CheckpointError as e:
-            raise e if str(path) in str(e) else CheckpointError(f"{path}: {e}") from None
+        except TorchCheckpointError as e:
+            raise e if str(path) in str(e) else TorchCheckpointError(f"{path}: {e}") from None
 
 
 def _plain(f, path):
@@ -146,7 +148,7 @@ def _load_legacy(path: Path) -> dict:
     size = path.stat().st_size
     with open(path, "rb") as f:
         if _plain(f, path) != _LEGACY_MAGIC:
-            raise CheckpointError(f"{path}: not a PyTorch checkpoint (bad magic number)")
+            raise TorchCheckpointError(f"{path}: not a PyTorch checkpoint (bad magic number)")
         _plain(f, path)  # protocol version
         _plain(f, path)  # system info
         storages = {}  # key -> (dtype, numel, views)
@@ -160,26 +162,26 @@ def _load_legacy(path: Path) -> dict:
         result = _Unpickler(f, load_storage, path).load()
         keys = _plain(f, path)
         if not isinstance(keys, list) or not all(isinstance(k, str) for k in keys):
-            raise CheckpointError(f"{path}: malformed storage key list")
+            raise TorchCheckpointError(f"{path}: malformed storage key list")
         for key in keys:
             (n,) = struct.unpack("<q", f.read(8))
             if key not in storages:
-                raise CheckpointError(f"{path}: storage {key!r} listed but never used by the state dict")
+                raise TorchCheckpointError(f"{path}: storage {key!r} listed but never used by the state dict")
             h = storages[key]
             left = size - f.tell()
             if not 0 <= n * h["dtype"].itemsize <= left:
-                raise CheckpointError(f"{path}: storage {key} claims {n} elements; the file has {left} bytes left")
+                raise TorchCheckpointError(f"{path}: storage {key} claims {n} elements; the file has {left} bytes left")
             raw = f.read(n * h["dtype"].itemsize)
             if len(raw) != n * h["dtype"].itemsize:
-                raise CheckpointError(f"{path}: truncated (storage {key} has {len(raw)} of {n * h['dtype'].itemsize} bytes)")
+                raise TorchCheckpointError(f"{path}: truncated (storage {key} has {len(raw)} of {n * h['dtype'].itemsize} bytes)")
             h["array"] = np.frombuffer(raw, dtype=h["dtype"])
     missing = [k for k, h in storages.items() if h["array"] is None]
     if missing:
-        raise CheckpointError(f"{path}: storages {missing[:5]} used by the state dict are not in the file")
+        raise TorchCheckpointError(f"{path}: storages {missing[:5]} used by the state dict are not in the file")
     try:
         return _resolve(result)
-    except CheckpointError as e:
-        raise CheckpointError(f"{path}: {e}") from None
+    except TorchCheckpointError as e:
+        raise TorchCheckpointError(f"{path}: {e}") from None
 
 
 class _LazyStorage:
@@ -202,7 +204,7 @@ def _rebuild_any(storage, offset, size, stride, *rest):
 
 def _resolve(obj, depth: int = 0):
     if depth > MAX_DEPTH:
-        raise CheckpointError(f"containers nested deeper than {MAX_DEPTH} (not a state dict)")
+        raise TorchCheckpointError(f"containers nested deeper than {MAX_DEPTH} (not a state dict)")
     if isinstance(obj, _Deferred):
         return _rebuild_tensor(obj.storage.holder["array"], obj.offset, obj.size, obj.stride)
     if isinstance(obj, dict):
@@ -228,11 +230,11 @@ def load_state_dict(path, prefer_torch: bool = True) -> dict:
                 _check_zip(z, path)
         torch = _torch() if prefer_torch and is_zip else None
         raw = _torch_load(torch, path) if torch is not None else _load_zip(path) if is_zip else _load_legacy(path)
-    except CheckpointError:
+    except TorchCheckpointError:
         raise
     except (pickle.UnpicklingError, EOFError, struct.error, zipfile.BadZipFile, ValueError, TypeError,
             AttributeError, IndexError, KeyError, RecursionError, MemoryError) as e:
-        raise CheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {str(e)[:300]})") from None
+        raise TorchCheckpointError(f"{path}: unreadable checkpoint ({type(e).__name__}: {str(e)[:300]})") from None
     return {k: np.asarray(v) for k, v in dict(_unwrap(raw, path)).items() if hasattr(v, "shape") or np.isscalar(v)}
 
 
@@ -242,7 +244,7 @@ def _check_depth(obj, path) -> None:
     while todo:
         o, d = todo.pop()
         if d > MAX_DEPTH:
-            raise CheckpointError(f"{path}: containers nested deeper than {MAX_DEPTH} (not a state dict)")
+            raise TorchCheckpointError(f"{path}: containers nested deeper than {MAX_DEPTH} (not a state dict)")
         if isinstance(o, dict):
             todo += [(v, d + 1) for v in o.values()]
         elif isinstance(o, (list, tuple)):
@@ -261,7 +263,7 @@ def _torch_load(torch, path: Path) -> dict:
     try:
         raw = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch raises UnpicklingError, RuntimeError, EOFError... for bad files
-        raise CheckpointError(f"{path}: unreadable or unsafe checkpoint ({type(e).__name__}: "
+        raise TorchCheckpointError(f"{path}: unreadable or unsafe checkpoint ({type(e).__name__}: "
                               f"{str(e).splitlines()[0][:300] if str(e) else ''})") from None
     _check_depth(raw, path)
     out = {}
@@ -269,7 +271,7 @@ def _torch_load(torch, path: Path) -> dict:
         if isinstance(v, torch.Tensor):
             v = v.detach()  # an nn.Parameter requires grad, and numpy() refuses those
             if v.numel() * v.element_size() > v.untyped_storage().nbytes():
-                raise CheckpointError(f"{path}: tensor {k} of size {tuple(v.shape)} has more elements than its "
+                raise TorchCheckpointError(f"{path}: tensor {k} of size {tuple(v.shape)} has more elements than its "
                                       "storage (a stride-0 view)")
             v = (v.float() if v.dtype == torch.bfloat16 else v).numpy()
         out[k] = v
@@ -282,4 +284,4 @@ def _unwrap(raw, path=""):
             if key in raw and isinstance(raw[key], dict):
                 return raw[key]
         return raw
-    raise CheckpointError(f"{path}: checkpoint does not hold a state dict")
+    raise TorchCheckpointError(f"{path}: checkpoint does not hold a state dict")

@@ -24,6 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..common.errors import ExpectedError
 from ..common.files import atomic_write_bytes, load_json as _load_json
 from ..data.frame import Boxes, Camera, Frame
 from ..data.sources import source_dirname
@@ -34,7 +35,7 @@ BOX_FIELDS = ("center", "size", "yaw", "velocity", "cls", "instance", "attribute
 __all__ = ["CacheError", "PreparedSource", "atomic_write_bytes", "source_dir", "read_frame"]
 
 
-class CacheError(RuntimeError):
+class CacheError(ExpectedError, RuntimeError):
     """A cache file is missing, truncated or corrupted."""
 
 

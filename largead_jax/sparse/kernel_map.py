@@ -20,6 +20,7 @@ import itertools
 
 import numpy as np
 
+from ..common.errors import ExpectedError
 from .voxelize import pack
 
 OFFSETS_3 = np.array(list(itertools.product((-1, 0, 1), repeat=3)), np.int64)   # 27, centre = 13
@@ -44,7 +45,7 @@ class KernelMap:
         return KernelMap(self.out_idx, self.in_idx, self.offset, self.pairs, self.table_t, self.table)
 
 
-class CapacityError(ValueError):
+class CapacityError(ExpectedError, ValueError):
     """A batch needs more voxels / pairs / blocks than the capacity it was given."""
 
 

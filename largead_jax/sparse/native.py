@@ -26,6 +26,8 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
+from ..common.errors import ExpectedError
+
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("native") / "gather_gemm_scatter.cc"
@@ -34,7 +36,7 @@ _TARGETS = {"largead_gather_gemm_scatter": "LargeadGatherGemmScatter", "largead_
 MODES = ("auto", "native", "xla", "table", "pallas")
 
 
-class NativeBuildError(RuntimeError):
+class NativeBuildError(ExpectedError, RuntimeError):
     """The native kernels could not be compiled or loaded."""
 
 

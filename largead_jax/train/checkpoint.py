@@ -19,6 +19,7 @@ from pathlib import Path
 import jax
 import orbax.checkpoint as ocp
 
+from ..common.errors import ExpectedError
 from ..common.fingerprint import differences, fingerprint
 from .metric_log import read_metrics
 
@@ -26,7 +27,7 @@ logging.getLogger("absl").setLevel(logging.WARNING)  # orbax narrates every file
 log = logging.getLogger(__name__)
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(ExpectedError, RuntimeError):
     """No usable checkpoint, or one made by another config."""
 
 

@@ -16,6 +16,7 @@ import math
 
 import jax
 
+from ..common.errors import ExpectedError
 from ..common.fingerprint import fingerprint, flatten
 from ..common.lock import hold, hold_data
 from ..common.progress import progress as progress_bar
@@ -38,7 +39,7 @@ _NOT_STATE = ("job", "downstream", "finetune", "robustness", "probe", "distribut
               "model.probe_buckets")
 
 
-class NonFiniteLoss(FloatingPointError):
+class NonFiniteLoss(ExpectedError, FloatingPointError):
     """A step produced a NaN or infinite loss; nothing of it was saved."""
 
 

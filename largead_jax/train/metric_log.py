@@ -9,6 +9,8 @@ import logging
 import numbers
 from pathlib import Path
 
+from ..common.errors import ExpectedError
+
 log = logging.getLogger(__name__)
 
 
@@ -56,7 +58,7 @@ class MetricLog:
         self.close()
 
 
-class MetricsFileError(ValueError):
+class MetricsFileError(ExpectedError, ValueError):
     """A metrics.jsonl line other than the last does not parse: damage, not a cut write."""
 
 

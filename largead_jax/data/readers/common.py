@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ...common.errors import ExpectedError
 from ...common.files import MAX_FILE_BYTES, checked_file
 from ..frame import item_name
 
@@ -23,7 +24,7 @@ MAX_IMAGE_PIXELS = 50_000_000
 MAX_TEXT_BYTES = 256 << 20  # a calibration, pose or timestamp list: text tables of one sequence
 
 
-class ReaderError(ValueError):
+class ReaderError(ExpectedError, ValueError):
     """A dataset file is missing, truncated, inconsistent or undecodable."""
 
 
