@@ -6,3 +6,8 @@ ExpectedError as one `error:` line (main.reported_errors) instead of a traceback
 
 class ExpectedError(Exception):
     """A failure whose message names the file or key at fault and the way out."""
+
+
+class NonFiniteLoss(ExpectedError, FloatingPointError):
+    """A training step's loss is NaN or infinite (pretraining and fine-tuning alike); nothing of
+    that step is saved."""

@@ -20,6 +20,7 @@ import numpy as np
 import optax
 
 from .. import losses
+from ..common.errors import NonFiniteLoss
 from ..common.fingerprint import fingerprint, flatten
 from ..common.progress import progress as progress_bar
 from ..models.panoptic_net import PanopticNet
@@ -197,7 +198,7 @@ def train_downstream(config, model, optimizer, step_fn, loader, backbone, workdi
                 if s + 1 < end:  # the next batch is built on the host while this step runs (async dispatch)
                     batch = loader.batch(s + 1)
                 if not np.isfinite(float(loss)):
-                    raise FloatingPointError(f"fine-tuning ({name}) step {s + 1}: loss {float(loss)}; stopped, nothing "
+                    raise NonFiniteLoss(f"fine-tuning ({name}) step {s + 1}: loss {float(loss)}; stopped, nothing "
                                              "of this step was saved (lower finetune.lr)")
                 if (s + 1) % int(fc.log_every) == 0 or s + 1 == end:
                     mlog.write({"step": s + 1, "loss": float(loss)})

@@ -16,7 +16,7 @@ import math
 
 import jax
 
-from ..common.errors import ExpectedError
+from ..common.errors import NonFiniteLoss  # noqa: F401 - raised here, imported from here by callers
 from ..common.fingerprint import fingerprint, flatten
 from ..common.lock import hold, hold_data
 from ..common.progress import progress as progress_bar
@@ -37,10 +37,6 @@ _NOT_STATE = ("job", "downstream", "finetune", "robustness", "probe", "distribut
               "data.dataset_dir", "pretrain.log_every", "pretrain.checkpoint_every", "pretrain.keep_checkpoints",
               "pretrain.prefetch", "pretrain.num_devices", "pretrain.loader_workers", "pretrain.term_grad_norms",
               "model.probe_buckets")
-
-
-class NonFiniteLoss(ExpectedError, FloatingPointError):
-    """A step produced a NaN or infinite loss; nothing of it was saved."""
 
 
 def state_config(config) -> dict:
