@@ -59,6 +59,7 @@ _FLOAT_RANGE = {  # float fields: (low, high, low inclusive)
     "panoptic.offset_weight": (0, math.inf, True), "panoptic.cluster_cell": (0, math.inf, False),
     "detection.gaussian_overlap": (0, 1, False), "detection.loc_weight": (0, math.inf, True),
     "detection.score_threshold": (0, 1, True), "detection.nms_iou": (0, 1, True),
+    "detection.augment.rotation": (0, math.pi, True), "detection.augment.translate_std": (0, 100, True),
     **{f"loss.{t}.weight": (0, math.inf, True) for t in TERMS},
     "data.slic.compactness": (0, math.inf, False), "data.slic.sigma": (0, math.inf, True),
     "data.temporal.distance": (0, math.inf, False), "data.temporal.voxel": (0, math.inf, False),
@@ -68,7 +69,7 @@ MAX_IMAGE_SIDE = 8192  # pixels: beyond every automotive camera (Waymo's 1920, n
 # tuple fields, each checked as a whole below
 _TUPLES = ("pretrain.image_hw", "model.voxel_size", "model.buckets", "model.probe_buckets", "model.point_range",
            "detection.code_weights", "detection.fractions", "detection.neck", "panoptic.fractions",
-           "pretrain.augment.scale", "finetune.augment.scale")
+           "pretrain.augment.scale", "finetune.augment.scale", "detection.augment.scale")
 _CHOICES = {
     "model.arch": ARCHS, "model.grid": ("cylindrical", "cartesian"), "teacher.name": TEACHERS,
     "pretrain.id_mode": ("per_image", "per_class"), "pretrain.mixing": ("mixed", "per_batch", "fixed"),
@@ -136,7 +137,7 @@ def problems(config) -> list[str]:
         v = tuple(_get(config, key))
         if not v or not all(_number(x, True) and 1 <= x <= COUNT_MAX for x in v):
             out.append(f"{key}: {v} must be integers in [1, {COUNT_MAX}]")
-    for key in ("pretrain.augment.scale", "finetune.augment.scale"):
+    for key in ("pretrain.augment.scale", "finetune.augment.scale", "detection.augment.scale"):
         v = tuple(_get(config, key))
         if len(v) != 2 or not all(_number(x, False) for x in v) or not 0 < v[0] <= v[1] <= 10:
             out.append(f"{key}: {v} must be (low, high) with 0 < low <= high <= 10")

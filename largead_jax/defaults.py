@@ -79,7 +79,11 @@ def base_config() -> mlc.ConfigDict:
         # decoding as OpenPCDet's nuScenes CenterPoint: the top max_boxes peaks per head above
         # score_threshold, rotated BEV NMS (IoU > nms_iou suppresses; nms_iou=0 turns it off)
         # over at most nms_pre_max of them keeping nms_post_max; then the devkit's 500 per scan
-        max_boxes=500, score_threshold=0.1, nms_iou=0.2, nms_pre_max=1000, nms_post_max=83))
+        max_boxes=500, score_threshold=0.1, nms_iou=0.2, nms_pre_max=1000, nms_post_max=83,
+        # training scans, as OpenPCDet's cbgs_voxel0075_res3d_centerpoint: flips of x and y,
+        # rotation within +-pi/4 (radians), scaling, translation noise (m, per axis)
+        augment=mlc.ConfigDict(dict(flip_x=True, flip_y=True, rotation=0.7853981633974483, scale=(0.9, 1.1),
+                                    translate_std=0.5))))
     # corrupted benchmark: Robo3D's seed; CE baseline "random_init" (embedded data) or
     # "minkunet18_nuscenes_c" (the published row, for real nuScenes); max_frames 0 = every val scan
     c.robustness = mlc.ConfigDict(dict(seed=1205, baseline="random_init", max_frames=0))

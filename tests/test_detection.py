@@ -109,7 +109,7 @@ def test_scene_augmentation_keeps_points_in_their_boxes():
     import ml_collections as mlc
 
     f = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=1, seed=4, cameras=False)[0]
-    aug = mlc.ConfigDict(dict(rotate=True, flip=True, scale=(0.9, 1.1)))
+    aug = mlc.ConfigDict(dict(flip_x=True, flip_y=True, rotation=np.pi, scale=(0.9, 1.1), translate_std=0.5))
 
     def margin(points, boxes):
         """(boxes, points) how far outside each box each point lies (negative: inside), in box units."""
@@ -124,13 +124,17 @@ def test_scene_augmentation_keeps_points_in_their_boxes():
 
     before = margin(f.points, f.boxes)
     assert (before <= 1e-4).sum() > 500          # the LiDAR hits the objects' surfaces
-    for seed in range(4):
+    signs = set()
+    for seed in range(8):       # both flips, each alone and none among the draws
         rng = np.random.default_rng(seed)
         p, b = D.augment_scene(f.points, f.boxes, rng, aug)
+        x0, x1 = f.points - f.points.mean(0), p - p.mean(0)
+        signs.add(int(np.sign(np.linalg.det(np.linalg.lstsq(x0, x1, rcond=None)[0]))))   # reflected or not
         np.testing.assert_allclose(margin(p, b), before, atol=1e-4)
         scale = (b.size / f.boxes.size)[:, 0]
         np.testing.assert_allclose(np.linalg.norm(b.velocity, axis=1), scale * np.linalg.norm(f.boxes.velocity, axis=1),
                                    rtol=1e-6, atol=1e-9)
+    assert signs == {-1, 1}
 
 
 def test_scored_boxes_stay_within_the_devkits_class_ranges():

@@ -151,6 +151,12 @@ def test_detection_scores_by_hand():
     ori = detection_scores([_det(name="barrier", yaw=0.1)], [_det(name="barrier", yaw=0.1 + np.pi, score=0.5)],
                            ["barrier"])
     assert abs(ori["mAOE"]) < 1e-9 and np.isnan(ori["tp_errors"]["barrier"]["vel_err"])
+    # a car back to front: the devkit's error is pi; the period-pi diagnostic calls it 0, and NDS
+    # ignores the diagnostic
+    flip = detection_scores(gt, [_det(yaw=gt[0]["yaw"] + np.pi + 0.2, score=0.9)], ["car"])
+    same = detection_scores(gt, [_det(yaw=gt[0]["yaw"] + 0.2, score=0.9)], ["car"])
+    np.testing.assert_allclose([flip["mAOE"], flip["mAOE_pi"], same["mAOE_pi"]], [np.pi - 0.2, 0.2, 0.2], atol=1e-9)
+    assert flip["NDS"] < same["NDS"]
     v = detection_scores(gt, [_det(velocity=(4.0, 4.0), attribute="vehicle.parked", score=0.9)], ["car"])
     np.testing.assert_allclose([v["mAVE"], v["mAAE"]], [5.0, 1.0])
     # no predictions at all: every AP 0, every error 1, NDS 0

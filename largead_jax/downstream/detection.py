@@ -8,9 +8,9 @@ each of detection.fractions of the train scans, scored by the nuScenes devkit's 
 
 Detected classes: the source's thing classes (the embedded scenes' car, truck, pedestrian,
 bicycle; nuScenes' 10 detection classes), in the class groups of detection.groups (CenterPoint's
-six groups on nuScenes: one head per group). Training scans are augmented as a whole (rotation
-about z, flip of y, scaling; the boxes and their velocities with them) and not cropped, so that
-no box is cut. Predictions: the top detection.max_boxes peaks per group above
+six groups on nuScenes: one head per group). Training scans are augmented as a whole
+(detection.augment: OpenPCDet's flips of x and y, rotation, scaling and translation; the boxes
+and their velocities with them) and not cropped, so that no box is cut. Predictions: the top detection.max_boxes peaks per group above
 detection.score_threshold, rotated BEV NMS per group (box_nms.py), at most 500 per scan.
 """
 from __future__ import annotations
@@ -58,20 +58,24 @@ def class_groups(names: tuple, classes: tuple, groups) -> tuple:
 
 
 def augment_scene(points, boxes: Boxes, rng, aug):
-    """Points and boxes under one random rotation about z, flip of y and scaling."""
-    a = rng.uniform(0, 2 * np.pi) if aug.rotate else 0.0
-    flip = bool(aug.flip) and rng.random() < 0.5
-    s = rng.uniform(*aug.scale) if aug.scale else 1.0
-    c, si = np.cos(a), np.sin(a)
-    M = np.array([[c, -si, 0], [si, c, 0], [0, 0, 1]])
-    if flip:
+    """Points and boxes under OpenPCDet's nuScenes world augmentation (detection.augment): a
+    flip of x and of y (each with probability 1/2), a rotation about z within +-rotation, a
+    scaling within `scale` and a translation of N(0, translate_std) per axis. Box headings
+    follow their heading vectors, velocities the linear part (scaled, as OpenPCDet scales them)."""
+    M = np.eye(3)
+    if aug.flip_x and rng.random() < 0.5:
+        M = np.diag([-1.0, 1.0, 1.0]) @ M
+    if aug.flip_y and rng.random() < 0.5:
         M = np.diag([1.0, -1.0, 1.0]) @ M
-    M = s * M
-    yaw = boxes.yaw + a
-    yaw = -yaw if flip else yaw
-    b = Boxes(boxes.center @ M.T, boxes.size * s, yaw, boxes.velocity @ M[:2, :2].T, boxes.cls, boxes.instance,
-              boxes.attribute)
-    return (points.astype(np.float64) @ M.T).astype(np.float32), b
+    a = rng.uniform(-aug.rotation, aug.rotation) if aug.rotation else 0.0
+    c, si = np.cos(a), np.sin(a)
+    M = float(rng.uniform(*aug.scale)) * (np.array([[c, -si, 0], [si, c, 0], [0, 0, 1]]) @ M)
+    t = rng.normal(0.0, aug.translate_std, 3) if aug.translate_std else np.zeros(3)
+    heading = np.stack([np.cos(boxes.yaw), np.sin(boxes.yaw)], 1) @ M[:2, :2].T
+    s = float(np.cbrt(abs(np.linalg.det(M))))
+    b = Boxes(boxes.center @ M.T + t, boxes.size * s, np.arctan2(heading[:, 1], heading[:, 0]),
+              boxes.velocity @ M[:2, :2].T, boxes.cls, boxes.instance, boxes.attribute)
+    return (points.astype(np.float64) @ M.T + t).astype(np.float32), b
 
 
 class DetLoader:
@@ -94,7 +98,7 @@ class DetLoader:
             if fr.boxes is None:
                 raise ValueError(f"{self.src.dir}: frame {fr.item} has no boxes (prepare a source that gives them: the "
                                  "embedded scenes, or nuscenes with options.boxes=True)")
-            p, b = augment_scene(fr.points, fr.boxes, rng, fc.augment)
+            p, b = augment_scene(fr.points, fr.boxes, rng, dc.augment)
             pts.append(p)
             feats.append(normalised_features(fr, self.stats, self.names))
             boxes.append(b)
@@ -293,8 +297,10 @@ def _jsonable(v):
 
 def format_detection(result: dict) -> str:
     lines = [f"3D detection on {result['source']} val ({result['ground_truth_boxes']} boxes)",
-             f"{'model':<22}{'mAP':>7}{'NDS':>7}{'mATE':>7}{'mASE':>7}{'mAOE':>7}{'mAVE':>7}"]
+             f"{'model':<22}{'mAP':>7}{'NDS':>7}{'mATE':>7}{'mASE':>7}{'mAOE':>7}{'mAVE':>7}{'mAAE':>7}"
+             f"{'mAOE_pi':>9}"]
     for m, r in result["models"].items():
         lines.append(f"{m:<22}{100 * r['mAP']:>7.2f}{100 * r['NDS']:>7.2f}"
-                     + "".join(f"{r[k]:>7.3f}" for k in ("mATE", "mASE", "mAOE", "mAVE")))
+                     + "".join(f"{r[k]:>7.3f}" for k in ("mATE", "mASE", "mAOE", "mAVE", "mAAE"))
+                     + f"{r['mAOE_pi']:>9.3f}")
     return "\n".join(lines)

@@ -142,6 +142,9 @@ def panoptic_scores(pred_sem, pred_inst, gt_sem, gt_inst, num_classes: int, igno
 
 # ----------------------------------------------------------------------------------- detection
 _TP_METRICS = ("trans_err", "scale_err", "orient_err", "vel_err", "attr_err")
+# a diagnostic beside the devkit's: the heading error with period pi for every class (a car
+# predicted back to front counts 0), reported as mAOE_pi and not part of NDS
+_CURVES = _TP_METRICS + ("orient_err_pi",)
 _N_RECALL = 101  # recall points the curves are interpolated at
 
 
@@ -184,13 +187,13 @@ def _accumulate(gt_by_sample, preds, name, dist_th):
     101 recall points, each TP error's running mean re-sampled on the confidences."""
     npos = sum(1 for boxes in gt_by_sample.values() for g in boxes if g["name"] == name)
     none = {"precision": np.zeros(_N_RECALL), "confidence": np.zeros(_N_RECALL),
-            **{m: np.ones(_N_RECALL) for m in _TP_METRICS}}
+            **{m: np.ones(_N_RECALL) for m in _CURVES}}
     if npos == 0:
         return none
     mine = [p for p in preds if p["name"] == name]
     order = sorted(range(len(mine)), key=lambda i: (mine[i]["score"], i))[::-1]
     taken, tp, fp, conf = set(), [], [], []
-    errs = {m: [] for m in _TP_METRICS}
+    errs = {m: [] for m in _CURVES}
     errs["conf"] = []
     for i in order:
         p = mine[i]
@@ -211,6 +214,7 @@ def _accumulate(gt_by_sample, preds, name, dist_th):
             errs["scale_err"].append(1 - inter / (np.prod(g["size"]) + np.prod(p["size"]) - inter))
             period = np.pi if name == "barrier" else 2 * np.pi
             errs["orient_err"].append(abs(_angle_diff(g["yaw"], p["yaw"], period)))
+            errs["orient_err_pi"].append(abs(_angle_diff(g["yaw"], p["yaw"], np.pi)))
             errs["attr_err"].append(np.nan if g["attribute"] == "" else 1.0 - float(g["attribute"] == p["attribute"]))
             errs["conf"].append(p["score"])
         else:
@@ -226,7 +230,7 @@ def _accumulate(gt_by_sample, preds, name, dist_th):
     conf = np.interp(grid, rec, np.array(conf), right=0)
     out = {"precision": prec, "confidence": conf}
     mconf = np.array(errs["conf"])
-    for m in _TP_METRICS:
+    for m in _CURVES:
         out[m] = np.interp(conf[::-1], mconf[::-1], _cummean(np.array(errs[m]))[::-1])[::-1]
     return out
 
@@ -272,8 +276,8 @@ def detection_scores(gt, pred, class_names, dist_ths=(0.5, 1.0, 2.0, 4.0), min_r
     for n in names:
         curve = _accumulate(by_sample, P, n, dist_th_tp)
         tp_err[n] = {}
-        for m in _TP_METRICS:
-            undefined = (n == "traffic_cone" and m in ("attr_err", "vel_err", "orient_err")) or \
+        for m in _CURVES:
+            undefined = (n == "traffic_cone" and m in ("attr_err", "vel_err", "orient_err", "orient_err_pi")) or \
                 (n == "barrier" and m in ("attr_err", "vel_err"))
             tp_err[n][m] = float("nan") if undefined else _tp(curve, min_recall, m)
     mean_ap = float(np.mean([np.mean(list(v.values())) for v in ap.values()]))
@@ -283,4 +287,6 @@ def detection_scores(gt, pred, class_names, dist_ths=(0.5, 1.0, 2.0, 4.0), min_r
         means[key] = float(np.nanmean(vals)) if np.isfinite(vals).any() else float("nan")
     scores = [max(0.0, 1.0 - v) if np.isfinite(v) else 0.0 for v in means.values()]
     nds = (5.0 * mean_ap + float(np.sum(scores))) / 10.0
+    pi = np.array([tp_err[n]["orient_err_pi"] for n in names])
+    means["mAOE_pi"] = float(np.nanmean(pi)) if np.isfinite(pi).any() else float("nan")   # diagnostic only
     return {"mAP": mean_ap, "NDS": nds, "AP": ap, "tp_errors": tp_err, **means}
