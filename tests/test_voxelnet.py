@@ -244,3 +244,47 @@ def test_export_fragment_merges_into_openpcdets_centerpoint_config(z_top, voxel,
     assert procs[2] == {**stock[2], "VOXEL_SIZE": list(vs)} and procs[:2] == stock[:2]
     for k in ("BACKBONE_2D", "DENSE_HEAD"):
         assert merged["MODEL"][k] == _stock_centerpoint()["MODEL"][k]
+
+
+def test_openpcdet_weights_come_back_to_the_bit_and_every_job_takes_them(tmp_path):
+    torch = pytest.importorskip("torch")
+    from largead_jax import export
+    from largead_jax.models.voxelnet import VoxelNet
+    from largead_jax.sparse.batch import point_features
+    from largead_jax.train.checkpoint import load_backbone
+
+    pts, feats = _scan()
+    sb = gb.build_grid_batch([pts], RANGE, VOXEL, buckets=(8192, 16384, 32768))
+    v = VoxelNet().init(jax.random.PRNGKey(0), point_features(feats, sb.capacity.points), sb.arrays(), train=False)
+    rng = np.random.default_rng(5)
+    params = jax.tree_util.tree_map(lambda a: np.asarray(a) + rng.normal(0, 0.1, a.shape).astype(np.float32),
+                                    v["params"])
+    stats = _init_random_stats(v["batch_stats"], rng)
+    sd = export.openpcdet_state_dict(params, stats)
+    # sd -> variables -> sd: every tensor equal to the bit
+    p2, s2, kept = export.from_openpcdet(sd, v["params"], v["batch_stats"])
+    assert kept == []
+    again = export.openpcdet_state_dict(p2, s2)
+    assert set(again) == set(sd) and all(np.array_equal(again[k], sd[k]) for k in sd)
+    # the command: a .pth as OpenPCDet saves it (torch tensors under model_state) -> a checkpoint folder
+    torch.save({"model_state": {k: torch.from_numpy(np.array(a)) for k, a in sd.items()}}, tmp_path / "opcd.pth")
+    cfg = tmp_path / "cfg.py"
+    cfg.write_text("from largead_jax.defaults import base_config\n\n\ndef get_config():\n    c = base_config()\n"
+                   f"    c.model.update(arch='voxelnet', point_range={RANGE!r}, voxel_size={VOXEL!r}, "
+                   "in_features=('intensity',), buckets=(8192, 16384, 32768))\n    return c\n")
+    assert export.main(["--from", "openpcdet", str(tmp_path / "opcd.pth"), str(tmp_path / "ck"),
+                        "--config", str(cfg)]) == 0
+    bp, bs, meta = load_backbone(tmp_path / "ck")        # what downstream.checkpoint=DIR reads
+    assert meta["config"]["model.arch"] == "voxelnet" and meta["kept_from_init"] == []
+    back = export.openpcdet_state_dict(bp, bs)
+    assert all(np.array_equal(back[k], sd[k]) for k in sd)
+    # OpenPCDet's own conv_input reads 5 features (x, y, z, intensity, time): kept from init, named
+    sd5 = dict(sd, **{"backbone_3d.conv_input.0.weight": np.zeros((16, 3, 3, 3, 5), np.float32)})
+    torch.save({"model_state": {k: torch.from_numpy(np.array(a)) for k, a in sd5.items()}}, tmp_path / "o5.pth")
+    assert export.main(["--from", "openpcdet", str(tmp_path / "o5.pth"), str(tmp_path / "ck5"), "--config", str(cfg)]) == 0
+    meta5 = load_backbone(tmp_path / "ck5")[2]
+    assert len(meta5["kept_from_init"]) == 1 and meta5["kept_from_init"][0].startswith("conv_input.0 (16, 3, 3, 3, 5)")
+    # refused: a folder that is not empty, a state_dict of something else
+    assert export.main(["--from", "openpcdet", str(tmp_path / "opcd.pth"), str(tmp_path / "ck"), "--config", str(cfg)]) == 1
+    torch.save({"model_state": {"head.weight": torch.zeros(3)}}, tmp_path / "other.pth")
+    assert export.main(["--from", "openpcdet", str(tmp_path / "other.pth"), str(tmp_path / "c2"), "--config", str(cfg)]) == 1

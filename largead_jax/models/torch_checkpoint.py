@@ -216,7 +216,7 @@ def _resolve(obj, depth: int = 0):
 
 def load_state_dict(path, prefer_torch: bool = True) -> dict:
     """{name: np.ndarray} from a PyTorch checkpoint file (a state dict, or a dict holding one
-    under 'state_dict' / 'model'). Every size the file claims is bounded before it is read.
+    under 'state_dict' / 'model' / 'model_state'). Every size the file claims is bounded before it is read.
     A zip checkpoint goes through torch.load(weights_only=True) when torch is installed; a
     legacy one always through this module's reader (torch would allocate a claimed storage
     before reading it)."""
@@ -280,7 +280,7 @@ def _torch_load(torch, path: Path) -> dict:
 
 def _unwrap(raw, path=""):
     if isinstance(raw, dict):
-        for key in ("state_dict", "model"):
+        for key in ("state_dict", "model", "model_state"):   # model_state: OpenPCDet's checkpoints
             if key in raw and isinstance(raw[key], dict):
                 return raw[key]
         return raw
