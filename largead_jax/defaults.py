@@ -86,7 +86,8 @@ def base_config() -> mlc.ConfigDict:
                                     translate_std=0.5))))
     # corrupted benchmark: Robo3D's seed; CE baseline "random_init" (embedded data) or
     # "minkunet18_nuscenes_c" (the published row, for real nuScenes); max_frames 0 = every val scan
-    c.robustness = mlc.ConfigDict(dict(seed=1205, baseline="random_init", max_frames=0))
+    # corrupted_root: Robo3D's SemanticKITTI-C / nuScenes-C folder to score instead of generating
+    c.robustness = mlc.ConfigDict(dict(seed=1205, baseline="random_init", max_frames=0, corrupted_root=""))
     c.data = mlc.ConfigDict()
     c.data.dataset_dir = ""              # default: WORKDIR/data
     c.data.sources = mlc.ConfigDict()    # key -> synthetic_source(...) or dataset_source(...)

@@ -1,5 +1,6 @@
 """Readers of nuScenes, the SemanticKITTI family and Waymo v2: fixtures written in the real
 formats read back as the frames they came from; bad input fails with the file and the problem."""
+import dataclasses
 import json
 import re
 
@@ -483,3 +484,93 @@ def test_vfm_kinds_without_their_mask_folder_fail_at_validation(kitti_root, tmp_
     assert not any("vfm_dir" in p for p in problems(c))
     with pytest.raises(SourceError, match=r"vfm_dir .*no_masks' is not a folder"):
         prepare(c, tmp_path / "w", progress=False)
+
+
+# ------------------------------------------------------------------- Robo3D's corrupted sets
+def _kitti_c(root, frames):
+    """A SemanticKITTI-C tree: every corruption and level holds the frames' scans (raw
+    SemanticKITTI ids, instance 7), each set missing its own number of first points."""
+    from largead_jax.downstream.corruptions import CORRUPTIONS, LEVELS
+
+    drop = {}
+    for ci, c in enumerate(CORRUPTIONS):
+        for li, lv in enumerate(LEVELS):
+            d = root / c / lv
+            (d / "velodyne").mkdir(parents=True)
+            (d / "labels").mkdir()
+            n = drop[c, lv] = 10 * ci + li
+            for k, f in enumerate(frames):
+                np.c_[f.points, f.features[:, :1]][n:].astype("<f4").tofile(d / "velodyne" / f"{k:06d}.bin")
+                raw = np.vectorize(TO_KITTI_RAW.get)(f.labels[n:]).astype(np.uint32) | (7 << 16)
+                raw.astype("<u4").tofile(d / "labels" / f"{k:06d}.label")
+    return drop
+
+
+def test_robo3d_semantickitti_c_is_read_as_written_and_scored_set_by_set(synth, tmp_path):
+    import shutil
+
+    import ml_collections as mlc
+
+    from largead_jax.data.readers.robo3d import corrupted_set
+    from largead_jax.defaults import base_config, dataset_source
+    from largead_jax.downstream.corruptions import CORRUPTIONS
+    from largead_jax.downstream.robustness import corrupted_scores, robo3d_sets
+
+    frames = synth["kitti_like"]
+    drop = _kitti_c(tmp_path / "SemanticKITTI-C", frames)
+    lm = kitti_format.lookup_table(kitti_format.LEARNING_MAP)
+    src = mlc.ConfigDict(dict(name="semantickitti", root=str(tmp_path), options={}))
+    got, want, n = corrupted_set(tmp_path / "SemanticKITTI-C", "snow", "heavy", src)[1], frames[1], drop["snow", "heavy"]
+    np.testing.assert_array_equal(got.points, want.points[n:])
+    np.testing.assert_array_equal(got.features, want.features[n:, :1])
+    np.testing.assert_array_equal(got.labels, lm[np.vectorize(TO_KITTI_RAW.get)(want.labels[n:])])
+    # the job's view: all 24 sets opened first, each scored on its own scans
+    c = base_config()
+    c.data.sources = mlc.ConfigDict(dict(k=dataset_source("semantickitti", str(tmp_path), sequences=[8])))
+    c.robustness.corrupted_root = str(tmp_path / "SemanticKITTI-C")
+    sets = robo3d_sets(c, 10)
+    assert set(sets) == {(cr, lv) for cr in CORRUPTIONS for lv in range(3)}
+    truth = {p.tobytes(): int(lm[TO_KITTI_RAW[int(y)]]) for f in frames for p, y in zip(f.points, f.labels)}
+
+    class Oracle:   # each point's true class, looked up by its coordinates: 100% wherever the pairing is right
+        stats = {"names": ["intensity"], "mean": [0.0], "std": [1.0]}
+
+        def predict(self, pts, feats):
+            return np.array([truth[p.tobytes()] for p in pts])
+
+    clean = [dataclasses.replace(f, labels=lm[np.vectorize(TO_KITTI_RAW.get)(f.labels)]) for f in frames]
+    r = corrupted_scores(Oracle(), clean, ("intensity",), kitti_format.CLASS_NAMES, None, 0, False, "o", sets)
+    assert set(r) == {"clean", *CORRUPTIONS} and r["clean"] == pytest.approx(100.0)
+    assert all(r[cr] == pytest.approx([100.0] * 3) for cr in CORRUPTIONS)
+    # a set without one of its folders is named before any work
+    shutil.rmtree(tmp_path / "SemanticKITTI-C" / "fog" / "moderate")
+    with pytest.raises(ReaderError, match=r"fog/moderate: missing \(a Robo3D set holds <corruption>/<level>/"):
+        robo3d_sets(c, 10)
+
+
+def test_robo3d_nuscenes_c_reads_the_corrupted_files_through_the_sources_tables(nusc_root, tmp_path):
+    import shutil
+
+    import ml_collections as mlc
+
+    from largead_jax.data.readers.robo3d import corrupted_set
+
+    clean = load_source("nuscenes", nusc_root, "val", split_file=str(nusc_root / "splits.json"), cameras=False)
+    lid = clean.keyframes[(clean.items[0][2], "LIDAR_TOP")]
+    seg = clean.seg[lid["token"]]
+    d = tmp_path / "nuScenes-C" / "beam_missing" / "light"
+    raw = np.fromfile(nusc_root / lid["filename"], np.float32).reshape(-1, 5)
+    lab = np.fromfile(nusc_root / seg, np.uint8)
+    keep = np.arange(len(raw)) % 3 != 0                                     # a third of the points gone
+    for rel, data in ((lid["filename"], raw[keep]), (seg, lab[keep])):
+        (d / rel).parent.mkdir(parents=True, exist_ok=True)
+        data.tofile(d / rel)
+    src = mlc.ConfigDict(dict(name="nuscenes", root=str(nusc_root), options={"split_file": str(nusc_root / "splits.json")}))
+    got = corrupted_set(tmp_path / "nuScenes-C", "beam_missing", "light", src)[0]
+    want = clean[0]
+    np.testing.assert_array_equal(got.points, want.points[keep])
+    np.testing.assert_array_equal(got.labels, want.labels[keep])
+    np.testing.assert_array_equal(got.features, want.features[keep])
+    shutil.rmtree(d / "lidarseg")
+    with pytest.raises(ReaderError, match="lidarseg"):
+        corrupted_set(tmp_path / "nuScenes-C", "beam_missing", "light", src)[0]

@@ -3,6 +3,8 @@ under the 8 corruptions x 3 levels, scored with mCE / mRR.
 
     python -m largead_jax.main --config configs/robustness.py --workdir DIR
 
+The corrupted scans are generated here, or read from Robo3D's released SemanticKITTI-C /
+nuScenes-C (`robustness.corrupted_root`, data/readers/robo3d.py) for a real probed source.
 On the embedded data it pretrains (or resumes) in DIR, then linear-probes the pretrained and a
 random-initialised backbone the same way and evaluates both. The CE baseline there is the
 project's own random-init model (the published MinkUNet-18 numbers belong to real nuScenes-C);
@@ -30,14 +32,30 @@ def source_info(config) -> SourceInfo:
     return SourceInfo(vehicle_classes=probe_classes(config)[1])
 
 
-def corrupted_scores(probe, frames, names, class_names, info, seed, progress, label) -> dict:
-    """{"clean": mIoU%, corruption: [mIoU% per level]} of one probed backbone over `frames`."""
+def corrupted_scores(probe, frames, names, class_names, info, seed, progress, label, sets=None) -> dict:
+    """{"clean": mIoU%, corruption: [mIoU% per level]} of one probed backbone over `frames`,
+    corrupted here, or read from `sets` ((corruption, level index) -> frames: Robo3D's)."""
     out = {"clean": 100 * evaluate_frames(probe, frames, names, class_names)["miou"]}
     jobs = [(c, lv) for c in CORRUPTIONS for lv in range(len(LEVELS))]
     for c, lv in progress_bar(jobs, desc=f"corruptions ({label})", unit="set", enabled=progress):
-        cf = (corrupt(f, c, lv, seed=seed, info=info) for f in frames)
+        cf = sets[c, lv]() if sets is not None else (corrupt(f, c, lv, seed=seed, info=info) for f in frames)
         out.setdefault(c, []).append(100 * evaluate_frames(probe, cf, names, class_names)["miou"])
     return out
+
+
+def robo3d_sets(config, n_max: int) -> dict:
+    """(corruption, level index) -> a function giving that set's frames (cropped as the clean
+    ones), for robustness.corrupted_root; every one of the 24 folders is opened first."""
+    from ..data.readers.robo3d import corrupted_set
+
+    src_cfg = probe_source(config)
+    sets = {(c, lv): corrupted_set(config.robustness.corrupted_root, c, level, src_cfg)
+            for c in CORRUPTIONS for lv, level in enumerate(LEVELS)}
+
+    def frames(s):
+        return lambda: cropped((s[i] for i in range(min(len(s), n_max))), config)
+
+    return {k: frames(s) for k, s in sets.items()}
 
 
 def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
@@ -51,12 +69,13 @@ def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
     names = tuple(config.model.in_features)
     info = source_info(config)
     CLASS_NAMES = probe_classes(config)[0]
+    sets = robo3d_sets(config, int(rc.max_frames) or 10**9) if rc.corrupted_root else None   # before any fitting
     if "random_init" not in backbones:
         backbones = dict(backbones, random_init=random_backbone(config, root))
     raw = {}
     for model, (params, bstats) in backbones.items():
         probe = fit_probe(config, root, params, bstats, len(CLASS_NAMES), progress, int(config.seed))
-        raw[model] = corrupted_scores(probe, frames, names, CLASS_NAMES, info, int(rc.seed), progress, model)
+        raw[model] = corrupted_scores(probe, frames, names, CLASS_NAMES, info, int(rc.seed), progress, model, sets)
     if rc.baseline == "random_init":
         base, base_name = raw["random_init"], "this project's random-init backbone (embedded data)"
     elif rc.baseline == "minkunet18_nuscenes_c":
@@ -70,7 +89,8 @@ def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
         table[model] = {"mCE": s["mCE"], "mRR": s["mRR"], "clean": r["clean"],
                         "miou": {c: float(np.mean(v)) for c, v in per.items()}, "miou_per_level": per}
     result = {"source": src_cfg.name, "baseline": base_name, "levels": list(LEVELS), "seed": int(rc.seed),
-              "val_frames": n_val, "models": table}
+              "val_frames": n_val, "corruptions": rc.corrupted_root or "generated (downstream/corruptions.py)",
+              "models": table}
     Path(workdir).mkdir(parents=True, exist_ok=True)
     (Path(workdir) / "robustness.json").write_text(json.dumps(result, indent=1))
     print(format_table(result))

@@ -76,8 +76,11 @@ def _index(path: Path, rows: list, key: str = "token") -> dict:
 
 class NuScenesSource(ItemSource):
     def __init__(self, root, split: str = "train", version: str = "v1.0-mini", split_file=None, cameras: bool = True,
-                 lidarseg: bool = True, panoptic: bool = False, boxes: bool = False):
+                 lidarseg: bool = True, panoptic: bool = False, boxes: bool = False, files_root=None):
+        # files_root: where the scans and label files sit when not under root (a corrupted copy
+        # of them in Robo3D's nuScenes-C layout keeps their relative paths; readers/robo3d.py)
         self.root, self.version, self.with_cameras = Path(root), version, cameras
+        self.files = Path(files_root) if files_root else self.root
         self.tdir = tdir = self.root / version
         names = self._split_scenes(split, split_file)
         self.tables = sorted(tdir.glob("*.json")) + ([Path(split_file)] if split_file else [])
@@ -169,9 +172,9 @@ class NuScenesSource(ItemSource):
         out = list(self.tables)
         lid = self.keyframes.get((sample_tok, "LIDAR_TOP"))
         if lid is not None:
-            out.append(self.root / lid["filename"])
+            out.append(self.files / lid["filename"])
             if lid["token"] in self.seg:
-                out.append(self.root / self.seg[lid["token"]])
+                out.append(self.files / self.seg[lid["token"]])
         for ch in CAMERAS if self.with_cameras else ():
             sd = self.keyframes.get((sample_tok, ch))
             out += [self.root / sd["filename"]] if sd is not None else []
@@ -188,7 +191,7 @@ class NuScenesSource(ItemSource):
         lid = self.keyframes.get((sample_tok, "LIDAR_TOP"))
         if lid is None:
             raise ReaderError(f"{self.tdir}/sample_data.json: sample {sample_tok} has no LIDAR_TOP key frame")
-        path = confined(self.root, lid["filename"], "point file")
+        path = confined(self.files, lid["filename"], "point file")
         raw = read_float32(path, 5)
         lidar_ego = self._transform("calibrated_sensor", self._get_cs(lid))
         ep = self._get("ego_pose", lid["ego_pose_token"], f"ego pose of {lid['filename']}")
@@ -198,7 +201,7 @@ class NuScenesSource(ItemSource):
             table = "panoptic" if self.panoptic else "lidarseg"
             if lid["token"] not in self.seg:
                 raise ReaderError(f"{self.tdir}/{table}.json: no labels for {lid['filename']}")
-            lpath = confined(self.root, self.seg[lid["token"]], "label file")
+            lpath = confined(self.files, self.seg[lid["token"]], "label file")
             if self.panoptic:
                 labels, instances = read_panoptic(lpath, len(raw))
             else:
