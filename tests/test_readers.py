@@ -574,3 +574,72 @@ def test_robo3d_nuscenes_c_reads_the_corrupted_files_through_the_sources_tables(
     shutil.rmtree(d / "lidarseg")
     with pytest.raises(ReaderError, match="lidarseg"):
         corrupted_set(tmp_path / "nuScenes-C", "beam_missing", "light", src)[0]
+
+
+def _devkit_multisweep(root, tables, key_sd, nsweeps, min_distance=1.0):
+    """nuscenes-devkit's LidarPointCloud.from_file_multisweep, re-derived here from its
+    documented steps with plain numpy (the devkit pins numpy < 2 and cannot share this
+    environment): each sweep loses its points within min_distance in x and y of its sensor,
+    then goes sensor -> ego -> global -> reference ego -> reference sensor; times are the
+    reference time minus the sweep's."""
+    from largead_jax.data.readers.common import transform
+
+    sd_by, cs_by, ep_by = ({r["token"]: r for r in tables[t]} for t in ("sample_data", "calibrated_sensor", "ego_pose"))
+    mat = lambda r: transform(r["translation"], r["rotation"])  # noqa: E731
+    ref_from_global = np.linalg.inv(mat(ep_by[key_sd["ego_pose_token"]]) @ mat(cs_by[key_sd["calibrated_sensor_token"]]))
+    pts, times, cur = [], [], key_sd
+    for _ in range(nsweeps):
+        p = np.fromfile(root / cur["filename"], np.float32).reshape(-1, 5).T
+        p = p[:, ~((np.abs(p[0]) < min_distance) & (np.abs(p[1]) < min_distance))]
+        T = ref_from_global @ mat(ep_by[cur["ego_pose_token"]]) @ mat(cs_by[cur["calibrated_sensor_token"]])
+        xyz = T[:3, :3] @ p[:3].astype(np.float64) + T[:3, 3:4]
+        pts.append(np.r_[xyz, p[3:]])
+        times.append(np.full(p.shape[1], 1e-6 * key_sd["timestamp"] - 1e-6 * cur["timestamp"]))
+        if cur["prev"] == "":
+            break
+        cur = sd_by[cur["prev"]]
+    return np.concatenate(pts, 1).T, np.concatenate(times)
+
+
+def test_nuscenes_sweeps_are_the_devkits_multisweep(nusc_root, tmp_path):
+    import shutil
+
+    root = tmp_path / "n"
+    shutil.copytree(nusc_root, root)
+    tdir = root / "v1.0-mini"
+    T = {t: json.loads((tdir / f"{t}.json").read_text()) for t in ("sample_data", "ego_pose", "sample")}
+    lidar = [r for r in T["sample_data"] if r["filename"].endswith(".pcd.bin")]
+    key1 = next(r for r in lidar if r["sample_token"] == T["sample"][1]["token"])    # scene-0001, frame 1
+    key0 = next(r for r in lidar if r["sample_token"] == T["sample"][0]["token"])
+    # a non-key sweep between the two key frames: frame 0's points, 20 cm further, its own pose and time
+    ep0 = next(e for e in T["ego_pose"] if e["token"] == key0["ego_pose_token"])
+    ep = dict(ep0, token="ep_sweep", timestamp=key0["timestamp"] + 250_000,
+              translation=(np.asarray(ep0["translation"]) + [0.5, 0.2, 0.0]).tolist())
+    T["ego_pose"].append(ep)
+    raw = np.fromfile(root / key0["filename"], np.float32).reshape(-1, 5).copy()
+    raw[:5, :2] = 0.3                                             # within 1 m of the sensor: dropped
+    sweep_file = "sweeps/LIDAR_TOP/fixture__LIDAR_TOP__sweep.pcd.bin"
+    (root / sweep_file).parent.mkdir(parents=True, exist_ok=True)
+    raw.tofile(root / sweep_file)
+    sweep = dict(key0, token="sd_sweep", filename=sweep_file, is_key_frame=False, ego_pose_token="ep_sweep",
+                 timestamp=key0["timestamp"] + 250_000, prev=key0["token"], next=key1["token"])
+    key1["prev"] = "sd_sweep"
+    T["sample_data"].append(sweep)
+    for t in ("sample_data", "ego_pose"):
+        (tdir / f"{t}.json").write_text(json.dumps(T[t]))
+    split = str(root / "splits.json")
+    tables = {t: json.loads((tdir / f"{t}.json").read_text()) for t in ("sample_data", "calibrated_sensor", "ego_pose")}
+    one = load_source("nuscenes", root, "train", split_file=split, cameras=False)[1]
+    for n in (3, 10):                                             # the chain ends after three
+        f = load_source("nuscenes", root, "train", split_file=split, cameras=False, sweeps=n)[1]
+        want, lag = _devkit_multisweep(root, tables, key1, n)
+        assert f.feature_names == ("intensity", "ring", "time_lag") and len(f.points) == len(want)
+        np.testing.assert_allclose(f.points, want[:, :3], atol=1e-4)
+        np.testing.assert_allclose(f.features[:, :2], want[:, 3:5])
+        np.testing.assert_allclose(f.features[:, 2], lag, atol=1e-6)
+        assert sorted(set(np.round(lag, 3))) == [0.0, 0.25, 0.5]
+        # the key frame's labels stay on its points; sweep points are unlabelled
+        k = len(one.points) - int(((np.abs(one.points[:, 0]) < 1) & (np.abs(one.points[:, 1]) < 1)).sum())
+        assert (f.labels[k:] == 0).all() and (f.labels[:k] > 0).any()
+    with pytest.raises(ReaderError, match="sweeps=0"):
+        load_source("nuscenes", root, "train", split_file=split, sweeps=0)

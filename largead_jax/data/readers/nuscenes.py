@@ -76,11 +76,17 @@ def _index(path: Path, rows: list, key: str = "token") -> dict:
 
 class NuScenesSource(ItemSource):
     def __init__(self, root, split: str = "train", version: str = "v1.0-mini", split_file=None, cameras: bool = True,
-                 lidarseg: bool = True, panoptic: bool = False, boxes: bool = False, files_root=None):
+                 lidarseg: bool = True, panoptic: bool = False, boxes: bool = False, files_root=None,
+                 sweeps: int = 1):
         # files_root: where the scans and label files sit when not under root (a corrupted copy
         # of them in Robo3D's nuScenes-C layout keeps their relative paths; readers/robo3d.py)
         self.root, self.version, self.with_cameras = Path(root), version, cameras
         self.files = Path(files_root) if files_root else self.root
+        # sweeps > 1: the key frame and the sweeps before it along sample_data's prev chain, in
+        # the key frame's LiDAR frame, with a time_lag feature (the devkit's from_file_multisweep)
+        if not (isinstance(sweeps, int) and 1 <= sweeps <= 100):
+            raise ReaderError(f"nuScenes option sweeps={sweeps!r}: an integer in [1, 100] (10 for detection)")
+        self.sweeps = sweeps
         self.tdir = tdir = self.root / version
         names = self._split_scenes(split, split_file)
         self.tables = sorted(tdir.glob("*.json")) + ([Path(split_file)] if split_file else [])
@@ -175,6 +181,12 @@ class NuScenesSource(ItemSource):
             out.append(self.files / lid["filename"])
             if lid["token"] in self.seg:
                 out.append(self.files / self.seg[lid["token"]])
+            sd = lid
+            for _ in range(self.sweeps - 1):   # the sweeps the frame aggregates
+                sd = self.t["sample_data"].get(sd.get("prev") or "")
+                if sd is None:
+                    break
+                out.append(self.files / sd["filename"])
         for ch in CAMERAS if self.with_cameras else ():
             sd = self.keyframes.get((sample_tok, ch))
             out += [self.root / sd["filename"]] if sd is not None else []
@@ -223,10 +235,45 @@ class NuScenesSource(ItemSource):
             img = read_image(confined(self.root, sd["filename"], "image"), hw)
             cams.append(Camera(ch, img, K, T))
         boxes = None if self.ann_of is None else self._boxes(sample_tok, ego_global @ lidar_ego)
-        frame = Frame(points=raw[:, :3], features=raw[:, 3:5], cameras=cams, pose=ego_global @ lidar_ego,
+        points, feats, names = raw[:, :3], raw[:, 3:5], ("intensity", "ring")
+        if self.sweeps > 1:
+            points, feats, labels, instances = self._multisweep(lid, raw, ego_global @ lidar_ego, labels, instances)
+            names += ("time_lag",)
+        frame = Frame(points=points, features=feats, cameras=cams, pose=ego_global @ lidar_ego,
                       timestamp=lid["timestamp"] / 1e6, source="nuscenes", labels=labels, instances=instances,
-                      sequence=scene, index=k, feature_names=("intensity", "ring"), boxes=boxes)
+                      sequence=scene, index=k, feature_names=names, boxes=boxes)
         return check_frame(frame, path, num_classes=len(CLASS_NAMES))
+
+    def _multisweep(self, lid, raw, lidar_global, labels, instances):
+        """The devkit's from_file_multisweep: the key frame, then up to sweeps - 1 earlier sweeps
+        (its prev chain), each without the points within 1 m of its sensor in x and in y, moved
+        sensor -> ego -> global -> the key frame's ego -> its sensor; time_lag = the key frame's
+        time minus the sweep's, in seconds. The key frame's labels stay on its points; the
+        sweeps' points are unlabelled (0) and carry no instance."""
+        to_ref = np.linalg.inv(lidar_global)
+        pts, feats, labs, insts = [], [], [], []
+        sd, seen = lid, set()
+        for n in range(self.sweeps):
+            if n:
+                path = confined(self.files, sd["filename"], "sweep point file")
+                raw = read_float32(path, 5)
+            keep = ~((np.abs(raw[:, 0]) < 1.0) & (np.abs(raw[:, 1]) < 1.0))
+            ep = self._get("ego_pose", sd["ego_pose_token"], f"ego pose of {sd['filename']}")
+            T = to_ref @ self._transform("ego_pose", ep) @ self._transform("calibrated_sensor", self._get_cs(sd))
+            p = raw[keep, :3].astype(np.float64) @ T[:3, :3].T + T[:3, 3]
+            lag = (lid["timestamp"] - sd["timestamp"]) / 1e6
+            pts.append(p.astype(np.float32))
+            feats.append(np.c_[raw[keep, 3:5], np.full(int(keep.sum()), lag)].astype(np.float32))
+            m = int(keep.sum())
+            labs.append(labels[keep] if (n == 0 and labels is not None) else np.zeros(m, np.int64))
+            insts.append(instances[keep] if (n == 0 and instances is not None) else np.zeros(m, np.int32))
+            seen.add(sd["token"])
+            if not sd.get("prev") or sd["prev"] in seen:
+                break
+            sd = self._get("sample_data", sd["prev"], f"sweep before {sd['filename']}")
+        out_l = np.concatenate(labs) if labels is not None else None
+        out_i = np.concatenate(insts) if instances is not None else None
+        return np.concatenate(pts), np.concatenate(feats), out_l, out_i
 
     def _attribute(self, a, where) -> str:
         """The annotation's attribute name, "" for none; more than one is refused (the devkit's
