@@ -125,7 +125,7 @@ def test_main_job_end_to_end_writes_its_outputs(tiny_prepared, tmp_path):
     assert (tmp_path / "metrics.jsonl").exists() and (tmp_path / "data_report.json").exists()
     # prepare's stages, timed per item in the done / temporal records, summed in the report
     stages = json.loads((tmp_path / "data_report.json").read_text())["synthetic:nuscenes_like"]["prepare_seconds"]
-    want = {"read", "superpixels.slic", "superpixels.sam", "superpixels.seem", "statistics", "write"}
+    want = {"read", "superpixels.slic", "superpixels.sam", "superpixels.seem", "resize", "statistics", "write"}
     assert set(stages["train"]) == want | {"temporal_segments"} and set(stages["val"]) == want
     assert all(v["total"] > 0 and v["items"] == 3 for v in stages["val"].values())
     assert any(p.name.endswith("_bev_labels.png") for p in (tmp_path / "pictures").iterdir())
