@@ -20,10 +20,11 @@ import ml_collections as mlc
 
 
 def synthetic_source(profile: str, train_scenes: int, val_scenes: int, frames_per_scene: int, share: float = 1.0,
-                     seed: int = 0) -> mlc.ConfigDict:
-    """An embedded procedural source (data/synthetic): scenes per split, frames per scene."""
-    return _source(f"synthetic:{profile}", "", share, "raise", "",
-                   dict(train_scenes=train_scenes, val_scenes=val_scenes, frames_per_scene=frames_per_scene, seed=seed))
+                     seed: int = 0, sweeps: int = 1) -> mlc.ConfigDict:
+    """An embedded procedural source (data/synthetic): scenes per split, frames per scene;
+    sweeps > 1 aggregates each frame's earlier frames with a time_lag feature (detection)."""
+    options = dict(train_scenes=train_scenes, val_scenes=val_scenes, frames_per_scene=frames_per_scene, seed=seed)
+    return _source(f"synthetic:{profile}", "", share, "raise", "", {**options, **({"sweeps": sweeps} if sweeps > 1 else {})})
 
 
 def dataset_source(name: str, root: str, share: float = 1.0, on_error: str = "raise", vfm_dir: str = "",

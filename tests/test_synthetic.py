@@ -119,3 +119,23 @@ def test_boxes_hold_their_instances_and_move_with_them():
     for j in moving:
         g1 = f1.pose[:3, :3] @ b.center[j] + f1.pose[:3, 3]
         np.testing.assert_allclose((g1 - g0[b.instance[j]])[:2] / dt, R @ b.velocity[j], atol=0.05)
+
+
+def test_embedded_sweeps_are_the_earlier_frames_in_this_frames_lidar_frame():
+    from largead_jax.data import load_source
+
+    one = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=3, cameras=False)
+    three = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=3, cameras=False, sweeps=3)
+    f, key, prev, first = three[2], one[2], one[1], one[0]
+    assert f.feature_names == key.feature_names + ("time_lag",)
+    n0, n1 = len(key.points), len(prev.points)
+    assert len(f.points) == n0 + n1 + len(first.points)
+    np.testing.assert_array_equal(f.points[:n0], key.points)                  # the frame itself first, unchanged
+    np.testing.assert_array_equal(f.labels[:n0], key.labels)
+    # frame 1's scan, as frame 1 draws it, through world coordinates into frame 2's LiDAR frame
+    T = np.linalg.inv(key.pose) @ prev.pose
+    np.testing.assert_allclose(f.points[n0:n0 + n1], prev.points @ T[:3, :3].T + T[:3, 3], atol=1e-4)
+    np.testing.assert_allclose(f.features[:, -1], np.r_[np.zeros(n0), np.full(n1, key.timestamp - prev.timestamp),
+                                                      np.full(len(first.points), key.timestamp - first.timestamp)])
+    assert (f.labels[n0:] == 0).all() and (f.instances[n0:] == 0).all()
+    assert len(three[0].points) == len(first.points)                          # nothing before the first frame

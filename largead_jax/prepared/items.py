@@ -27,7 +27,8 @@ def open_source(src_cfg, split: str):
     name, options = src_cfg.name, dict(src_cfg.options)
     if name.startswith("synthetic:"):
         return load_source(name, split=split, num_scenes=options[f"{split}_scenes"],
-                           frames_per_scene=options["frames_per_scene"], seed=options["seed"])
+                           frames_per_scene=options["frames_per_scene"], seed=options["seed"],
+                           sweeps=int(options.get("sweeps", 1)))
     return load_source(name, root=src_cfg.root or None, split=split, **options)
 
 

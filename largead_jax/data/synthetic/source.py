@@ -27,7 +27,7 @@ class SyntheticSource(Sequence):
     """
 
     def __init__(self, profile: str, split: str = "train", num_scenes: int = 4, frames_per_scene: int = 8,
-                 seed: int = 0, cameras: bool = True):
+                 seed: int = 0, cameras: bool = True, sweeps: int = 1):
         if split not in _SPLIT_SALT:
             raise ValueError(f"unknown split {split!r}; synthetic sources have {sorted(_SPLIT_SALT)}")
         if num_scenes < 1 or frames_per_scene < 1:
@@ -36,6 +36,9 @@ class SyntheticSource(Sequence):
         self.name = f"synthetic:{profile}"
         self.split, self.num_scenes, self.frames_per_scene = split, int(num_scenes), int(frames_per_scene)
         self.seed, self.with_cameras = int(seed), bool(cameras)
+        if not (isinstance(sweeps, int) and 1 <= sweeps <= 100):
+            raise ValueError(f"sweeps={sweeps!r}: an integer in [1, 100]")
+        self.sweeps = sweeps   # > 1: each frame with its earlier frames (the embedded stand-in for LiDAR sweeps)
 
     def __len__(self) -> int:
         return self.num_scenes * self.frames_per_scene
@@ -77,6 +80,10 @@ class SyntheticSource(Sequence):
         t = k * self.profile.dt
         rng = np.random.default_rng([self.scene_seed(s), k, 7])
         pts, feats, cls, inst, pose = scan(scene, self.profile, t, rng)
+        names = self.profile.feature_names
+        if self.sweeps > 1:
+            pts, feats, cls, inst = self._with_sweeps(scene, s, k, pose, pts, feats, cls, inst)
+            names = names + ("time_lag",)
         cams = []
         if self.with_cameras:
             for spec in self.profile.cameras:
@@ -84,4 +91,22 @@ class SyntheticSource(Sequence):
                 cams.append(Camera(spec.name, img, K, spec.T_cam_lidar(), semantic=sem, instance=ins, part=part))
         return Frame(points=pts, features=feats, cameras=cams, pose=pose, timestamp=t, source=self.name,
                      labels=cls, instances=inst, sequence=self.sequence_name(s), index=k,
-                     feature_names=self.profile.feature_names, boxes=instance_boxes(scene.prims.at(t), pose, inst))
+                     feature_names=names, boxes=instance_boxes(scene.prims.at(t), pose, inst))   # sweeps: no ids
+
+    def _with_sweeps(self, scene, s, k, pose, pts, feats, cls, inst):
+        """The frame's scan, then the scans of frames k-1, ..., k-sweeps+1 of its scene (each as
+        that frame itself draws it) moved into its LiDAR frame, with time_lag = the time between
+        them; the earlier scans' points are unlabelled (0), without instance."""
+        to_now = np.linalg.inv(pose)
+        P, F, C, I_ = [pts], [np.c_[feats, np.zeros(len(pts))]], [cls], [inst]
+        for j in range(1, self.sweeps):
+            if k - j < 0:
+                break
+            tj = (k - j) * self.profile.dt
+            pj, fj, _, _, posej = scan(scene, self.profile, tj, np.random.default_rng([self.scene_seed(s), k - j, 7]))
+            T = to_now @ posej
+            P.append((pj.astype(np.float64) @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
+            F.append(np.c_[fj, np.full(len(pj), k * self.profile.dt - tj)])
+            C.append(np.zeros(len(pj), cls.dtype))
+            I_.append(np.zeros(len(pj), inst.dtype))
+        return np.concatenate(P), np.concatenate(F).astype(np.float32), np.concatenate(C), np.concatenate(I_)
