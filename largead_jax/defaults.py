@@ -84,7 +84,8 @@ def base_config() -> mlc.ConfigDict:
         # training scans, as OpenPCDet's cbgs_voxel0075_res3d_centerpoint: flips of x and y,
         # rotation within +-pi/4 (radians), scaling, translation noise (m, per axis)
         augment=mlc.ConfigDict(dict(flip_x=True, flip_y=True, rotation=0.7853981633974483, scale=(0.9, 1.1),
-                                    translate_std=0.5))))
+                                    translate_std=0.5)),
+        cbgs=True))   # class-balanced resampling of the training scans (OpenPCDet's BALANCED_RESAMPLING)
     # corrupted benchmark: Robo3D's seed; CE baseline "random_init" (embedded data) or
     # "minkunet18_nuscenes_c" (the published row, for real nuScenes); max_frames 0 = every val scan
     # corrupted_root: Robo3D's SemanticKITTI-C / nuScenes-C folder to score instead of generating

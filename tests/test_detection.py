@@ -286,3 +286,19 @@ def test_attribute_error_scores_the_predicted_attributes():
     assert [p["attribute"] for p in right] == ["vehicle.moving", "vehicle.parked"]
     assert detection_scores(gt[0], right, ["car"])["mAAE"] == pytest.approx(0.0)
     assert detection_scores(gt[0], wrong, ["car"])["mAAE"] == pytest.approx(1.0)
+
+
+def test_cbgs_resamples_scans_towards_equal_classes_by_hand():
+    from largead_jax.downstream.cbgs import cbgs_indices
+
+    # cars in scans 0-2, a truck in scan 3 (with a car): listed 4 + 1 = 5 times; shares 0.8 / 0.2;
+    # with K = 2 classes: int(4 * 0.5 / 0.8) = 2 car scans, int(1 * 0.5 / 0.2) = 2 truck scans
+    scans = [[0], [0], [0], [0, 1]]
+    idx = cbgs_indices(scans, (0, 1, 2), np.random.default_rng(0))            # class 2: no scan, left out
+    frac = 1 / 3
+    want = int(4 * frac / 0.8) + int(1 * frac / 0.2)
+    assert len(idx) == want == 1 + 1
+    idx = cbgs_indices(scans, (0, 1), np.random.default_rng(0))
+    assert len(idx) == 4 and (idx[2:] == 3).all() and set(idx[:2]) <= {0, 1, 2, 3}
+    with pytest.raises(ValueError, match="no training scan"):
+        cbgs_indices([[], []], (0, 1), np.random.default_rng(0))

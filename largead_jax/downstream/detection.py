@@ -33,6 +33,7 @@ from ..prepared.feature_stats import normalised_features
 from ..train.scans import collate
 from .attributes import predicted_attribute
 from .box_nms import DEVKIT_MAX_BOXES, rotated_nms
+from .cbgs import cbgs_indices
 from .detection_targets import BevGrid, assign_targets, bev_cells, decode
 from .features import apply_eval
 from .finetune import FinetuneSpec, finetune_config, train_downstream
@@ -88,6 +89,18 @@ class DetLoader:
         self.config, self.src, self.idx, self.stats, self.task = config, source, list(indices), stats, task
         self.names = tuple(config.model.in_features)
         self.dropped = 0   # boxes over the max_objects cap, over this loader's batches
+        if config.detection.cbgs:   # OpenPCDet's class-balanced resampling of the training scans
+            held = []
+            for i in self.idx:
+                b = source[i].boxes
+                held.append([] if b is None else sorted({c for c in task.channel_of(b.cls).tolist() if c >= 0}))
+            pick = cbgs_indices(held, range(len(task.channels)), np.random.default_rng([int(config.seed), 31]))
+            if len(pick):
+                log.info("detection: CBGS resampled %d training scans to %d", len(self.idx), len(pick))
+                self.idx = [self.idx[j] for j in pick]
+            else:   # fewer listings than classes: every class's share rounds down to no scan
+                log.warning("detection: CBGS left no scan of %d (fewer box classes than detected classes); "
+                            "training on them as they are", len(self.idx))
 
     def batch(self, step: int):
         fc, dc = self.config.finetune, self.config.detection
