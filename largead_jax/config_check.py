@@ -39,7 +39,7 @@ _INT_MIN = {  # integer fields and their smallest allowed value (at most COUNT_M
     "finetune.checkpoint_every": 1, "finetune.max_points_per_scan": 0, "probe.steps": 1, "probe.check_every": 1,
     "probe.patience": 1, "probe.max_train_frames": 0, "panoptic.min_points": 0, "detection.max_objects": 1,
     "detection.min_radius": 0, "detection.max_boxes": 1, "detection.head": 1, "detection.nms_pre_max": 1,
-    "detection.nms_post_max": 1, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
+    "detection.nms_post_max": 1, "detection.gt_sampling.min_points": 1, "probe.max_points_per_scan": 0, "robustness.max_frames": 0,
     "data.prepare_workers": 0, "data.image_max_pixels": 0, "loss.cdp.num_classes": 1, "loss.ppkt.points_per_scan": 1,
     "data.slic.n_segments": 1, "data.temporal.frames": 2, "data.temporal.iterations": 1,
     "data.temporal.min_cluster_size": 2, "data.temporal.min_samples": 1,

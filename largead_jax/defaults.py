@@ -85,7 +85,9 @@ def base_config() -> mlc.ConfigDict:
         # rotation within +-pi/4 (radians), scaling, translation noise (m, per axis)
         augment=mlc.ConfigDict(dict(flip_x=True, flip_y=True, rotation=0.7853981633974483, scale=(0.9, 1.1),
                                     translate_std=0.5)),
-        cbgs=True))   # class-balanced resampling of the training scans (OpenPCDet's BALANCED_RESAMPLING)
+        cbgs=True,    # class-balanced resampling of the training scans (OpenPCDet's BALANCED_RESAMPLING)
+        # ground-truth sampling (OpenPCDet's gt_sampling: its SAMPLE_GROUPS, boxes of >= 5 points)
+        gt_sampling=mlc.ConfigDict(dict(enabled=True, min_points=5))))
     # corrupted benchmark: Robo3D's seed; CE baseline "random_init" (embedded data) or
     # "minkunet18_nuscenes_c" (the published row, for real nuScenes); max_frames 0 = every val scan
     # corrupted_root: Robo3D's SemanticKITTI-C / nuScenes-C folder to score instead of generating

@@ -302,3 +302,44 @@ def test_cbgs_resamples_scans_towards_equal_classes_by_hand():
     assert len(idx) == 4 and (idx[2:] == 3).all() and set(idx[:2]) <= {0, 1, 2, 3}
     with pytest.raises(ValueError, match="no training scan"):
         cbgs_indices([[], []], (0, 1), np.random.default_rng(0))
+
+
+def test_ground_truth_sampling_pastes_free_boxes_with_their_points_by_hand():
+    import dataclasses
+
+    from largead_jax.data.frame import Frame
+    from largead_jax.downstream.gt_sampling import build_database, paste, points_in_box
+
+    rng = np.random.default_rng(0)
+    names = ("ignore", "car", "pedestrian")
+
+    def scan(rows, fill):
+        """A flat scan with `fill` points inside each box (rows of _boxes)."""
+        b = _boxes(rows)
+        pts = [rng.uniform(-20, 20, (300, 3)) * [1, 1, 0] - [0, 0, 5]]     # a ground below every box
+        for j in range(len(b)):
+            pts.append(b.center[j] + rng.uniform(-0.4, 0.4, (fill, 3)) * [b.size[j, 1], b.size[j, 0], b.size[j, 2]])
+        p = np.concatenate(pts).astype(np.float32)
+        return Frame(points=p, features=p[:, :1] * 0 + 7, cameras=[], pose=np.eye(4), timestamp=0.0, source="s",
+                     boxes=b)
+
+    # the database: a car at (10, 0) with 20 points, a car at (0, 0.5) (where the scene's car is),
+    # a car with 3 points (below min_points), a pedestrian (not asked for)
+    rec = [scan([[10, 0, 0, 2, 4, 1.5, 0, 0, 0, 1]], 20), scan([[0, 0.5, 0, 2, 4, 1.5, 0.3, 0, 0, 1]], 20),
+           scan([[-10, 0, 0, 2, 4, 1.5, 0, 0, 0, 1]], 3), scan([[5, 5, 0, 0.6, 0.6, 1.7, 0, 0, 0, 2]], 20)]
+    db = build_database(rec, names, {1, 2}, min_points=5)
+    assert len(db["car"]) == 2 and len(db["pedestrian"]) == 1
+    scene = scan([[0, 0, 0, 2, 4, 1.5, 0, 0, 0, 1]], 30)
+    extra = (np.array([10.0, 0, 0]) + rng.uniform(-0.3, 0.3, (10, 3))).astype(np.float32)   # where a car will go
+    scene = dataclasses.replace(scene, points=np.r_[scene.points, extra], features=np.r_[scene.features, extra[:, :1]])
+    # SAMPLE_GROUPS car: 3 with the scene's one -> two wanted; the one at (0, 0.5) collides
+    for seed in range(3):
+        p, f, b = paste(scene.points, scene.features, scene.boxes, db, names, {"car": 3}, np.random.default_rng(seed))
+        assert len(b) == 2 and np.allclose(b.center[1], [10, 0, 0])
+        inside = points_in_box(p, b.center[1], b.size[1], b.yaw[1])
+        assert inside.sum() == 20 and np.isin(p[inside], rec[0].points).all()     # its recorded points, only
+        assert len(p) == len(scene.points) - 10 + 20                               # the scan's own points there go
+        assert f.shape == (len(p), 1)
+    # a scene that already holds its count gets nothing
+    p, f, b = paste(scene.points, scene.features, scene.boxes, db, names, {"car": 1}, rng)
+    assert len(b) == 1 and len(p) == len(scene.points)

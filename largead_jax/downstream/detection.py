@@ -34,6 +34,7 @@ from ..train.scans import collate
 from .attributes import predicted_attribute
 from .box_nms import DEVKIT_MAX_BOXES, rotated_nms
 from .cbgs import cbgs_indices
+from .gt_sampling import SAMPLE_GROUPS, build_database, paste
 from .detection_targets import BevGrid, assign_targets, bev_cells, decode
 from .features import apply_eval
 from .finetune import FinetuneSpec, finetune_config, train_downstream
@@ -101,6 +102,14 @@ class DetLoader:
             else:   # fewer listings than classes: every class's share rounds down to no scan
                 log.warning("detection: CBGS left no scan of %d (fewer box classes than detected classes); "
                             "training on them as they are", len(self.idx))
+        gs = config.detection.gt_sampling
+        self.db, self.class_names = {}, probe_classes(config)[0]
+        if gs.enabled:   # the database of the labelled scans' boxes (gt_sampling.py)
+            self.db = build_database((source[i] for i in sorted(set(self.idx))), self.class_names,
+                                     set(task.channels), int(gs.min_points))
+            self.groups = {n: SAMPLE_GROUPS.get(n, 2) for n in (self.class_names[c] for c in task.channels)}
+            log.info("detection: ground-truth database of %d boxes %s", sum(len(v) for v in self.db.values()),
+                     {k: len(v) for k, v in self.db.items()})
 
     def batch(self, step: int):
         fc, dc = self.config.finetune, self.config.detection
@@ -111,6 +120,9 @@ class DetLoader:
             if fr.boxes is None:
                 raise ValueError(f"{self.src.dir}: frame {fr.item} has no boxes (prepare a source that gives them: the "
                                  "embedded scenes, or nuscenes with options.boxes=True)")
+            if self.db:
+                p0, f0, b0 = paste(fr.points, fr.features, fr.boxes, self.db, self.class_names, self.groups, rng)
+                fr = dataclasses.replace(fr, points=p0, features=f0, boxes=b0, labels=None, instances=None, cameras=[])
             p, b = augment_scene(fr.points, fr.boxes, rng, dc.augment)
             pts.append(p)
             feats.append(normalised_features(fr, self.stats, self.names))
