@@ -447,6 +447,9 @@ def test_an_empty_split_is_named_before_any_frame_is_prepared(nusc_root, tmp_pat
                                           r".*options\.split_file"):
         prepare(c, tmp_path / "w", progress=False)
     assert not list((tmp_path / "w").rglob("*.npz"))     # train was not prepared first
+    c.data.sources.n.options.version = "v1.0-trainval"   # a version folder the copy does not have
+    with pytest.raises(SourceError, match=r"data\.sources\.n .*split 'train': .*v1\.0-trainval"):
+        prepare(c, tmp_path / "w2", progress=False)
 
 
 def test_a_missing_root_or_image_folder_is_named_before_any_work(kitti_root, nusc_root, tmp_path):
