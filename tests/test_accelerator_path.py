@@ -249,7 +249,8 @@ def _worst(a, b):
     return max(float(np.abs(p - q).max()) / max(float(np.abs(q).max()), floor) for p, q in pairs)
 
 
-@pytest.mark.parametrize("which", ["minkunet34", "voxelnet"])
+# MinkUNet-34 costs 68 s on 2 cores (the suite's budget): in the slow set; VoxelNet (28 s) runs always
+@pytest.mark.parametrize("which", [pytest.param("minkunet34", marks=pytest.mark.slow), "voxelnet"])
 def test_table_gradients_equal_the_blocked_kernels_through_a_whole_network(which, monkeypatch):
     # in float64 rounding cannot hide a wrong pair: the table and blocked formulations agree to
     # 1e-13 of each leaf through every conv, transposed conv and batch norm of the network
