@@ -79,6 +79,7 @@ _CHOICES = {
     "loss.cdp.class_kind": ("seem",),  # the kind whose masks carry classes
     "model.compute_dtype": ("float32", "bfloat16"),
     "model.matmul_precision": ("default", "high", "highest"),
+    "model.sparse_kernel": ("auto", "native", "xla", "table", "pallas"),
 }
 
 

@@ -122,7 +122,11 @@ def base_config() -> mlc.ConfigDict:
                                   # default on NVIDIA GPUs is TF32, a 10-bit mantissa): "highest" is
                                   # true fp32 (the CPU computes that either way), "high" 3-pass bf16,
                                   # "default" the platform's fastest
-                                  matmul_precision="highest"))
+                                  matmul_precision="highest",
+                                  # the sparse conv (sparse/ops.conv): "auto" = the native kernel on
+                                  # CPU, the neighbour table on GPU / TPU; native | xla | table | pallas
+                                  # force one (and enter the fingerprints, as every config key)
+                                  sparse_kernel="auto"))
     c.teacher = mlc.ConfigDict(dict(name="efficientnet_lite0", weights="default", endpoint="stage5"))
     c.pretrain = mlc.ConfigDict(dict(
         steps=200, batch_size=2, lr=1e-3, weight_decay=1e-4, warmup_frac=0.1, clip_norm=1.0,

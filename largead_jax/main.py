@@ -28,6 +28,7 @@ import jax
 
 from .common.errors import ExpectedError
 from .common.lock import hold, hold_data
+from .sparse import native
 from .config_check import check_capacities, validate
 from .data.sources import class_info
 from .prepared.cache import PreparedSource
@@ -40,7 +41,8 @@ def run(config, workdir, shard: tuple[int, int] = (0, 1)) -> dict:
     validate(config)  # before any work: every problem named at once
     dc = config.distributed
     with hold(workdir, f".process{dc.process_id}" if dc.enabled and dc.num_processes > 1 else ""), \
-            jax.default_matmul_precision(str(config.model.matmul_precision)):  # read when a step is traced
+            jax.default_matmul_precision(str(config.model.matmul_precision)), \
+            native.configured(str(config.model.sparse_kernel)):  # both read when a step is traced
         return _run(config, Path(workdir), shard)
 
 

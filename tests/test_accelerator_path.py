@@ -292,3 +292,28 @@ def test_matmul_precision_of_the_config_reaches_the_gpu_program(tmp_path):
     assert base_config().model.matmul_precision == "highest"
     high, default = lowered("highest"), lowered("default")
     assert high.count("HIGHEST") >= 3 and "HIGHEST" not in default     # forward, dx and dW
+
+
+def test_the_configs_sparse_kernel_chooses_the_implementation_over_the_environment(monkeypatch):
+    # model.sparse_kernel reaches every conv a job traces (main.run wraps it in native.configured);
+    # "auto" leaves LARGEAD_SPARSE_KERNEL (benchmarks, tests outside a job) in charge
+    from largead_jax.defaults import base_config
+
+    c = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    c = np.c_[np.zeros(len(c), int), c]
+    m = _sub_map(c)
+    x, W = jnp.ones((len(c), 8)), jnp.ones((27, 8, 16))
+    mask = jnp.ones(len(c), bool)
+
+    def program():
+        return jax.jit(lambda x, W: conv(x, W, m, len(c), centre_mask=mask)).trace(x, W).lower().as_text()
+
+    assert base_config().model.sparse_kernel == "auto"
+    monkeypatch.setenv("LARGEAD_SPARSE_KERNEL", "xla")
+    with native.configured("table"):
+        assert "stablehlo.while" not in program()          # the table: no loop, though the environment says xla
+    with native.configured("auto"):
+        assert "stablehlo.while" in program()               # auto: the environment's choice (the blocked loop)
+    with pytest.raises(ValueError, match="model.sparse_kernel='nope'"):
+        with native.configured("nope"):
+            pass

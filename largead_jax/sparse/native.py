@@ -13,6 +13,8 @@ build under `auto` is logged once, with the compiler's message.
 """
 from __future__ import annotations
 
+import contextlib
+import contextvars
 import ctypes
 import functools
 import hashlib
@@ -40,7 +42,26 @@ class NativeBuildError(ExpectedError, RuntimeError):
     """The native kernels could not be compiled or loaded."""
 
 
+_CONFIGURED = contextvars.ContextVar("sparse_kernel", default=None)
+
+
+@contextlib.contextmanager
+def configured(kernel: str):
+    """The conv implementation of a job (model.sparse_kernel) for everything traced inside; a
+    config other than "auto" wins over LARGEAD_SPARSE_KERNEL, which stays for benchmarks and
+    tests that trace outside a job."""
+    if kernel not in MODES:
+        raise ValueError(f"model.sparse_kernel={kernel!r}: expected one of {MODES}")
+    token = _CONFIGURED.set(None if kernel == "auto" else kernel)
+    try:
+        yield
+    finally:
+        _CONFIGURED.reset(token)
+
+
 def mode() -> str:
+    if _CONFIGURED.get() is not None:
+        return _CONFIGURED.get()
     m = os.environ.get("LARGEAD_SPARSE_KERNEL", "auto").strip().lower()
     if m not in MODES:
         raise ValueError(f"LARGEAD_SPARSE_KERNEL={m!r}: expected one of {MODES}")
