@@ -93,7 +93,7 @@ def _after_prepare(config, workdir: Path, root: Path) -> dict:
         out["eval"], first_scan = detection(config, root, backbones, workdir)
         detection_pictures(config, root, first_scan, workdir / "pictures")
     else:
-        from .downstream.jobs import downstream
+        from .downstream.probe_and_finetune import downstream
 
         out["eval"], first_scan = downstream(config, root, backbones, workdir, config.job)
         prediction_pictures(config, root, first_scan, workdir / "pictures")
