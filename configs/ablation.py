@@ -89,7 +89,7 @@ SETTINGS = {
     # the tables of docs/results/ablation.md: 5 seeds for "ablation", 3 for the others
     "full": dict(seeds={"ablation": (0, 1, 2, 3, 4), "sources": (0, 1, 2), "sensors": (0, 1, 2), "sweep": (0,),
                         "budget": (0, 1, 2)},
-                 rows=None, steps=80, arch="minkunet18", width=0.25, scenes=(10, 5, 6), points=12000,
+                 rows=None, steps=800, arch="minkunet18", width=0.25, scenes=(10, 5, 6), points=12000,
                  image_hw=(192, 320), buckets=(16384, 32768, 65536, 131072), finetune_steps=100, probe_steps=20000,
                  fraction=10.0, evals=EVALS),
 }

@@ -50,7 +50,7 @@ def test_rows_switch_what_they_name_and_share_the_protocol():
     # one protocol: every row draws temporal pairs, crops the same way, sees one N pair per step
     for c in (a, f, g):
         assert c.pretrain.temporal_pairs and c.pretrain.crop == "spatial" and c.pretrain.mixing == "fixed"
-        assert (c.pretrain.steps, c.pretrain.max_points_per_scan, c.pretrain.cameras_per_scan) == (80, 12000, 1)
+        assert (c.pretrain.steps, c.pretrain.max_points_per_scan, c.pretrain.cameras_per_scan) == (800, 12000, 1)
         assert c.pretrain.batch_size * c.data.sources.N.share / sum(s.share for s in c.data.sources.values()) == 2
     p = cfg.get_config("setting=full,table=sensors,row=ppkt_5")
     assert p.loss.ppkt.enabled and not p.loss.vfm.enabled and p.pretrain.misalignment_percent == 5.0
