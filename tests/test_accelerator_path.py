@@ -274,15 +274,19 @@ def test_native_and_table_gradients_agree_in_float32_through_minkunet34(monkeypa
     assert _worst(table, ref) < 1e-3
 
 
+def _cube_conv():
+    """A 4 x 4 x 4 block of voxels, its 3x3x3 map, and unit features (8) and weights (8 -> 16)."""
+    c = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    c = np.c_[np.zeros(len(c), int), c]
+    return c, _sub_map(c), jnp.ones((len(c), 8)), jnp.ones((27, 8, 16))
+
+
 def test_matmul_precision_of_the_config_reaches_the_gpu_program(tmp_path):
     # JAX's GPU default multiplies float32 in TF32; model.matmul_precision="highest" (the default)
     # must show in the lowered cuda program's dots, "default" must leave them at the default
     from largead_jax.defaults import base_config
 
-    c = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    c = np.c_[np.zeros(len(c), int), c]
-    m = _sub_map(c)
-    x, W = jnp.ones((len(c), 8)), jnp.ones((27, 8, 16))
+    c, m, x, W = _cube_conv()
 
     def lowered(precision):
         with jax.default_matmul_precision(precision):
@@ -299,10 +303,7 @@ def test_the_configs_sparse_kernel_chooses_the_implementation_over_the_environme
     # "auto" leaves LARGEAD_SPARSE_KERNEL (benchmarks, tests outside a job) in charge
     from largead_jax.defaults import base_config
 
-    c = np.stack(np.meshgrid(*[np.arange(4)] * 3, indexing="ij"), -1).reshape(-1, 3)
-    c = np.c_[np.zeros(len(c), int), c]
-    m = _sub_map(c)
-    x, W = jnp.ones((len(c), 8)), jnp.ones((27, 8, 16))
+    c, m, x, W = _cube_conv()
     mask = jnp.ones(len(c), bool)
 
     def program():
