@@ -3,6 +3,7 @@ the batch shapes the losses need. Every problem is collected, so one run names t
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 from .common.errors import ExpectedError
 from .data.sources import KITTI_FORMAT
@@ -13,7 +14,7 @@ from .superpixels.kinds import SUPERPIXEL_KINDS
 from .train.augment import CROPS
 from .train.objective import TERMS
 
-JOBS = ("prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic", "detection")
+JOBS = ("prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic", "detection", "zeroshot")
 
 
 class ConfigError(ExpectedError, ValueError):
@@ -80,6 +81,8 @@ _CHOICES = {
     "model.compute_dtype": ("float32", "bfloat16"),
     "model.matmul_precision": ("default", "high", "highest"),
     "model.sparse_kernel": ("auto", "native", "xla", "table", "pallas"),
+    "zeroshot.teacher": ("simulated", "clip"),
+    "zeroshot.clip_activation": ("quick_gelu", "gelu"),
 }
 
 
@@ -166,8 +169,31 @@ def problems(config) -> list[str]:
     fr = tuple(config.panoptic.fractions)
     if not fr or not all(_number(f, False) and 0 < f <= 100 for f in fr):
         out.append(f"panoptic.fractions: {fr} must be percentages in (0, 100]")
+    out += _zeroshot(config)
     out += _sources(config)
     out += _batch_shapes(config)
+    return out
+
+
+def _zeroshot(config) -> list[str]:
+    zc, out = config.zeroshot, []
+    if config.job != "zeroshot":
+        return out
+    if "{}" not in str(zc.prompt):
+        out.append(f"zeroshot.prompt: {zc.prompt!r} needs a {{}} where the class name goes")
+    if zc.teacher == "clip" and not Path(str(zc.clip_weights)).is_file():
+        out.append(f"zeroshot.clip_weights: {zc.clip_weights!r} is not a file; the 'clip' teacher reads a local "
+                   "open_clip / OpenAI ViT checkpoint (.pt, .bin or .safetensors), nothing is downloaded")
+    if zc.bpe_vocab and not Path(str(zc.bpe_vocab)).is_file():
+        out.append(f"zeroshot.bpe_vocab: {zc.bpe_vocab!r} is not a file")
+    names = tuple(zc.class_names)
+    if names:
+        from .downstream.target import probe_classes
+
+        want = len(probe_classes(config)[0]) - 1
+        if len(names) != want or not all(isinstance(n, str) and n for n in names):
+            out.append(f"zeroshot.class_names: {len(names)} names given, the source has {want} classes besides the "
+                       "ignore class (one non-empty name each, in its class order)")
     return out
 
 
@@ -283,7 +309,7 @@ def check_capacities(config, root) -> None:
             for split, pts in (("train", big), ("val", val)):
                 check(f"linear probe on {key} ({split})", pts, prc.max_points_per_scan, prc.crop, 1, mc.probe_buckets,
                       "model.probe_buckets or probe.max_points_per_scan")
-        if config.job in ("finetune", "panoptic"):
+        if config.job in ("finetune", "panoptic", "zeroshot"):
             check(f"fine-tuning on {key}", big, fc.max_points_per_scan, fc.crop, int(fc.batch_size), mc.buckets,
                   "model.buckets or finetune.max_points_per_scan")
         if config.job == "detection":  # whole scans: a crop would cut boxes

@@ -92,6 +92,15 @@ def base_config() -> mlc.ConfigDict:
     # "minkunet18_nuscenes_c" (the published row, for real nuScenes); max_frames 0 = every val scan
     # corrupted_root: Robo3D's SemanticKITTI-C / nuScenes-C folder to score instead of generating
     c.robustness = mlc.ConfigDict(dict(seed=1205, baseline="random_init", max_frames=0, corrupted_root=""))
+    # zero-shot segmentation (job "zeroshot", OpenScene's 3D distillation; schedule: finetune.*):
+    # teacher "simulated" (the embedded scenes' stand-in for CLIP, downstream/language_teacher.py)
+    # or "clip" (clip_weights: a local open_clip / OpenAI ViT checkpoint, .pt / .bin / .safetensors;
+    # clip_activation "quick_gelu" for OpenAI's weights, "gelu" for open_clip's LAION ones;
+    # bpe_vocab: CLIP's bpe_simple_vocab_16e6.txt.gz, "" = the installed open_clip's copy);
+    # prompt: OpenScene's template; class_names: the prompts' names of classes 1.. of the source
+    # (empty: the source's own names, underscores as spaces)
+    c.zeroshot = mlc.ConfigDict(dict(teacher="simulated", clip_weights="", clip_activation="quick_gelu", bpe_vocab="",
+                                     prompt="a {} in a scene", class_names=()))
     c.data = mlc.ConfigDict()
     c.data.dataset_dir = ""              # default: WORKDIR/data
     c.data.sources = mlc.ConfigDict()    # key -> synthetic_source(...) or dataset_source(...)

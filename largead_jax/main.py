@@ -10,7 +10,7 @@ Stages, each skipped when its output is already there (so a re-run resumes):
    DIR/metrics.jsonl), resuming from the latest checkpoint;
 4. probe: linear probing of the pretrained backbone and of a random-initialised one on the
    embedded validation scenes (DIR/eval.json), both mIoU printed.
-Other jobs (config.job): linear_probe, finetune, robustness, panoptic, detection on a pretrained backbone; prepare
+Other jobs (config.job): linear_probe, finetune, robustness, panoptic, detection, zeroshot on a pretrained backbone; prepare
 alone (`--shard i/n` takes every n-th item, for a job array over a real dataset).
 The config is validated before anything runs, and the workdir is locked while the job runs.
 This module is the only one that draws: DIR/pictures holds a frame of each source with its
@@ -87,6 +87,11 @@ def _after_prepare(config, workdir: Path, root: Path) -> dict:
 
         out["eval"], first_scan = panoptic(config, root, backbones, workdir)
         instance_pictures(config, root, first_scan, workdir / "pictures")
+    elif config.job == "zeroshot":
+        from .downstream.zeroshot import zeroshot
+
+        out["eval"], first_scan = zeroshot(config, root, backbones, workdir)
+        prediction_pictures(config, root, first_scan, workdir / "pictures", prefix="zeroshot")
     elif config.job == "detection":
         from .downstream.detection import detection
 
@@ -189,8 +194,9 @@ def loss_curve_picture(workdir):
     return loss_curves(records, Path(workdir) / "pictures" / "loss_curves.png", f"pretraining, {Path(workdir).name}")
 
 
-def prediction_pictures(config, root, first_scan: dict, out_dir) -> None:
-    """The first val scan in BEV coloured by each model's prediction, errors in red."""
+def prediction_pictures(config, root, first_scan: dict, out_dir, prefix: str = "prediction") -> None:
+    """The first val scan in BEV coloured by each model's prediction, errors in red
+    (OUT_DIR/<prefix>_<model>.png)."""
     from .downstream.target import probe_classes, probe_source
     from .viz.draw import class_palette
     from .viz.prediction import prediction_bev
@@ -198,7 +204,7 @@ def prediction_pictures(config, root, first_scan: dict, out_dir) -> None:
     f = PreparedSource(root, "val", probe_source(config).name)[0]
     palette = class_palette(len(probe_classes(config)[0]))
     for name, pred in first_scan.items():
-        prediction_bev(f, pred, Path(out_dir) / f"prediction_{name}.png", palette)
+        prediction_bev(f, pred, Path(out_dir) / f"{prefix}_{name}.png", palette)
 
 
 def instance_pictures(config, root, first_scan: dict, out_dir) -> None:

@@ -36,6 +36,20 @@ def miou(conf: np.ndarray, ignore_index: int | None = 0) -> tuple[float, np.ndar
     return float(np.nanmean(iou)) if np.isfinite(iou).any() else 0.0, iou
 
 
+def mean_class_accuracy(conf: np.ndarray, ignore_index: int | None = 0) -> tuple[float, np.ndarray]:
+    """(mAcc, per-class accuracy): TP / ground-truth points of each class, with the ignore class's
+    row and column removed first as in `miou`; NaN (left out of the mean) for a class with no
+    ground-truth point."""
+    conf = np.asarray(conf)
+    if ignore_index is not None:
+        keep = [c for c in range(conf.shape[0]) if c != ignore_index]
+        conf = conf[np.ix_(keep, keep)]
+    gt = conf.sum(1).astype(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        acc = np.where(gt > 0, np.diag(conf) / gt, np.nan)
+    return float(np.nanmean(acc)) if np.isfinite(acc).any() else 0.0, acc
+
+
 # Robo3D's published MinkUNet-18 baseline on nuScenes-C (mIoU %, mean over the three levels).
 NUSCENES_C_MINKUNET18 = {"clean": 75.76, "fog": 53.64, "wet_ground": 73.91, "snow": 40.35, "motion_blur": 73.39,
                          "beam_missing": 68.54, "crosstalk": 26.58, "incomplete_echo": 63.83, "cross_sensor": 50.95}

@@ -10,7 +10,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from . import efficientnet_lite, resnet, vit
+from . import clip, efficientnet_lite, resnet, vit
 from .torch_checkpoint import load_state_dict
 
 # CNN teachers: (module class, endpoints, default endpoint, converter, bundled weights or None)
@@ -19,7 +19,11 @@ _CNNS = {
                            efficientnet_lite.convert_state_dict, efficientnet_lite.default_weights_path),
     "resnet50": (resnet.ResNet50, resnet.ENDPOINTS, "layer3", resnet.convert_state_dict, None),
 }
-TEACHERS = tuple(_CNNS) + tuple(f"dinov2_{a}" for a in vit.ARCHS)
+# CLIP ViT-B/16 with dense MaskCLIP features (models/clip.py): OpenAI's weights (QuickGELU), or
+# open_clip's LAION ones (GELU); the architecture is read off the weights file
+_CLIPS = {"clip_vitb16": "quick_gelu", "openclip_vitb16": "gelu"}
+CLIP_VITB16 = clip.VisualArch(width=768, layers=12, patch=16, grid=14, mlp=3072, embed=512)
+TEACHERS = tuple(_CNNS) + tuple(f"dinov2_{a}" for a in vit.ARCHS) + tuple(_CLIPS)
 
 
 def build_teacher(name: str, weights: str = "default", endpoint: str | None = None, seed: int = 0):
@@ -43,6 +47,12 @@ def build_teacher(name: str, weights: str = "default", endpoint: str | None = No
         else:
             variables = vit.convert_state_dict(load_state_dict(_local_path(name, weights)), arch)
         return module, variables, vit.ARCHS[arch][0], vit.PATCH
+    if name in _CLIPS:
+        if weights == "random":
+            module = clip.ClipVisual(CLIP_VITB16, _CLIPS[name])
+            return module, jax.jit(lambda k: module.init(k, jnp.zeros((1, 32, 32, 3))))(jax.random.key(seed)), 512, 16
+        model = clip.load_clip(_local_path(name, weights), _CLIPS[name])
+        return model.visual, model.visual_vars, model.embed, model.stride
     raise ValueError(f"unknown teacher {name!r}; available: {', '.join(TEACHERS)}")
 
 
@@ -53,6 +63,8 @@ def teacher_stride(name: str, endpoint: str | None = None) -> int:
         return int(endpoints[endpoint or default_endpoint][0])
     if name.startswith("dinov2_"):
         return int(vit.PATCH)
+    if name in _CLIPS:
+        return CLIP_VITB16.patch
     raise ValueError(f"unknown teacher {name!r}; available: {', '.join(TEACHERS)}")
 
 

@@ -39,15 +39,16 @@ def torch_bicubic_matrix(n_in: int, n_out: int, scale: float) -> np.ndarray:
     return m
 
 
-def resize_pos_embed(pos: np.ndarray, rows: int, cols: int) -> jnp.ndarray:
-    """DINOv2's interpolate_pos_encoding for a (1, 1 + N, D) table and a rows x cols grid."""
+def resize_pos_embed(pos: np.ndarray, rows: int, cols: int, offset: float = 0.1) -> jnp.ndarray:
+    """A (1, 1 + N, D) table's grid resized bicubically to rows x cols at scale (n + offset) / sqrt(N):
+    DINOv2's interpolate_pos_encoding with offset 0.1, a resize to a given size (CLIP) with 0."""
     n = pos.shape[1] - 1
     side = int(math.sqrt(n))
     if rows * cols == n and rows == cols:
         return pos
     grid = pos[0, 1:].reshape(side, side, -1)
-    mr = torch_bicubic_matrix(side, rows, (rows + 0.1) / side)
-    mc = torch_bicubic_matrix(side, cols, (cols + 0.1) / side)
+    mr = torch_bicubic_matrix(side, rows, (rows + offset) / side)
+    mc = torch_bicubic_matrix(side, cols, (cols + offset) / side)
     g = jnp.einsum("rs,sc...->rc...", jnp.asarray(mr, grid.dtype), grid)
     g = jnp.einsum("kc,rcd->rkd", jnp.asarray(mc, grid.dtype), g)
     return jnp.concatenate([pos[:, :1], g.reshape(1, rows * cols, -1)], axis=1)

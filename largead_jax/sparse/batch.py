@@ -117,6 +117,9 @@ class Batch:
     point_pix: Any = None       # (P,) int32 flat index of each point's pixel in (S * C * H * W), -1 = unmatched
     ppkt_sample: Any = None     # (S * K,) int32 matched points of PPKT's point-to-pixel loss, -1 = none
     source: Any = None          # (S,) int32 source index of each scan
+    # zero-shot distillation (downstream/zeroshot.py)
+    point_target: Any = None    # (P, E) float32 the language-aligned 2D teacher's feature at each point
+    target_mask: Any = None     # (P,) bool points a camera sees (the others have no target)
     # detection (CenterPoint on a VoxelNet grid batch; downstream/detection_targets.py), B scans, M boxes
     bev_cell: Any = None        # (V_4,) int32 flat (B, D, Y, X) cell of each level-4 voxel, -1 = padding
     det_heatmap: Any = None     # (B, Y, X, K) float32 Gaussian peaks of the K classes (group order)
