@@ -17,9 +17,12 @@
 # 800 pretraining steps: the budget curve's runs), with the same distillation schedule; the
 # comparison is the paired difference over the seeds.
 #
-#     ZEROSHOT_SCRATCH=/tmp/largead_ablation_full python experiments/zeroshot.py
+#     ABLATION_SCRATCH=/tmp/largead_ablation_full python experiments/zeroshot.py
 #
-# ZEROSHOT_SCRATCH: the ablation's scratch folder (its prepared data and run checkpoints);
+# ABLATION_SCRATCH: the ablation's scratch folder (its run checkpoints are read, nothing there is
+# written: its data may be in use by a running ablation of another commit);
+# ZEROSHOT_SCRATCH: this experiment's prepared data (source N alone) and workdirs (default
+# /tmp/largead_zeroshot_full);
 # ZEROSHOT_RESULTS: where eval.json per seed and summary.json go (default docs/zeroshot/full);
 # ZEROSHOT_STEPS: distillation steps (default 300). Finished seeds are read back, not rerun.
 
@@ -34,7 +37,8 @@ from largead_jax.ablation import paired_difference
 from largead_jax.main import enable_compilation_cache, run
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRATCH = Path(os.environ.get("ZEROSHOT_SCRATCH", "/tmp/largead_ablation_full"))
+ABLATION = Path(os.environ.get("ABLATION_SCRATCH", "/tmp/largead_ablation_full"))
+SCRATCH = Path(os.environ.get("ZEROSHOT_SCRATCH", "/tmp/largead_zeroshot_full"))
 RESULTS = Path(os.environ.get("ZEROSHOT_RESULTS", ROOT / "docs" / "zeroshot" / "full"))
 STEPS = int(os.environ.get("ZEROSHOT_STEPS", "300"))
 SEEDS = (0, 1, 2)
@@ -50,10 +54,10 @@ def ablation_config(seed: int):
 
 def checkpoint(seed: int) -> Path:
     rec = json.loads((ROOT / "docs" / "ablation" / "full" / "budget" / f"{ROW}_seed{seed}.json").read_text())
-    path = SCRATCH / "runs" / rec["run_key"] / "checkpoints"
+    path = ABLATION / "runs" / rec["run_key"] / "checkpoints"
     if not path.is_dir():
         raise SystemExit(f"{path}: the ablation checkpoint of {ROW} seed {seed} is not there; rerun "
-                         f"ABLATION_TABLES=budget experiments/ablation.py with ABLATION_SCRATCH={SCRATCH}")
+                         f"ABLATION_TABLES=budget experiments/ablation.py with ABLATION_SCRATCH={ABLATION}")
     return path
 
 
@@ -63,6 +67,7 @@ def run_seed(seed: int) -> dict:
         return json.loads(out.read_text())
     c = ablation_config(seed)
     c.job = "zeroshot"
+    c.data.sources = {"N": c.data.sources["N"]}  # the same scenes as the ablation's N (same generator seeds)
     c.data.dataset_dir = str(SCRATCH / "data")
     c.downstream.update(checkpoint=str(checkpoint(seed)), compare_random=True)
     c.finetune.update(steps=STEPS, log_every=max(1, STEPS // 10), checkpoint_every=max(1, STEPS // 3))
