@@ -68,6 +68,7 @@ def run_seed(seed: int) -> dict:
     c = ablation_config(seed)
     c.job = "zeroshot"
     c.data.sources = {"N": c.data.sources["N"]}  # the same scenes as the ablation's N (same generator seeds)
+    c.data.superpixel_kinds = ("sam",)  # distillation reads no superpixel: the one kind the config names
     c.data.dataset_dir = str(SCRATCH / "data")
     c.downstream.update(checkpoint=str(checkpoint(seed)), compare_random=True)
     c.finetune.update(steps=STEPS, log_every=max(1, STEPS // 10), checkpoint_every=max(1, STEPS // 3))
