@@ -14,7 +14,7 @@ def _load(name):
 
 
 @pytest.mark.parametrize("name", ["multisource", "nuscenes_like", "kitti_like", "waymo_like", "linear_probe",
-                                  "finetune", "robustness", "ablation", "panoptic", "detection"])
+                                  "finetune", "robustness", "ablation", "panoptic", "detection", "zeroshot"])
 def test_configs_build_with_and_without_smoke(name):
     mod = _load(name)
     full, smoke = (mod.get_config("setting=full"), mod.get_config()) if name == "ablation" else \
@@ -38,10 +38,21 @@ def test_multisource_has_the_three_profiles_and_every_term_on():
 
 
 @pytest.mark.parametrize("name,job", [("linear_probe", "linear_probe"), ("finetune", "finetune"),
-                                      ("robustness", "robustness"), ("detection", "detection")])
+                                      ("robustness", "robustness"), ("detection", "detection"), ("zeroshot", "zeroshot")])
 def test_downstream_configs_name_their_job(name, job):
     c = _load(name).get_config()
     assert c.job == job and c.downstream.checkpoint == "" and c.downstream.label_fraction == 100.0
+
+
+def test_zeroshot_real_data_variant_points_at_clip_and_nuscenes(tmp_path):
+    from largead_jax.config_check import problems
+
+    (tmp_path / "ViT-B-16.pt").write_bytes(b"")
+    c = _load("zeroshot").get_config(f"clip={tmp_path / 'ViT-B-16.pt'},nuscenes=/data/nuscenes")
+    assert c.zeroshot.teacher == "clip" and c.zeroshot.clip_activation == "quick_gelu"
+    assert c.data.sources.nusc.name == "nuscenes" and c.data.sources.nusc.options.split_file == "/data/nuscenes/splits.json"
+    assert problems(c) == []   # valid as written: the files are read when the job runs
+    assert _load("zeroshot").get_config().zeroshot.teacher == "simulated"
 
 
 def test_detection_needs_a_voxelnet_on_a_cartesian_grid():
@@ -63,7 +74,8 @@ def test_unknown_job_is_refused(tmp_path):
     from largead_jax.config_check import JOBS
     from largead_jax.main import run
 
-    assert set(JOBS) == {"prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic", "detection"}
+    assert set(JOBS) == {"prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic", "detection",
+                         "zeroshot"}
     c = _load("multisource").get_config("smoke")
     c.job = "segment_everything"
     with pytest.raises(ValueError, match="job: 'segment_everything'"):

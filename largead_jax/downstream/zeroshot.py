@@ -17,7 +17,6 @@ WORKDIR/zeroshot/teacher_<digest>/ (float16), so re-runs and resumed runs reuse 
 """
 from __future__ import annotations
 
-import dataclasses
 import functools
 import hashlib
 import io
@@ -38,7 +37,8 @@ from ..train.augment import augment_from_config, crop
 from ..train.scans import collate
 from .features import apply_eval, scan_batch
 from .finetune import FinetuneSpec, finetune_config, train_downstream
-from .language_teacher import RULES_VERSION, SIM_BLUR_PX, SIM_CONFUSE_MAX, SIM_DIM, SIM_NOISE, build_language_teacher
+from .language_teacher import (RULES_VERSION, SIM_BLUR_PX, SIM_CONFUSE_MAX, SIM_DIM, SIM_NOISE, build_language_teacher,
+                               prompts)
 from .metrics import confusion_matrix, mean_class_accuracy, miou
 from .target import probe_classes, probe_source
 
@@ -243,7 +243,7 @@ def zeroshot(config, root, backbones: dict, workdir, progress: bool = True) -> t
     first = next(iter(models.values()))
     result = {"job": "zeroshot", "source": src_cfg.name, "checkpoint": dc.checkpoint,
               "teacher": {**identity, "simulated": bool(teacher.simulated), "dim": int(teacher.dim)},
-              "prompt": zc.prompt, "class_names": list(names), "miou": first["miou"], "macc": first["macc"],
+              "prompt": zc.prompt, "class_names": list(names), "prompts": prompts(names, zc.prompt), "miou": first["miou"], "macc": first["macc"],
               "per_class_iou": first["per_class_iou"], "models": models,
               "teacher_zero_shot": teacher_scores(teacher, val, val_t, text, class_names),
               "distillation": {"steps": int(config.finetune.steps), "train_frames": len(train)}}

@@ -73,11 +73,37 @@ def _rebuild_parameter(data, requires_grad, backward_hooks, *unused):
     return data
 
 
+class _ScriptModule:
+    """A module object of a TorchScript archive (torch.jit.save, e.g. OpenAI's CLIP .pt files):
+    only its attributes are kept (submodules, tensors, flags); its code is never read or run."""
+
+    def __setstate__(self, state):
+        if not isinstance(state, dict):
+            raise TorchCheckpointError(f"TorchScript module state is a {type(state).__name__}, not a dict")
+        self.state = state
+
+
+def _script_state_dict(root: _ScriptModule) -> dict:
+    """The dotted-name tensors of a TorchScript module tree: its state_dict (parameters and buffers)."""
+    out, todo = {}, [(root, "", 0)]
+    while todo:
+        obj, prefix, depth = todo.pop()
+        if depth > MAX_DEPTH:
+            raise TorchCheckpointError(f"TorchScript modules nested deeper than {MAX_DEPTH}")
+        for k, v in obj.state.items():
+            if isinstance(v, _ScriptModule):
+                todo.append((v, f"{prefix}{k}.", depth + 1))
+            elif isinstance(v, (np.ndarray, np.generic)):  # a 0-d tensor comes back as a numpy scalar
+                out[f"{prefix}{k}"] = v
+    return out
+
+
 class _Unpickler(pickle.Unpickler):
-    def __init__(self, f, load_storage, path):
+    def __init__(self, f, load_storage, path, script: bool = False):
         super().__init__(f)
         self._load_storage = load_storage
         self._path = path
+        self._script = script  # a TorchScript archive: its module classes become _ScriptModule
 
     def find_class(self, module, name):
         if self._load_storage is None:  # a header pickle holds plain values only
@@ -90,6 +116,8 @@ class _Unpickler(pickle.Unpickler):
             return _rebuild_parameter
         if module == "torch" and name.endswith("Storage"):
             return _StorageType(name)
+        if self._script and (module == "__torch__" or module.startswith("__torch__.")):
+            return type(name, (_ScriptModule,), {})
         raise TorchCheckpointError(f"{self._path}: refusing to unpickle {module}.{name} (not a weights-only checkpoint)")
 
     def persistent_load(self, saved_id):
@@ -131,8 +159,11 @@ def _load_zip(path: Path) -> dict:
                 cache[key] = np.frombuffer(z.read(name), dtype=stype.dtype)
             return cache[key]
 
+        script = any(n.startswith(f"{prefix}code/") for n in names)  # torch.jit.save writes the module's code
         try:
-            raw = _Unpickler(io.BytesIO(z.read(pkl[0])), load_storage, path).load()
+            raw = _Unpickler(io.BytesIO(z.read(pkl[0])), load_storage, path, script).load()
+            if isinstance(raw, _ScriptModule):
+                return _script_state_dict(raw)
             _check_depth(raw, path)
             return raw
         except TorchCheckpointError as e:
@@ -216,7 +247,8 @@ def _resolve(obj, depth: int = 0):
 
 def load_state_dict(path, prefer_torch: bool = True) -> dict:
     """{name: np.ndarray} from a PyTorch checkpoint file (a state dict, or a dict holding one
-    under 'state_dict' / 'model' / 'model_state'). Every size the file claims is bounded before it is read.
+    under 'state_dict' / 'model' / 'model_state', or a TorchScript archive: its module's
+    state_dict, as OpenAI's CLIP files are). Every size the file claims is bounded before it is read.
     A zip checkpoint goes through torch.load(weights_only=True) when torch is installed; a
     legacy one always through this module's reader (torch would allocate a claimed storage
     before reading it)."""
@@ -225,10 +257,13 @@ def load_state_dict(path, prefer_torch: bool = True) -> dict:
         raise FileNotFoundError(f"{path}: checkpoint file not found")
     is_zip = zipfile.is_zipfile(path)
     try:
+        script = False
         if is_zip:
             with zipfile.ZipFile(path) as z:
                 _check_zip(z, path)
-        torch = _torch() if prefer_torch and is_zip else None
+                script = any("/code/" in n or n.startswith("code/") for n in z.namelist())
+        # torch.load(weights_only=True) refuses TorchScript archives: this module reads their tensors
+        torch = _torch() if prefer_torch and is_zip and not script else None
         raw = _torch_load(torch, path) if torch is not None else _load_zip(path) if is_zip else _load_legacy(path)
     except TorchCheckpointError:
         raise
