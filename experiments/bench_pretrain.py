@@ -20,7 +20,7 @@ import numpy as np
 
 from largead_jax.models.teachers import build_teacher
 from largead_jax.prepared.prepare import dataset_dir, prepare
-from largead_jax.sparse.batch import shard
+from largead_jax.train.batch import shard
 from largead_jax.train.distributed import replicate
 from largead_jax.train.loader import PretrainLoader
 from largead_jax.train.objective import loss_weights

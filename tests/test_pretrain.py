@@ -166,7 +166,8 @@ def test_cross_source_term_pools_per_source_and_class():
     import jax.numpy as jnp
 
     from largead_jax import losses
-    from largead_jax.sparse.batch import Batch, SparseInput
+    from largead_jax.sparse.batch import SparseInput
+    from largead_jax.train.batch import Batch
     from largead_jax.train.objective import cross_source_term
 
     rng = np.random.default_rng(0)
@@ -200,7 +201,7 @@ def test_temporal_terms_vanish_for_identical_frames():
     import jax.numpy as jnp
 
     from largead_jax import losses
-    from largead_jax.sparse.batch import Batch
+    from largead_jax.train.batch import Batch
     from largead_jax.train.objective import Objective, loss_terms
 
     K, per_seg, T, tau = 6, 5, 8, 0.07
@@ -253,7 +254,7 @@ def test_pinned_loss_curve_of_a_tiny_run(tiny_prepared, tmp_path):
     import optax
 
     from largead_jax.models.teachers import build_teacher
-    from largead_jax.sparse.batch import shard
+    from largead_jax.train.batch import shard
     from largead_jax.train.step import StepSpec, init_state, shard_loss
 
     c = _cfg(tiny_prepared, steps=4, lr=1e-3, checkpoint_every=4, superpixel_kind="slic", id_mode="per_image",

@@ -12,7 +12,7 @@ def test_loss_weights_are_an_input_of_one_compiled_step(tiny_prepared):
     """Configs differing only in loss weights share one compiled step (a sweep compiles once), and
     the total is the weighted sum of the terms it reports."""
     from largead_jax.models.teachers import build_teacher
-    from largead_jax.sparse.batch import shard
+    from largead_jax.train.batch import shard
     from largead_jax.train.objective import loss_weights
     from largead_jax.train.step import StepSpec, init_state, train_step
 
@@ -40,7 +40,7 @@ def test_loss_weights_are_an_input_of_one_compiled_step(tiny_prepared):
 
 def _step_parts(c, devices):
     from largead_jax.models.teachers import build_teacher
-    from largead_jax.sparse.batch import shard
+    from largead_jax.train.batch import shard
     from largead_jax.train.distributed import replicate
     from largead_jax.train.objective import loss_weights
     from largead_jax.train.step import StepSpec, init_state

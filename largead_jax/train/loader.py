@@ -24,7 +24,7 @@ import numpy as np
 from ..data.projection import Projection, perturbed_cameras, project_points, scaled_intrinsics
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import FeatureNorm
-from ..sparse.batch import stack
+from .batch import stack
 from ..superpixels.kinds import resize_ids
 from ..superpixels.superpoints import superpoints
 from .augment import augment_from_config, crop

@@ -22,7 +22,7 @@ from ..common.lock import hold, hold_data
 from ..common.progress import progress as progress_bar
 from ..models.teachers import build_teacher
 from ..prepared.prepare import dataset_dir
-from ..sparse.batch import shard
+from .batch import shard
 from .checkpoint import Checkpointer
 from .distributed import global_batch, replicate
 from .loader import PretrainLoader

@@ -10,7 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..sparse.batch import CAPACITY_KEYS, Batch, build_batch, point_features
+from ..sparse.batch import CAPACITY_KEYS, build_batch, point_features
+from .batch import Batch
 from ..sparse.grid_batch import build_grid_batch
 
 

@@ -23,7 +23,7 @@ import optax
 from jax.sharding import Mesh, PartitionSpec as P
 
 from ..models.pretrain_net import PretrainNet
-from ..sparse.batch import shard
+from .batch import shard
 from .distributed import data_mesh
 from .objective import Objective, loss_terms
 
