@@ -1,7 +1,7 @@
 import numpy as np
 import pytest
 
-from largead_jax.downstream.probe import predict, train_classifier
+from largead_jax.downstream.probe import ProbeSpec, predict, train_classifier
 from largead_jax.downstream.metrics import confusion_matrix, iou_per_class, miou
 
 
@@ -38,7 +38,7 @@ def test_probe_classifier_separates_separable_features_and_never_predicts_ignore
     centres = rng.normal(size=(4, 6)) * 4
     labels = rng.integers(0, 4, 2000)
     feats = centres[labels] + rng.normal(size=(2000, 6)) * 0.3
-    clf, history = train_classifier([feats.astype(np.float32)], [labels], 4, steps=200, lr=5e-2, check_every=20)
+    clf, history = train_classifier([feats.astype(np.float32)], [labels], ProbeSpec(4, steps=200, lr=5e-2, check_every=20))
     pred = predict(clf, feats)
     assert history[-1][1] < history[0][1] and all(s % 20 == 0 for s, _ in history)
     assert (pred != 0).all()
@@ -52,12 +52,12 @@ def test_probe_stops_on_a_plateau_and_not_before():
     rng = np.random.default_rng(1)
     feats = rng.normal(size=(3000, 4)).astype(np.float32)
     noise = rng.integers(1, 4, 3000)
-    _, h = train_classifier([feats], [noise], 4, steps=2000, lr=5e-2, check_every=50, tolerance=1e-3, patience=2)
+    _, h = train_classifier([feats], [noise], ProbeSpec(4, steps=2000, lr=5e-2, check_every=50, tolerance=1e-3, patience=2))
     assert len(h) < 12 and h[-1][0] < 600  # stopped early, on a plateau
     best = min(v for _, v in h)
     assert all(v > best * (1 - 1e-3) for _, v in h[-2:])  # the last `patience` checks gained nothing
     sep = (feats[:, 0] > 0).astype(np.int64) + 1
-    _, h2 = train_classifier([feats * 0.05], [sep], 4, steps=400, lr=1e-2, check_every=50, tolerance=1e-3, patience=2)
+    _, h2 = train_classifier([feats * 0.05], [sep], ProbeSpec(4, steps=400, lr=1e-2, check_every=50, tolerance=1e-3, patience=2))
     assert h2[-1][0] == 400 and h2[-1][1] < h2[0][1]  # still improving: ran to the cap
 
 

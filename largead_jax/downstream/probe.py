@@ -9,6 +9,7 @@ The ignore class (0) is neither trained nor predicted; mIoU is over points (metr
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -63,47 +64,66 @@ def collect(extractor, source: PreparedSource, stats, names, indices=None, progr
     return feats, labels
 
 
-def train_classifier(feats, labels, num_classes, steps=2000, lr=1e-2, batch=8192, seed=0, ignore_index=0,
-                     check_every=100, tolerance=1e-3, patience=2):
-    """Softmax regression on frozen features (the probe's only trainable layer), Adam on random
-    minibatches until the loss over all training points stops improving: checked every
-    `check_every` steps, stopped after `patience` checks without a relative gain of `tolerance`
-    over the best, or after `steps`. Returns (params, history of (step, full training loss))."""
+@dataclasses.dataclass(frozen=True)
+class ProbeSpec:
+    """The classifier's training: Adam at `lr` on random minibatches of `batch` points until the
+    loss over all training points stops improving (checked every `check_every` steps, stopped
+    after `patience` checks without a relative gain of `tolerance` over the best), or `steps`."""
+    num_classes: int
+    steps: int = 2000
+    lr: float = 1e-2
+    batch: int = 8192
+    check_every: int = 100
+    tolerance: float = 1e-3
+    patience: int = 2
+    ignore_index: int = 0
+
+    @classmethod
+    def from_config(cls, config, num_classes: int) -> "ProbeSpec":
+        pc = config.probe
+        return cls(int(num_classes), int(pc.steps), float(pc.lr), check_every=int(pc.check_every),
+                   tolerance=float(pc.tolerance), patience=int(pc.patience))
+
+
+def _probe_loss(p, xb, yb, spec: ProbeSpec):
+    logits = jnp.where(jnp.arange(spec.num_classes) != spec.ignore_index, xb @ p["w"] + p["b"], -1e9)
+    return optax.softmax_cross_entropy_with_integer_labels(logits, yb).mean()
+
+
+# compiled once per spec and shapes (module level: a probe of every backbone reuses them)
+_full_loss = jax.jit(_probe_loss, static_argnames="spec")
+
+
+@functools.partial(jax.jit, static_argnames="spec")
+def _probe_step(p, o, xb, yb, spec: ProbeSpec):
+    loss, g = jax.value_and_grad(_probe_loss)(p, xb, yb, spec)
+    u, o = optax.adam(spec.lr).update(g, o, p)
+    return optax.apply_updates(p, u), o, loss
+
+
+def train_classifier(feats, labels, spec: ProbeSpec, seed: int = 0):
+    """Softmax regression on frozen features (the probe's only trainable layer), trained as
+    `spec` says. Returns (params, history of (step, full training loss))."""
     x = np.concatenate(feats)
     y = np.concatenate(labels)
-    keep = y != ignore_index
+    keep = y != spec.ignore_index
     x, y = x[keep], y[keep]
     if len(y) == 0:
         raise ValueError("no labelled points to train the probe on")
-    d = x.shape[1]
-    params = {"w": jnp.zeros((d, num_classes)), "b": jnp.zeros((num_classes,))}
-    tx = optax.adam(lr)
-    opt = tx.init(params)
-    valid = jnp.arange(num_classes) != ignore_index
-
-    def loss_fn(p, xb, yb):
-        logits = jnp.where(valid, xb @ p["w"] + p["b"], -1e9)
-        return optax.softmax_cross_entropy_with_integer_labels(logits, yb).mean()
-
-    @jax.jit
-    def step(p, o, xb, yb):
-        loss, g = jax.value_and_grad(loss_fn)(p, xb, yb)
-        u, o = tx.update(g, o, p)
-        return optax.apply_updates(p, u), o, loss
-
-    full = jax.jit(loss_fn)
+    params = {"w": jnp.zeros((x.shape[1], spec.num_classes)), "b": jnp.zeros((spec.num_classes,))}
+    opt = optax.adam(spec.lr).init(params)
     xa, ya = jnp.asarray(x), jnp.asarray(y)
     rng = np.random.default_rng(seed)
     history, best, stale = [], np.inf, 0
-    for s in range(1, steps + 1):
-        idx = rng.integers(0, len(y), size=min(batch, len(y)))
-        params, opt, _ = step(params, opt, jnp.asarray(x[idx]), jnp.asarray(y[idx]))
-        if s % check_every == 0 or s == steps:
-            cur = float(full(params, xa, ya))
+    for s in range(1, spec.steps + 1):
+        idx = rng.integers(0, len(y), size=min(spec.batch, len(y)))
+        params, opt, _ = _probe_step(params, opt, jnp.asarray(x[idx]), jnp.asarray(y[idx]), spec)
+        if s % spec.check_every == 0 or s == spec.steps:
+            cur = float(_full_loss(params, xa, ya, spec))
             history.append((s, cur))
-            stale = 0 if cur < best * (1 - tolerance) else stale + 1
+            stale = 0 if cur < best * (1 - spec.tolerance) else stale + 1
             best = min(best, cur)
-            if stale >= patience:
+            if stale >= spec.patience:
                 break
     return params, history
 
@@ -139,9 +159,7 @@ def fit_probe(config, root, params, batch_stats, num_classes, progress=True, see
     if indices is None:
         indices = range(min(len(train), int(pc.max_train_frames) or len(train)))
     ftr, ltr = collect(ex, train, stats, names, indices, progress, "probe features (train)")
-    clf, history = train_classifier(ftr, ltr, num_classes, int(pc.steps), float(pc.lr), seed=seed,
-                                    check_every=int(pc.check_every), tolerance=float(pc.tolerance),
-                                    patience=int(pc.patience))
+    clf, history = train_classifier(ftr, ltr, ProbeSpec.from_config(config, num_classes), seed)
     return Probe(ex, clf, stats, len(ftr), history)
 
 
