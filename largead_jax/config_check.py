@@ -6,7 +6,7 @@ import math
 from pathlib import Path
 
 from .common.errors import ExpectedError
-from .data.sources import KITTI_FORMAT
+from .data.sources import REGISTRY, is_synthetic
 from .data.synthetic.profiles import PROFILES
 from .models.backbones import ARCHS
 from .models.teachers import TEACHERS, teacher_stride
@@ -203,19 +203,19 @@ def _sources(config) -> list[str]:
         return ["data.sources: no source configured"]
     for key, s in srcs.items():
         name = s.name
-        if name.startswith("synthetic:"):
+        if is_synthetic(name):
             if name.split(":", 1)[1] not in PROFILES:
                 out.append(f"data.sources.{key}.name: unknown profile {name!r} (synthetic:{'|'.join(PROFILES)})")
             for f in ("train_scenes", "val_scenes", "frames_per_scene"):
                 v = s.options.get(f)
                 if not _number(v, True) or v < 1:
                     out.append(f"data.sources.{key}.options.{f}: {v!r} must be an integer >= 1")
-        elif name not in ("nuscenes", "waymo") + KITTI_FORMAT:
+        elif name not in REGISTRY:
             out.append(f"data.sources.{key}.name: unknown source {name!r}")
         elif not s.root:
             out.append(f"data.sources.{key}.root: {name} reads a dataset on disk; set its folder")
         vfm = [k for k in ("sam", "seem") if k in tuple(config.data.superpixel_kinds)]
-        if vfm and not name.startswith("synthetic:") and not s.vfm_dir:
+        if vfm and name in REGISTRY and not s.vfm_dir:
             out.append(f"data.sources.{key}.vfm_dir: data.superpixel_kinds has {vfm}, whose masks a dataset source "
                        "reads from files (superpixels/vfm_files.py); set vfm_dir, or drop them from "
                        "data.superpixel_kinds (e.g. ('slic',))")

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from ..data.sources import thing_classes
+from ..data.sources import is_synthetic, thing_classes
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
 from .features import apply_eval, scan_batch
@@ -43,7 +43,7 @@ def min_points_rule(source: str, configured: int) -> tuple[int, str]:
     """(the minimum segment size for PQ on `source`, where it comes from)."""
     if configured > 0:
         return configured, "panoptic.min_points"
-    if source.startswith("synthetic:"):
+    if is_synthetic(source):
         return MIN_POINTS_EMBEDDED, "embedded scenes (this project's choice)"
     if source in MIN_POINTS:
         return MIN_POINTS[source], "Panoptic-nuScenes evaluate.py --min_inst_points"

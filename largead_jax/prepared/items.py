@@ -14,7 +14,7 @@ import numpy as np
 from ..common.fingerprint import fingerprint, flatten
 from ..data.projection import scaled_intrinsics
 from ..data.readers.common import ReaderError
-from ..data.sources import load_source
+from ..data.sources import is_synthetic, load_source
 from ..superpixels.kinds import resize_ids, superpixel_maps, working_hw
 from ..superpixels.simulated_vfm import RULES_VERSION
 from ..superpixels.vfm_files import vfm_paths
@@ -25,7 +25,7 @@ from .feature_stats import feature_sums
 def open_source(src_cfg, split: str):
     """The raw source named by one entry of config.data.sources."""
     name, options = src_cfg.name, dict(src_cfg.options)
-    if name.startswith("synthetic:"):
+    if is_synthetic(name):
         return load_source(name, split=split, num_scenes=options[f"{split}_scenes"],
                            frames_per_scene=options["frames_per_scene"], seed=options["seed"],
                            sweeps=int(options.get("sweeps", 1)))

@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..data.readers.common import ReaderError
+from ..data.sources import source_kind
 from .items import open_source
 
 SKIP_PROBE = 3
@@ -25,14 +26,6 @@ def _where(key, s) -> str:
     return f"data.sources.{key} ({s.name} at {s.root})"
 
 
-def _hint(name: str) -> str:
-    if name == "nuscenes":
-        return ("options.version names the v1.0-* folder; v1.0-mini's splits are mini_train / mini_val, other "
-                "versions need options.split_file (JSON of scene names per split)")
-    if name == "waymo":
-        return "the split is a folder of ROOT (training / validation); check that it holds the component folders"
-    return "options.sequences chooses the sequences of each split (the defaults are SemanticKITTI's)"
-
 
 def check_sources(config, splits=("train", "val")) -> dict:
     """{(key, split): frames} of every disk source; raises SourceError on the first that cannot
@@ -40,7 +33,7 @@ def check_sources(config, splits=("train", "val")) -> dict:
     kinds = set(config.data.superpixel_kinds) & set(VFM_KINDS)
     counts = {}
     for key, s in sorted(config.data.sources.items()):
-        if s.name.startswith("synthetic:"):
+        if not source_kind(s.name).on_disk:
             continue
         if kinds and s.vfm_dir and not Path(s.vfm_dir).is_dir():   # unset: config_check names it
             raise SourceError(f"{_where(key, s)}: vfm_dir {s.vfm_dir!r} is not a folder; data.superpixel_kinds "
@@ -52,7 +45,7 @@ def check_sources(config, splits=("train", "val")) -> dict:
                 raise SourceError(f"{_where(key, s)}, split {split!r}: {e}") from None
             counts[key, split] = n = len(src)
             if n == 0:
-                raise SourceError(f"{_where(key, s)}: split {split!r} has no frames; {_hint(s.name)}")
+                raise SourceError(f"{_where(key, s)}: split {split!r} has no frames; {source_kind(s.name).hint}")
             errors = []
             for i in range(min(n, 1 if s.on_error == "raise" else SKIP_PROBE)):
                 try:

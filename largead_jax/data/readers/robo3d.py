@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..frame import Frame
+from ..sources import source_kind
 from .common import ItemSource, ReaderError, apply_lut, check_frame, lookup_table, read_float32, read_labels
 from .kitti_format import CLASS_NAMES, LEARNING_MAP, load_label_map, scan_number
 
@@ -67,7 +68,7 @@ def corrupted_set(root, corruption: str, level: str, src_cfg):
 
         return NuScenesSource(src_cfg.root, split="val", cameras=False, files_root=folder,
                               **{k: v for k, v in options.items() if k in ("version", "split_file", "panoptic")})
-    if src_cfg.name.startswith("synthetic:") or src_cfg.name == "waymo":
+    if source_kind(src_cfg.name).family in ("synthetic", "waymo"):
         raise ReaderError(f"robustness.corrupted_root: Robo3D's sets are {FORMATS}-format, the probed source is "
                           f"{src_cfg.name}")
     return KittiCSet(folder, options.get("label_map"), src_cfg.name)
