@@ -48,16 +48,27 @@ class Capacity:
     down_blocks: tuple
 
     @staticmethod
+    def planned(bucket: int, level_ratio, sub_pairs, down_pairs, down_offsets, max_block: int = 2048) -> "Capacity":
+        """The capacities of a bucket from per-level bounds: voxels of level l = bucket x
+        level_ratio[l] (a multiple of 8, at least 64); its 3x3x3 map sub_pairs[l] pairs per voxel;
+        the l -> l+1 map down_pairs[l] pairs per level-l voxel over down_offsets[l] kernel
+        offsets. Blocks: each offset's pairs padded to whole blocks, one spare block per offset."""
+        vox = tuple(max(64, int(np.ceil(bucket * r / 8)) * 8) for r in level_ratio)
+        sp = [v * q for v, q in zip(vox, sub_pairs)]
+        sub_block = tuple(_block_for(p, 27, max_block) for p in sp)
+        sub = tuple(int(np.ceil(p / b)) + 27 for p, b in zip(sp, sub_block))
+        dp = [int(v * q) for v, q in zip(vox, down_pairs)]
+        down_block = tuple(_block_for(p, k, max_block) for p, k in zip(dp, down_offsets))
+        down = tuple(int(np.ceil(p / b)) + k for p, b, k in zip(dp, down_block, down_offsets))
+        return Capacity(bucket, int(bucket * POINTS_PER_VOXEL), vox, sub_block, sub, down_block, down)
+
+    @staticmethod
     def for_bucket(bucket: int, levels: int, max_block: int = 2048) -> "Capacity":
+        """The MinkUNet's: kernel-2 stride-2 transitions, one pair per fine voxel over 8 offsets."""
         if levels > len(LEVEL_RATIO):
             raise ValueError(f"at most {len(LEVEL_RATIO)} levels")
-        vox = tuple(max(64, int(np.ceil(bucket * LEVEL_RATIO[l] / 8)) * 8) for l in range(levels))
-        sub_pairs = [v * PAIRS_PER_VOXEL[l] for l, v in enumerate(vox)]
-        sub_block = tuple(_block_for(p, 27, max_block) for p in sub_pairs)
-        sub = tuple(int(np.ceil(p / b)) + 27 for p, b in zip(sub_pairs, sub_block))
-        down_block = tuple(_block_for(v, 8, max_block) for v in vox[:-1])
-        down = tuple(int(np.ceil(v / b)) + 8 for v, b in zip(vox[:-1], down_block))
-        return Capacity(bucket, int(bucket * POINTS_PER_VOXEL), vox, sub_block, sub, down_block, down)
+        return Capacity.planned(bucket, LEVEL_RATIO[:levels], PAIRS_PER_VOXEL[:levels], (1.0,) * (levels - 1),
+                                (8,) * (levels - 1), max_block)
 
 
 # --------------------------------------------------------------------------- the batch contract

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .batch import POINTS_PER_VOXEL, Capacity, SparseBatch, _block_for, assemble
+from .batch import Capacity, SparseBatch, assemble
 from .kernel_map import conv_out_shape, conv_pairs
 
 # (kernel, stride, padding) of levels 0 -> 1 -> 2 -> 3 -> 4 (OpenPCDet's conv2, conv3, conv4, conv_out)
@@ -54,15 +54,8 @@ def level_shapes(point_range, voxel_size) -> list:
 
 
 def capacity(bucket: int, max_block: int = 2048) -> Capacity:
-    vox = tuple(max(64, int(np.ceil(bucket * r / 8)) * 8) for r in LEVEL_RATIO)
-    sub_pairs = [v * q for v, q in zip(vox, SUB_PAIRS)]
-    sub_block = tuple(_block_for(p, 27, max_block) for p in sub_pairs)
-    sub = tuple(int(np.ceil(p / b)) + 27 for p, b in zip(sub_pairs, sub_block))
-    ks = [int(np.prod(k)) for k, _, _ in STRIDED]
-    down_pairs = [int(v * q) for v, q in zip(vox, DOWN_PAIRS)]
-    down_block = tuple(_block_for(p, k, max_block) for p, k in zip(down_pairs, ks))
-    down = tuple(int(np.ceil(p / b)) + k for p, b, k in zip(down_pairs, down_block, ks))
-    return Capacity(bucket, int(bucket * POINTS_PER_VOXEL), vox, sub_block, sub, down_block, down)
+    return Capacity.planned(bucket, LEVEL_RATIO, SUB_PAIRS, DOWN_PAIRS, [int(np.prod(k)) for k, _, _ in STRIDED],
+                            max_block)
 
 
 def _parents(n_in: int, pairs, kernel) -> np.ndarray:
