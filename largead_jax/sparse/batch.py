@@ -14,7 +14,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from .kernel_map import CENTRE, CapacityError, KernelMap, blocks_from_pairs, downsample, neighbour_table, submanifold_pairs
+from .kernel_map import CENTRE, CapacityError, ConvMap, KernelMap, blocks_from_pairs, downsample, neighbour_table, submanifold_pairs
 from .voxelize import grid_coords, unique_voxels
 
 DEFAULT_BUCKETS = (2048, 4096, 6144, 8192, 12288, 16384, 24576, 32768, 49152, 65536, 98304, 131072, 196608, 262144)
@@ -79,20 +79,6 @@ class Capacity:
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass(frozen=True)
-class ConvMap:
-    """One kernel map as the conv reads it (kernel_map.py): pairs in blocks sharing an offset."""
-
-    in_idx: Any    # (nb, B) int32 input rows, padding -> the zero row n_in
-    out_idx: Any   # (nb, B) int32 output rows, padding -> the dropped row n_out
-    offset: Any    # (nb,) int32 kernel offset of each block; -1 = a padding block (skipped)
-    table: Any     # (n_out, K) int32 input row of each output at each offset (absent -> n_in); the
-                   # 3x3x3 map's includes the centre
-    table_t: Any = None  # (n_in, K) int32 the transposed table (stride-2 maps: each fine voxel's parent);
-                         # None for the 3x3x3 map, whose transpose is its mirror table[:, ::-1]
-
-
-@jax.tree_util.register_dataclass
-@dataclasses.dataclass(frozen=True)
 class SparseInput:
     """The geometry of a batch of voxelised scans: what the sparse network needs besides features."""
 
@@ -125,9 +111,9 @@ class SparseBatch:
     outside: int = 0          # points outside a bounded grid's range (no voxel; grid_batch.py)
 
     def arrays(self) -> SparseInput:
-        cm = lambda km: ConvMap(km.in_idx, km.out_idx, km.offset, km.table, km.table_t)  # noqa: E731
         return SparseInput(self.point_voxel, self.point_mask, self.point_batch, tuple(self.voxel_mask),
-                           tuple(cm(k) for k in self.sub), tuple(cm(k) for k in self.down), tuple(self.parents))
+                           tuple(k.conv_map() for k in self.sub), tuple(k.conv_map() for k in self.down),
+                           tuple(self.parents))
 
 
 def _over(cap: Capacity, npts, nvox, sub_counts, down_counts) -> str | None:

@@ -17,7 +17,9 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+from typing import Any
 
+import jax
 import numpy as np
 
 from ..common.errors import ExpectedError
@@ -25,6 +27,20 @@ from .voxelize import pack
 
 OFFSETS_3 = np.array(list(itertools.product((-1, 0, 1), repeat=3)), np.int64)   # 27, centre = 13
 OFFSETS_2 = np.array(list(itertools.product((0, 1), repeat=3)), np.int64)       # 8 (stride-2 cells)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class ConvMap:
+    """One kernel map as the conv reads it (the device part of a KernelMap): pairs in blocks sharing an offset."""
+
+    in_idx: Any    # (nb, B) int32 input rows, padding -> the zero row n_in
+    out_idx: Any   # (nb, B) int32 output rows, padding -> the dropped row n_out
+    offset: Any    # (nb,) int32 kernel offset of each block; -1 = a padding block (skipped)
+    table: Any     # (n_out, K) int32 input row of each output at each offset (absent -> n_in); the
+                   # 3x3x3 map's includes the centre
+    table_t: Any = None  # (n_in, K) int32 the transposed table (stride-2 maps: each fine voxel's parent);
+                         # None for the 3x3x3 map, whose transpose is its mirror table[:, ::-1]
 
 
 @dataclasses.dataclass
@@ -39,6 +55,10 @@ class KernelMap:
     @property
     def num_blocks(self) -> int:
         return int(self.offset.shape[0])
+
+    def conv_map(self) -> ConvMap:
+        """The map as the conv reads it (the device part: no pair count)."""
+        return ConvMap(self.in_idx, self.out_idx, self.offset, self.table, self.table_t)
 
     def transpose(self) -> "KernelMap":
         """The same pairs with input and output swapped (transposed conv from a strided map)."""

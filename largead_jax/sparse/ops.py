@@ -177,7 +177,7 @@ IMPLS = ("auto", "native", "xla", "table", "pallas")
 
 def conv(x: jax.Array, weight: jax.Array, m, num_out: int, transposed: bool = False, centre_mask=None,
          impl: str | None = None, compute_dtype: str = "float32") -> jax.Array:
-    """x through the ConvMap m (sparse/batch.py): a 3x3x3 map (centre_mask = the valid rows: the
+    """x through the ConvMap m (sparse/kernel_map.py): a 3x3x3 map (centre_mask = the valid rows: the
     blocked map leaves the centre offset to a dense matmul), a stride-2 map, or (transposed) a
     stride-2 map reversed. impl: None = LARGEAD_SPARSE_KERNEL. compute_dtype "bfloat16" applies
     to the table and Pallas formulations (the CPU kernels are fp32)."""
