@@ -10,6 +10,16 @@ from __future__ import annotations
 
 import ml_collections as mlc
 
+# Defaults that library functions share with the config (their signatures read them here, so
+# each is written once): SLIC's (SLidR's), the temporal segments', the bounded grid's
+# (OpenPCDet's nuScenes range and voxel) and Robo3D's corruption seed.
+SLIC = dict(n_segments=150, compactness=6.0, sigma=3.0)
+TEMPORAL = dict(distance=0.25, iterations=200, max_tilt_deg=20.0, min_cluster_size=20, min_samples=5, voxel=0.15,
+                frames=2, max_range=0.0)
+GRID_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)
+GRID_VOXEL = (0.1, 0.1, 0.2)
+ROBO3D_SEED = 1205
+
 # The fields of every entry of config.data.sources (one schema for generated and real data).
 #   name: "synthetic:<profile>", "nuscenes", a KITTI-format dataset name or "waymo"
 #   root: dataset folder ("" for generated sources)
@@ -91,7 +101,7 @@ def base_config() -> mlc.ConfigDict:
     # corrupted benchmark: Robo3D's seed; CE baseline "random_init" (embedded data) or
     # "minkunet18_nuscenes_c" (the published row, for real nuScenes); max_frames 0 = every val scan
     # corrupted_root: Robo3D's SemanticKITTI-C / nuScenes-C folder to score instead of generating
-    c.robustness = mlc.ConfigDict(dict(seed=1205, baseline="random_init", max_frames=0, corrupted_root=""))
+    c.robustness = mlc.ConfigDict(dict(seed=ROBO3D_SEED, baseline="random_init", max_frames=0, corrupted_root=""))
     # zero-shot segmentation (job "zeroshot", OpenScene's 3D distillation; schedule: finetune.*):
     # teacher "simulated" (the embedded scenes' stand-in for CLIP, downstream/language_teacher.py)
     # or "clip" (clip_weights: a local open_clip / OpenAI ViT checkpoint, .pt / .bin / .safetensors;
@@ -105,7 +115,7 @@ def base_config() -> mlc.ConfigDict:
     c.data.dataset_dir = ""              # default: WORKDIR/data
     c.data.sources = mlc.ConfigDict()    # key -> synthetic_source(...) or dataset_source(...)
     c.data.superpixel_kinds = ("slic", "sam", "seem")  # prepared for every frame
-    c.data.slic = mlc.ConfigDict(dict(n_segments=150, compactness=6.0, sigma=3.0))  # SLidR's
+    c.data.slic = mlc.ConfigDict(dict(SLIC))
     # prepared camera images and their superpixels (SLIC, imported SAM / SEEM masks) are made
     # and stored at a working resolution: an image of more pixels is shrunk (aspect kept) to
     # about this many, twice the pixels of the default pretrain.image_hw 160 x 288 (nuScenes'
@@ -114,13 +124,12 @@ def base_config() -> mlc.ConfigDict:
     c.data.image_max_pixels = 2 * 160 * 288
     c.data.prepare_workers = 0           # worker processes of prepare; 0: one per core this process may use
     # temporal segments (Sec. 4.3): RANSAC ground + HDBSCAN over `frames` aggregated frames
-    c.data.temporal = mlc.ConfigDict(dict(enabled=True, distance=0.25, iterations=200, max_tilt_deg=20.0,
-                                          min_cluster_size=20, min_samples=5, voxel=0.15, frames=2, max_range=0.0))
+    c.data.temporal = mlc.ConfigDict(dict(enabled=True, **TEMPORAL))
 
     c.model = mlc.ConfigDict(dict(arch="minkunet34", width=1.0, embed_dim=64, in_features=("intensity",),
                                   grid="cylindrical", voxel_size=(0.1, 1.0, 0.1), levels=5,
                                   # arch="voxelnet" only: the bounded grid (x0, y0, z0, x1, y1, z1), m
-                                  point_range=(-51.2, -51.2, -5.0, 51.2, 51.2, 3.0),
+                                  point_range=GRID_RANGE,
                                   # level-0 voxel capacities a batch may take: one compile each
                                   buckets=(16384, 32768, 65536, 131072),
                                   probe_buckets=(8192, 16384, 32768, 65536, 131072),

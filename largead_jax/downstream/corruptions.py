@@ -6,7 +6,7 @@ tables below). Labels stay aligned with the points that remain; a point whose po
 up by the corruption (fog / snow scatter, crosstalk) gets the ignore label 0. Intensities are handled relative to the frame's own range (99th
 percentile), so sources with 0..255, 0..1 or tanh intensities are treated alike. Where a
 corruption needs the ring index and the source has no "ring" feature, it is derived from the
-elevation angle (`ring_index`). `corrupt(frame, name, level, seed=1205)` is the entry point.
+elevation angle (`ring_index`). `corrupt(frame, name, level, seed=ROBO3D_SEED)` (1205, Robo3D's) is the entry point.
 
 The physics are simplified, on purpose and in the open:
 - fog (Hahner et al.): a hard return at range R is attenuated by exp(-2 beta R); the fog itself
@@ -25,6 +25,7 @@ import dataclasses
 import numpy as np
 
 from ..data.frame import Frame
+from ..defaults import ROBO3D_SEED
 from ..prepared.temporal_segments import ransac_ground
 
 LEVELS = ("light", "moderate", "heavy")
@@ -209,7 +210,7 @@ CORRUPTIONS = {"fog": fog, "wet_ground": wet_ground, "snow": snow, "motion_blur"
                "cross_sensor": cross_sensor}
 
 
-def corrupt(frame: Frame, name: str, level, seed: int = 1205, info: SourceInfo = SourceInfo()) -> Frame:
+def corrupt(frame: Frame, name: str, level, seed: int = ROBO3D_SEED, info: SourceInfo = SourceInfo()) -> Frame:
     """`frame` under corruption `name` at `level`; deterministic in (seed, frame, name, level)."""
     if name not in CORRUPTIONS:
         raise ValueError(f"unknown corruption {name!r}; choose from {sorted(CORRUPTIONS)}")

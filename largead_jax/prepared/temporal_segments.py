@@ -31,17 +31,19 @@ from sklearn.cluster._hdbscan._tree import tree_to_labels
 from sklearn.metrics import DistanceMetric
 from sklearn.neighbors import NearestNeighbors
 
+from ..defaults import TEMPORAL as T
+
 
 @dataclasses.dataclass(frozen=True)
 class SegmentParams:
-    distance: float = 0.25        # RANSAC inlier distance to the ground plane, metres
-    iterations: int = 200         # RANSAC hypotheses
-    max_tilt_deg: float = 20.0    # a ground plane's normal is within this of vertical
-    min_cluster_size: int = 20    # HDBSCAN, in voxels
-    min_samples: int = 5
-    voxel: float = 0.15           # clustering resolution, metres (0 = every point)
-    frames: int = 2               # n + 1 frames aggregated
-    max_range: float = 0.0        # > 0: points farther than this are left unsegmented (-1)
+    distance: float = T["distance"]            # RANSAC inlier distance to the ground plane, metres
+    iterations: int = T["iterations"]          # RANSAC hypotheses
+    max_tilt_deg: float = T["max_tilt_deg"]    # a ground plane's normal is within this of vertical
+    min_cluster_size: int = T["min_cluster_size"]  # HDBSCAN, in voxels
+    min_samples: int = T["min_samples"]
+    voxel: float = T["voxel"]                  # clustering resolution, metres (0 = every point)
+    frames: int = T["frames"]                  # n + 1 frames aggregated
+    max_range: float = T["max_range"]          # > 0: points farther than this are left unsegmented (-1)
 
     @classmethod
     def from_config(cls, cfg) -> "SegmentParams":
@@ -52,8 +54,8 @@ class SegmentParams:
         return cls(**{k: type(getattr(cls, k))(v) for k, v in cfg.items()})
 
 
-def ransac_ground(points: np.ndarray, distance: float = 0.25, iterations: int = 200, max_tilt_deg: float = 20.0,
-                  seed: int = 0) -> np.ndarray:
+def ransac_ground(points: np.ndarray, distance: float = T["distance"], iterations: int = T["iterations"],
+                  max_tilt_deg: float = T["max_tilt_deg"], seed: int = 0) -> np.ndarray:
     """(N,) bool: points within `distance` of the best near-horizontal plane through 3 points.
 
     All hypotheses are scored at once on a subsample, the winner is refit by least squares on

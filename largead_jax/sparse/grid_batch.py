@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..defaults import GRID_RANGE, GRID_VOXEL
 from .batch import Capacity, SparseBatch, assemble
 from .kernel_map import conv_out_shape, conv_pairs
 
@@ -33,8 +34,7 @@ SUB_LEVELS = 4
 LEVEL_RATIO = (1.0, 2.0, 1.4, 1.05, 0.95)
 SUB_PAIRS = (8, 14, 16, 17)
 DOWN_PAIRS = (5.0, 5.0, 5.0, 2.0)
-DEFAULT_RANGE = (-51.2, -51.2, -5.0, 51.2, 51.2, 3.0)   # nuScenes' range in OpenPCDet / SLidR
-DEFAULT_VOXEL = (0.1, 0.1, 0.2)
+DEFAULT_RANGE, DEFAULT_VOXEL = GRID_RANGE, GRID_VOXEL   # nuScenes' range in OpenPCDet / SLidR (defaults.py)
 
 
 def grid_shape(point_range, voxel_size) -> tuple:

@@ -2,9 +2,11 @@
 import numpy as np
 from skimage.segmentation import slic
 
+from ..defaults import SLIC
 
-def slic_superpixels(image: np.ndarray, n_segments: int = 150, compactness: float = 6.0,
-                     sigma: float = 3.0) -> np.ndarray:
+
+def slic_superpixels(image: np.ndarray, n_segments: int = SLIC["n_segments"], compactness: float = SLIC["compactness"],
+                     sigma: float = SLIC["sigma"]) -> np.ndarray:
     """(H, W) int32 ids 0..M-1 (every pixel covered). SLIC may return more than n_segments."""
     img = np.asarray(image)
     if img.ndim != 3 or img.shape[2] != 3 or img.size == 0:

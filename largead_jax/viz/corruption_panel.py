@@ -8,11 +8,12 @@ import cv2
 import numpy as np
 
 from ..data.synthetic.classes import PALETTE
+from ..defaults import ROBO3D_SEED
 from ..downstream.corruptions import CORRUPTIONS, LEVELS, SourceInfo, corrupt
 from .draw import bev, save_png
 
 
-def corruption_panel(frame, path, level: int = 2, info: SourceInfo = SourceInfo(), seed: int = 1205,
+def corruption_panel(frame, path, level: int = 2, info: SourceInfo = SourceInfo(), seed: int = ROBO3D_SEED,
                      palette=PALETTE, size: int = 420, extent: float = 40.0) -> Path:
     tiles = []
     for name in ("clean",) + tuple(CORRUPTIONS):
