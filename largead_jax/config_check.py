@@ -13,6 +13,7 @@ from .models.teachers import TEACHERS, teacher_stride
 from .superpixels.kinds import SUPERPIXEL_KINDS
 from .train.augment import CROPS
 from .train.objective import TERMS
+from .train.shapes import batch_shape_problems
 
 JOBS = ("prepare", "pretrain", "linear_probe", "finetune", "robustness", "panoptic", "detection", "zeroshot")
 
@@ -171,7 +172,7 @@ def problems(config) -> list[str]:
         out.append(f"panoptic.fractions: {fr} must be percentages in (0, 100]")
     out += _zeroshot(config)
     out += _sources(config)
-    out += _batch_shapes(config)
+    out += batch_shape_problems(config)
     return out
 
 
@@ -230,31 +231,6 @@ def _sources(config) -> list[str]:
         out.append("data.sources: at least one source needs a share > 0")
     if config.probe.source and config.probe.source not in srcs:
         out.append(f"probe.source: {config.probe.source!r} is not a key of data.sources {sorted(srcs)}")
-    return out
-
-
-def _batch_shapes(config) -> list[str]:
-    pc, lc = config.pretrain, config.loss
-    if not all(_number(v, True) and v >= 1 for v in (pc.batch_size, pc.num_shards)):
-        return []  # reported above
-    out = []
-    if pc.batch_size % pc.num_shards:
-        out.append(f"pretrain.batch_size {pc.batch_size} does not split into num_shards {pc.num_shards} equal shards")
-    pairs = lc.tmp.enabled or lc.p2s.enabled or pc.temporal_pairs
-    per = pc.batch_size // pc.num_shards
-    if pairs and per % 2:
-        out.append(f"pretrain.batch_size / num_shards = {per}: temporal pairs (loss.tmp, loss.p2s or "
-                   "pretrain.temporal_pairs) need an even number of scans per shard")
-    if pairs and not config.data.temporal.enabled:
-        out.append("data.temporal.enabled: temporal pairs need the prepared temporal segments")
-    if pc.mixing == "fixed":
-        shares = [float(s.share) for s in config.data.sources.values()]
-        draws = pc.batch_size // (2 if pairs else 1)
-        if sum(shares) > 0 and any(abs(x / sum(shares) * draws - round(x / sum(shares) * draws)) > 1e-6 for x in shares):
-            out.append(f"pretrain.mixing 'fixed': shares {shares} of {draws} draws per batch are not whole numbers")
-    if not any(lc[t].enabled for t in TERMS) and config.job == "pretrain":
-        out.append("loss: no term enabled; nothing to pretrain (job 'linear_probe' with downstream.checkpoint='random'"
-                   " evaluates a random-initialised backbone)")
     return out
 
 

@@ -215,3 +215,19 @@ def test_meaningless_numbers_are_refused_by_name(key, value, what):
     found = [p for p in problems(c) if p.startswith(key)]
     assert len(found) == 1 and what in found[0], found
     assert problems(_load("multisource").get_config()) == []
+
+
+def test_the_loader_refuses_what_config_check_reports_by_the_same_rules(tiny_prepared):
+    """The batch-shape rules have one home (train/shapes.py): validate() reports them, and a
+    PretrainLoader built without validate() refuses the same config with the same message."""
+    from largead_jax.config_check import ConfigError, validate
+    from largead_jax.train.loader import PretrainLoader
+
+    c, root = tiny_prepared
+    c = c.copy_and_resolve_references()
+    c.pretrain.update(batch_size=3, num_shards=2)
+    msg = "pretrain.batch_size 3 does not split into num_shards 2 equal shards"
+    with pytest.raises(ConfigError, match=msg):
+        validate(c)
+    with pytest.raises(ValueError, match=msg):
+        PretrainLoader(c, root)

@@ -28,6 +28,7 @@ from .batch import stack
 from ..superpixels.kinds import resize_ids
 from ..superpixels.superpoints import superpoints
 from .augment import augment_from_config, crop
+from .shapes import batch_shape_problems
 from .objective import Objective
 from .scans import collate
 
@@ -64,25 +65,21 @@ class PretrainLoader:
             data = PreparedSource(dataset_root, "train", sc.name)
             norm = FeatureNorm.from_stats(data.stats(), mc.in_features, sc.name)
             self.sources.append(SourceEntry(key, data, float(sc.share), norm))
+        problems = batch_shape_problems(config)
+        if problems:
+            raise ValueError("pretraining batch: " + "; ".join(problems))
         shares = np.array([s.share for s in self.sources])
-        if (shares < 0).any() or shares.sum() <= 0:
-            raise ValueError(f"source shares must be >= 0 with a positive sum, got {shares}")
         self.shares = shares / shares.sum()
         self.smax = int(pc.max_superpixels_per_image)
         self.cams = int(pc.cameras_per_scan)
         self.hw = tuple(pc.image_hw)
         self.shards = int(pc.num_shards)
-        if self.shards < 1 or int(pc.batch_size) % self.shards:
-            raise ValueError(f"batch_size {pc.batch_size} must split into num_shards {self.shards} equal shards")
         self.temporal = self.objective.temporal            # temporal ids and their sample
         self.pairs = self.temporal or bool(pc.temporal_pairs)  # scans drawn as pairs (t, t+n)
         self.tmax = int(pc.max_temporal_segments)
         self.tmp_points = int(pc.temporal_points_per_scan)
         self.ppkt = int(config.loss.ppkt.points_per_scan) if "ppkt" in self.objective.terms else 0
         if self.pairs:
-            if (int(pc.batch_size) // self.shards) % 2:
-                raise ValueError(f"temporal losses pair frames: batch_size / num_shards must be even, got "
-                                 f"{pc.batch_size} / {self.shards}")
             for s in self.sources:
                 s.anchors = s.data.temporal_anchors()
                 if not s.anchors:
@@ -91,9 +88,6 @@ class PretrainLoader:
         if pc.mixing == "fixed":
             draws = int(pc.batch_size) // (2 if self.pairs else 1)
             self.fixed = [int(round(sh * draws)) for sh in self.shares]
-            if any(abs(n - sh * draws) > 1e-6 for n, sh in zip(self.fixed, self.shares)):
-                raise ValueError(f"mixing 'fixed': shares {list(self.shares)} x {draws} draws per batch are not whole "
-                                 "numbers of scans (or pairs)")
         self.cdp_kind = config.loss.cdp.class_kind if "cdp" in self.objective.terms else None
         self.num_classes = self.objective.classes
 
