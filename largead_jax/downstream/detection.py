@@ -26,7 +26,6 @@ import numpy as np
 import optax
 
 from ..data.frame import Boxes
-from ..data.sources import thing_classes
 from ..models.centerpoint import CenterPoint, detection_loss
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
@@ -40,7 +39,7 @@ from .features import apply_eval
 from .finetune import FinetuneSpec, finetune_config, train_downstream
 from .label_fraction import fraction_subset
 from .metrics import detection_scores
-from .target import probe_classes, probe_source
+from .target import Target, probe_classes
 
 log = logging.getLogger(__name__)
 
@@ -271,11 +270,8 @@ def detection(config, root, backbones: dict, workdir, progress: bool = True) -> 
     """(result as written to DIR/eval.json, model name -> (predicted Boxes, scores) of the first
     val scan), every backbone and a random init at each of detection.fractions."""
     dc = config.downstream
-    src_cfg = probe_source(config)
-    train, val = PreparedSource(root, "train", src_cfg.name), PreparedSource(root, "val", src_cfg.name)
-    stats, names = train.stats(), tuple(config.model.in_features)
-    class_names = probe_classes(config)[0]
-    classes = thing_classes(src_cfg.name, src_cfg.options)
+    t = Target.of(config, root)
+    train, val, stats, names, class_names, classes = t.train, t.val, t.stats, t.in_features, t.class_names, t.things
     task = DetTask(class_groups(class_names, classes, config.detection.groups), BevGrid.of(config.model))
     det_names = [class_names[c] for c in task.channels]
     gt = []
@@ -306,7 +302,7 @@ def detection(config, root, backbones: dict, workdir, progress: bool = True) -> 
             if name not in first_scan:
                 first_scan[name] = pred.predict(f0.points, normalised_features(f0, stats, names))
     first = next(iter(models.values()))
-    result = {"job": "detection", "source": src_cfg.name, "checkpoint": dc.checkpoint, "classes": det_names,
+    result = {"job": "detection", "source": t.name, "checkpoint": dc.checkpoint, "classes": det_names,
               "groups": [[class_names[c] for c in g] for g in task.groups], "ground_truth_boxes": len(gt),
               "mAP": first["mAP"], "NDS": first["NDS"], "models": models}
     (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1, default=_jsonable))

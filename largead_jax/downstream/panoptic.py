@@ -20,14 +20,13 @@ from pathlib import Path
 import numpy as np
 from scipy import ndimage
 
-from ..data.sources import is_synthetic, thing_classes
-from ..prepared.cache import PreparedSource
+from ..data.sources import is_synthetic
 from ..prepared.feature_stats import normalised_features
 from .features import apply_eval, scan_batch
 from .finetune import finetune
 from .label_fraction import fraction_subset
 from .metrics import panoptic_scores
-from .target import probe_classes, probe_source
+from .target import Target
 
 
 # The smallest unmatched segment that counts as a false positive / negative, per protocol:
@@ -91,12 +90,9 @@ def panoptic(config, root, backbones: dict, workdir, progress: bool = True) -> t
     the probe source's train split; score on its val split. Returns (result as written to
     DIR/eval.json, model name -> (class, instance) predictions of the first val scan)."""
     dc, pc = config.downstream, config.panoptic
-    src_cfg = probe_source(config)
-    train, val = PreparedSource(root, "train", src_cfg.name), PreparedSource(root, "val", src_cfg.name)
-    stats, names = train.stats(), tuple(config.model.in_features)
-    class_names = probe_classes(config)[0]
-    things = thing_classes(src_cfg.name, src_cfg.options)
-    min_points, min_points_from = min_points_rule(src_cfg.name, int(pc.min_points))
+    t = Target.of(config, root)
+    train, val, stats, names, class_names, things = t.train, t.val, t.stats, t.in_features, t.class_names, t.things
+    min_points, min_points_from = min_points_rule(t.name, int(pc.min_points))
     backbones = dict(backbones)
     if dc.compare_random or not backbones:
         backbones.setdefault("random_init", None)
@@ -125,7 +121,7 @@ def panoptic(config, root, backbones: dict, workdir, progress: bool = True) -> t
             if name not in first_scan:
                 first_scan[name] = pred.predict(f0.points, normalised_features(f0, stats, names))
     first = next(iter(models.values()))
-    result = {"job": "panoptic", "source": src_cfg.name, "checkpoint": dc.checkpoint, "things": list(things),
+    result = {"job": "panoptic", "source": t.name, "checkpoint": dc.checkpoint, "things": list(things),
               "min_points": min_points, "min_points_from": min_points_from,
               **{k: first[k] for k in ("PQ", "PQ_dagger", "SQ", "RQ", "mIoU")}, "models": models}
     (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))

@@ -15,12 +15,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
 from .features import random_backbone
 from .label_fraction import fraction_subset
 from .probe import evaluate_predictor, fit_probe
-from .target import probe_classes, probe_source
+from .target import Target
 
 JOBS = ("linear_probe", "finetune")
 
@@ -29,12 +28,9 @@ def downstream(config, root, backbones: dict, workdir, job: str, progress: bool 
     """(result as written to eval.json, model name -> predicted classes of the first val scan)."""
     if job not in JOBS:
         raise ValueError(f"unknown downstream job {job!r}; choose from {JOBS}")
-    dc = config.downstream
-    src_cfg = probe_source(config)
-    train, val = PreparedSource(root, "train", src_cfg.name), PreparedSource(root, "val", src_cfg.name)
+    dc, t = config.downstream, Target.of(config, root)
+    train, val, stats, names, CLASS_NAMES = t.train, t.val, t.stats, t.in_features, t.class_names
     idx, frac = fraction_subset(train.items, float(dc.label_fraction), dc.fraction_mode)
-    stats, names = train.stats(), tuple(config.model.in_features)
-    CLASS_NAMES, _ = probe_classes(config)
     backbones = dict(backbones)
     if dc.compare_random or not backbones:
         backbones.setdefault("random_init", None)
@@ -53,7 +49,7 @@ def downstream(config, root, backbones: dict, workdir, job: str, progress: bool 
         models[name] = evaluate_predictor(predict_fn, (val[i] for i in range(len(val))), stats, names, CLASS_NAMES)
         first_scan[name] = predict_fn(f0.points, normalised_features(f0, stats, names))
     first = next(iter(models.values()))
-    result = {"job": job, "source": src_cfg.name, "checkpoint": dc.checkpoint, "label_fraction": frac,
+    result = {"job": job, "source": t.name, "checkpoint": dc.checkpoint, "label_fraction": frac,
               "miou": first["miou"], "per_class_iou": first["per_class_iou"], "models": models}
     (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))
     print(format_eval(result))

@@ -40,7 +40,7 @@ from .finetune import FinetuneSpec, finetune_config, train_downstream
 from .language_teacher import (RULES_VERSION, SIM_BLUR_PX, SIM_CONFUSE_MAX, SIM_DIM, SIM_NOISE, build_language_teacher,
                                prompts)
 from .metrics import confusion_matrix, mean_class_accuracy, miou
-from .target import probe_classes, probe_source
+from .target import Target
 
 
 def teacher_identity(config) -> dict:
@@ -207,11 +207,9 @@ def teacher_scores(teacher, val: PreparedSource, targets: TeacherFeatures, text,
 def zeroshot(config, root, backbones: dict, workdir, progress: bool = True) -> tuple[dict, dict]:
     """(result as written to DIR/eval.json, model name -> predicted classes of the first val scan)."""
     zc, dc = config.zeroshot, config.downstream
-    src_cfg = probe_source(config)
-    class_names = probe_classes(config)[0]
+    t = Target.of(config, root)
+    train, val, stats, feat_names, class_names = t.train, t.val, t.stats, t.in_features, t.class_names
     names = tuple(zc.class_names) or tuple(class_names[1:])
-    train, val = PreparedSource(root, "train", src_cfg.name), PreparedSource(root, "val", src_cfg.name)
-    stats, feat_names = train.stats(), tuple(config.model.in_features)
     teacher = build_language_teacher(config, class_names)
     identity = teacher_identity(config)
     digest = hashlib.sha256(json.dumps({**identity, "source": train.source}, sort_keys=True).encode()).hexdigest()[:12]
@@ -241,7 +239,7 @@ def zeroshot(config, root, backbones: dict, workdir, progress: bool = True) -> t
         models[name] = {**scores(conf, class_names), "val_points_out_of_view": out_of_view}
         first_scan[name] = pred.predict(f0.points, normalised_features(f0, stats, feat_names))
     first = next(iter(models.values()))
-    result = {"job": "zeroshot", "source": src_cfg.name, "checkpoint": dc.checkpoint,
+    result = {"job": "zeroshot", "source": t.name, "checkpoint": dc.checkpoint,
               "teacher": {**identity, "simulated": bool(teacher.simulated), "dim": int(teacher.dim)},
               "prompt": zc.prompt, "class_names": list(names), "prompts": prompts(names, zc.prompt), "miou": first["miou"], "macc": first["macc"],
               "per_class_iou": first["per_class_iou"], "models": models,

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from ..data.sources import class_info
 from ..downstream.robustness import source_info
-from ..downstream.target import probe_classes, probe_source
+from ..downstream.target import Target
 from ..prepared.cache import PreparedSource
 from ..train.metric_log import read_metrics
 from .corruption_panel import corruption_panel
@@ -31,9 +31,9 @@ def data_pictures(config, root, out_dir) -> None:
 
 def corruption_picture(config, root, out_dir) -> Path:
     """OUT_DIR/corruptions.png: the first val scan under every corruption (the robustness job)."""
-    src = PreparedSource(root, "val", probe_source(config).name)
-    return corruption_panel(src[0], Path(out_dir) / "corruptions.png", info=source_info(config),
-                            palette=class_palette(len(probe_classes(config)[0])))
+    t = Target.of(config, root)
+    return corruption_panel(t.val[0], Path(out_dir) / "corruptions.png", info=source_info(config),
+                            palette=class_palette(len(t.class_names)))
 
 
 def loss_curve_picture(workdir):
@@ -47,15 +47,15 @@ def loss_curve_picture(workdir):
 def prediction_pictures(config, root, first_scan: dict, out_dir, prefix: str = "prediction") -> None:
     """The first val scan in BEV coloured by each model's prediction, errors in red
     (OUT_DIR/<prefix>_<model>.png)."""
-    f = PreparedSource(root, "val", probe_source(config).name)[0]
-    palette = class_palette(len(probe_classes(config)[0]))
+    t = Target.of(config, root)
+    f, palette = t.val[0], class_palette(len(t.class_names))
     for name, pred in first_scan.items():
         prediction_bev(f, pred, Path(out_dir) / f"{prefix}_{name}.png", palette)
 
 
 def instance_pictures(config, root, first_scan: dict, out_dir) -> None:
     """The first val scan in BEV coloured by each model's predicted instance (stuff grey)."""
-    f = PreparedSource(root, "val", probe_source(config).name)[0]
+    f = Target.of(config, root).val[0]
     for name, (_, inst) in first_scan.items():
         instance_bev(f, inst, Path(out_dir) / f"panoptic_{name}.png")
 
@@ -66,6 +66,6 @@ PICTURE_SCORE = 0.3  # the detection pictures draw predictions scoring at least 
 def detection_pictures(config, root, first_scan: dict, out_dir) -> None:
     """The first val scan in BEV with its ground-truth boxes (blue) and each model's scoring at
     least PICTURE_SCORE (red), as the paper's qualitative figure."""
-    f = PreparedSource(root, "val", probe_source(config).name)[0]
+    f = Target.of(config, root).val[0]
     for name, (boxes, scores) in first_scan.items():
         detection_bev(f, boxes, Path(out_dir) / f"detection_{name}.png", scores, PICTURE_SCORE)
