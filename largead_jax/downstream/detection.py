@@ -39,7 +39,7 @@ from .features import apply_eval
 from .finetune import FinetuneSpec, finetune_config, train_downstream
 from .label_fraction import fraction_subset
 from .metrics import detection_scores
-from .target import Target, probe_classes
+from .target import Target, probe_classes, roster
 
 log = logging.getLogger(__name__)
 
@@ -281,9 +281,7 @@ def detection(config, root, backbones: dict, workdir, progress: bool = True) -> 
             raise ValueError(f"{val.dir}: frame {f.item} has no boxes; detection scoring needs them")
         keep = task.channel_of(f.boxes.cls) >= 0
         gt += box_dicts(f.item, f.boxes.select(keep), class_names)
-    backbones = dict(backbones)
-    if dc.compare_random or not backbones:
-        backbones.setdefault("random_init", None)
+    backbones = roster(config, backbones)
     models, first_scan = {}, {}
     f0 = val[0]
     for frac in config.detection.fractions:

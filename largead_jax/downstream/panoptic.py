@@ -26,7 +26,7 @@ from .features import apply_eval, scan_batch
 from .finetune import finetune
 from .label_fraction import fraction_subset
 from .metrics import panoptic_scores
-from .target import Target
+from .target import Target, roster
 
 
 # The smallest unmatched segment that counts as a false positive / negative, per protocol:
@@ -93,9 +93,7 @@ def panoptic(config, root, backbones: dict, workdir, progress: bool = True) -> t
     t = Target.of(config, root)
     train, val, stats, names, class_names, things = t.train, t.val, t.stats, t.in_features, t.class_names, t.things
     min_points, min_points_from = min_points_rule(t.name, int(pc.min_points))
-    backbones = dict(backbones)
-    if dc.compare_random or not backbones:
-        backbones.setdefault("random_init", None)
+    backbones = roster(config, backbones)
     models, first_scan = {}, {}
     f0 = val[0]
     for frac in pc.fractions:

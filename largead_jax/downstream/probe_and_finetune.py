@@ -19,7 +19,7 @@ from ..prepared.feature_stats import normalised_features
 from .features import random_backbone
 from .label_fraction import fraction_subset
 from .probe import evaluate_predictor, fit_probe
-from .target import Target
+from .target import Target, roster
 
 JOBS = ("linear_probe", "finetune")
 
@@ -31,9 +31,7 @@ def downstream(config, root, backbones: dict, workdir, job: str, progress: bool 
     dc, t = config.downstream, Target.of(config, root)
     train, val, stats, names, CLASS_NAMES = t.train, t.val, t.stats, t.in_features, t.class_names
     idx, frac = fraction_subset(train.items, float(dc.label_fraction), dc.fraction_mode)
-    backbones = dict(backbones)
-    if dc.compare_random or not backbones:
-        backbones.setdefault("random_init", None)
+    backbones = roster(config, backbones)
     models, first_scan = {}, {}
     f0 = val[0]
     for name, bb in backbones.items():

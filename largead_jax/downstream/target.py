@@ -52,3 +52,13 @@ class Target:
     def stats(self) -> dict:
         """Feature statistics of the train split (Eq. 11's normalisation, train and val alike)."""
         return self.train.stats()
+
+
+def roster(config, backbones: dict) -> dict:
+    """The backbones a downstream job compares: name -> (params, batch_stats) as given, then
+    "random_init" -> None (each job draws its own random initialisation) when
+    downstream.compare_random, or when none is given."""
+    out = dict(backbones)
+    if config.downstream.compare_random or not out:
+        out.setdefault("random_init", None)
+    return out

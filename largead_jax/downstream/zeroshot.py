@@ -40,7 +40,7 @@ from .finetune import FinetuneSpec, finetune_config, train_downstream
 from .language_teacher import (RULES_VERSION, SIM_BLUR_PX, SIM_CONFUSE_MAX, SIM_DIM, SIM_NOISE, build_language_teacher,
                                prompts)
 from .metrics import confusion_matrix, mean_class_accuracy, miou
-from .target import Target
+from .target import Target, roster
 
 
 def teacher_identity(config) -> dict:
@@ -218,9 +218,7 @@ def zeroshot(config, root, backbones: dict, workdir, progress: bool = True) -> t
     train_t.fill(range(len(train)), progress, "teacher features (train)")
     val_t.fill(range(len(val)), progress, "teacher features (val)")
     text = teacher.text_embeddings(names, zc.prompt)
-    backbones = dict(backbones)
-    if dc.compare_random or not backbones:
-        backbones.setdefault("random_init", None)
+    backbones = roster(config, backbones)
     models, first_scan = {}, {}
     f0 = val[0]
     for name, bb in backbones.items():
