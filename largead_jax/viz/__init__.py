@@ -1,4 +1,1 @@
-"""Pictures: camera overlays and bird's-eye views."""
-from .draw import bev, camera_overlay, id_colours, depth_colours
-
-__all__ = ["bev", "camera_overlay", "id_colours", "depth_colours"]
+"""Pictures: camera overlays, bird's-eye views, and what each job draws (job_pictures)."""
