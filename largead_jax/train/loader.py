@@ -122,72 +122,95 @@ class PretrainLoader:
     def _scan(self, entry: SourceEntry, index: int, frame, slot: int, cam_names, centre, draw, tmp_ids=None,
               tmp_slot: int = 0) -> dict:
         """One scan's arrays. cam_names / centre (world frame): the draw's cameras and crop
-        centre; draw(purpose): this frame's random streams. tmp_ids: its temporal segment ids
-        (pair partners share tmp_slot, so one segment has one id in both frames of the pair)."""
+        centre; draw(purpose): this frame's random streams (0 extrinsic noise, 1 image flips,
+        2 augmentation and crop). tmp_ids: its temporal segment ids (pair partners share
+        tmp_slot, so one segment has one id in both frames of the pair)."""
         pc = self.cfg
         maps, classes = entry.data.superpixels(index, pc.superpixel_kind)
         if pc.id_mode == "per_class" and classes is None:
             raise ValueError(f"id_mode per_class needs superpixels with classes, '{pc.superpixel_kind}' has none")
-        if self.cdp_kind is not None:
-            cls_maps, cls_of = entry.data.superpixels(index, self.cdp_kind)
-            if cls_of is None:
-                raise ValueError(f"loss.cdp.class_kind '{self.cdp_kind}' has no classes (use a VFM kind such as 'seem')")
-        cams = frame.cameras
-        if pc.misalignment_percent:
-            cams = perturbed_cameras(frame, float(pc.misalignment_percent), draw(0))
-        names = [c.name for c in cams]
-        chosen = [names.index(n) for n in cam_names]
-        H, W = self.hw
-        resized = [resize_camera(cams[ci].image, maps[ci], cams[ci].K, self.hw) for ci in chosen]
-        projs = [Projection(cams[ci].name, *project_points(frame.points, K, cams[ci].T_cam_lidar, self.hw))
-                 for ci, (_, _, K) in zip(chosen, resized)]
+        chosen, resized, projs = self._views(frame, maps, cam_names, draw)
         sps = superpoints(frame.num_points, projs, [ids for _, ids, _ in resized],
                           [classes[ci] for ci in chosen] if classes is not None else None, pc.id_mode, self.smax)
         base = slot * self.cams * self.smax  # this scan's slot in the shard's superpixel id space
         point_ids = np.where(sps.point_ids >= 0, sps.point_ids + base, -1).astype(np.int32)
-        point_cls = np.full(frame.num_points, -1, np.int32)
-        if self.cdp_kind is not None:  # VFM class under each matched point
-            cs = superpoints(frame.num_points, projs, [resize_ids(cls_maps[ci], self.hw) for ci in chosen],
-                             [cls_of[ci] for ci in chosen], "per_class", self.num_classes)
-            if cs.dropped:
-                raise ValueError(f"{entry.data.dir}: item {index} has VFM classes >= loss.cdp.num_classes "
-                                 f"{self.num_classes}")
-            point_cls = cs.point_ids
-        images = np.zeros((self.cams, H, W, 3), np.uint8)
-        pix_ids = np.full((self.cams, H, W), -1, np.int32)
-        point_pix = np.full(frame.num_points, -1, np.int32)
-        flips = draw(1)
-        for c, ((img, _, _), ids, pr) in enumerate(zip(resized, sps.pixel_ids, projs)):
-            gids = np.where(ids >= 0, ids + base, -1)
-            col = pr.pixels[:, 1]
-            if pc.augment.image_flip and flips.random() < 0.5:
-                img, gids, col = img[:, ::-1], gids[:, ::-1], W - 1 - col  # image, superpixels, pixels mirror together
-            images[c], pix_ids[c] = img, gids
-            if self.ppkt:  # each point's pixel in the shard's flat pixel array (first camera that sees it)
-                free = point_pix[pr.point_idx] < 0
-                flat = (((slot * self.cams + c) * H + pr.pixels[:, 0]) * W + col).astype(np.int32)
-                point_pix[pr.point_idx[free]] = flat[free]
-        tmp, tmp_dropped = np.full(frame.num_points, -1, np.int32), 0
-        if tmp_ids is not None:
-            if len(tmp_ids) != frame.num_points:
-                raise ValueError(f"{entry.data.dir}: temporal ids of item {index} have {len(tmp_ids)} rows for "
-                                 f"{frame.num_points} points (stale cache: re-run prepare)")
-            t = np.asarray(tmp_ids, np.int32)
-            over = t >= self.tmax
-            tmp_dropped = len(np.unique(t[over])) if over.any() else 0
-            tmp = np.where((t >= 0) & ~over, t + tmp_slot * self.tmax, -1).astype(np.int32)
-        feats = entry.norm(frame.features)
+        point_cls = self._point_classes(entry, index, frame, chosen, projs)
+        images, pix_ids, point_pix = self._images(frame, slot, base, resized, sps.pixel_ids, projs, draw(1))
+        tmp, tmp_dropped = self._temporal_ids(entry, index, frame, tmp_ids, tmp_slot)
         rng = draw(2)
         pts = augment_from_config(frame.points, rng, pc.augment)
         local = None
         if centre is not None:  # the world centre in this frame's LiDAR coordinates (before augmentation)
             pose = np.asarray(frame.pose, np.float64)
             local = pose[:3, :3].T @ (centre - pose[:3, 3])
-        per_point, cropped = crop(dict(points=pts, feats=feats.astype(np.float32), sp=point_ids, tmp=tmp,
-                                       cls=point_cls, pix=point_pix), int(pc.max_points_per_scan), rng, pc.crop,
+        per_point, cropped = crop(dict(points=pts, feats=entry.norm(frame.features).astype(np.float32), sp=point_ids,
+                                       tmp=tmp, cls=point_cls, pix=point_pix), int(pc.max_points_per_scan), rng, pc.crop,
                                   points=frame.points, centre=None if local is None else local[:2])
         return dict(per_point, images=images, pix_ids=pix_ids, dropped=sps.dropped, cropped=cropped,
                     tmp_dropped=tmp_dropped)
+
+    def _views(self, frame, maps, cam_names, draw):
+        """The chosen cameras (indices), each resized with its superpixels and intrinsics to the
+        training size, and the points' projection into each (extrinsics perturbed when
+        pretrain.misalignment_percent: the Table "sensors" study)."""
+        cams = frame.cameras
+        if self.cfg.misalignment_percent:
+            cams = perturbed_cameras(frame, float(self.cfg.misalignment_percent), draw(0))
+        names = [c.name for c in cams]
+        chosen = [names.index(n) for n in cam_names]
+        resized = [resize_camera(cams[ci].image, maps[ci], cams[ci].K, self.hw) for ci in chosen]
+        projs = [Projection(cams[ci].name, *project_points(frame.points, K, cams[ci].T_cam_lidar, self.hw))
+                 for ci, (_, _, K) in zip(chosen, resized)]
+        return chosen, resized, projs
+
+    def _point_classes(self, entry, index, frame, chosen, projs) -> np.ndarray:
+        """(N,) the VFM class under each matched point for L_cdp, -1 where none (or L_cdp off)."""
+        point_cls = np.full(frame.num_points, -1, np.int32)
+        if self.cdp_kind is None:
+            return point_cls
+        cls_maps, cls_of = entry.data.superpixels(index, self.cdp_kind)
+        if cls_of is None:
+            raise ValueError(f"loss.cdp.class_kind '{self.cdp_kind}' has no classes (use a VFM kind such as 'seem')")
+        cs = superpoints(frame.num_points, projs, [resize_ids(cls_maps[ci], self.hw) for ci in chosen],
+                         [cls_of[ci] for ci in chosen], "per_class", self.num_classes)
+        if cs.dropped:
+            raise ValueError(f"{entry.data.dir}: item {index} has VFM classes >= loss.cdp.num_classes "
+                             f"{self.num_classes}")
+        return cs.point_ids
+
+    def _images(self, frame, slot, base, resized, pixel_ids, projs, flips):
+        """The scan's camera images and superpixel ids in the shard's id space, flipped together
+        (pretrain.augment.image_flip), and each point's pixel in the shard's flat pixel array
+        for PPKT (the first camera that sees it; -1 where none or PPKT off)."""
+        H, W = self.hw
+        images = np.zeros((self.cams, H, W, 3), np.uint8)
+        pix_ids = np.full((self.cams, H, W), -1, np.int32)
+        point_pix = np.full(frame.num_points, -1, np.int32)
+        for c, ((img, _, _), ids, pr) in enumerate(zip(resized, pixel_ids, projs)):
+            gids = np.where(ids >= 0, ids + base, -1)
+            col = pr.pixels[:, 1]
+            if self.cfg.augment.image_flip and flips.random() < 0.5:
+                img, gids, col = img[:, ::-1], gids[:, ::-1], W - 1 - col  # image, superpixels, pixels mirror together
+            images[c], pix_ids[c] = img, gids
+            if self.ppkt:
+                free = point_pix[pr.point_idx] < 0
+                flat = (((slot * self.cams + c) * H + pr.pixels[:, 0]) * W + col).astype(np.int32)
+                point_pix[pr.point_idx[free]] = flat[free]
+        return images, pix_ids, point_pix
+
+    def _temporal_ids(self, entry, index, frame, tmp_ids, tmp_slot) -> tuple[np.ndarray, int]:
+        """((N,) temporal segment ids in the shard's space, -1 = none; segments beyond
+        pretrain.max_temporal_segments, dropped and counted)."""
+        tmp = np.full(frame.num_points, -1, np.int32)
+        if tmp_ids is None:
+            return tmp, 0
+        if len(tmp_ids) != frame.num_points:
+            raise ValueError(f"{entry.data.dir}: temporal ids of item {index} have {len(tmp_ids)} rows for "
+                             f"{frame.num_points} points (stale cache: re-run prepare)")
+        t = np.asarray(tmp_ids, np.int32)
+        over = t >= self.tmax
+        dropped = len(np.unique(t[over])) if over.any() else 0
+        return np.where((t >= 0) & ~over, t + tmp_slot * self.tmax, -1).astype(np.int32), dropped
 
     # ------------------------------------------------------------------ one batch
     def batch(self, step: int):
