@@ -24,7 +24,8 @@
 # ZEROSHOT_SCRATCH: this experiment's prepared data (source N alone) and workdirs (default
 # /tmp/largead_zeroshot_full);
 # ZEROSHOT_RESULTS: where eval.json per seed and summary.json go (default docs/zeroshot/full);
-# ZEROSHOT_STEPS: distillation steps (default 300). Finished seeds are read back, not rerun.
+# ZEROSHOT_STEPS: distillation steps (default 300); ZEROSHOT_SEEDS: comma-separated seeds (default
+# 0,1,2). Finished seeds are read back, not rerun.
 
 # %%
 import importlib.util
@@ -41,7 +42,7 @@ ABLATION = Path(os.environ.get("ABLATION_SCRATCH", "/tmp/largead_ablation_full")
 SCRATCH = Path(os.environ.get("ZEROSHOT_SCRATCH", "/tmp/largead_zeroshot_full"))
 RESULTS = Path(os.environ.get("ZEROSHOT_RESULTS", ROOT / "docs" / "zeroshot" / "full"))
 STEPS = int(os.environ.get("ZEROSHOT_STEPS", "300"))
-SEEDS = (0, 1, 2)
+SEEDS = tuple(int(x) for x in os.environ.get("ZEROSHOT_SEEDS", "0,1,2").split(","))
 ROW = "c_sam_800"   # the budget table's row (c) at 800 steps: its run_key names the checkpoint
 
 
@@ -72,7 +73,7 @@ def run_seed(seed: int) -> dict:
     c.data.dataset_dir = str(SCRATCH / "data")
     c.downstream.update(checkpoint=str(checkpoint(seed)), compare_random=True)
     c.finetune.update(steps=STEPS, log_every=max(1, STEPS // 10), checkpoint_every=max(1, STEPS // 3))
-    work = SCRATCH / "zeroshot" / f"seed{seed}"
+    work = SCRATCH / "zeroshot" / f"steps{STEPS}_seed{seed}"
     res = run(c, work)["eval"]
     RESULTS.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1))
@@ -99,5 +100,6 @@ if __name__ == "__main__":
         s = summary[key]
         d = s["pretrained_minus_random"]
         mean = lambda v: sum(v.values()) / len(v)  # noqa: E731
-        print(f"{key}: random init {mean(s['random_init']):.2f} | from LargeAD (c) {mean(s['pretrained']):.2f} | "
-              f"paired difference {d['mean']:+.2f} [{d['lo']:+.2f}, {d['hi']:+.2f}] (95%, n={d['n']})")
+        diff = f"paired difference {d['mean']:+.2f} [{d['lo']:+.2f}, {d['hi']:+.2f}] (95%, n={d['n']})" if d else \
+            "one seed: no interval"
+        print(f"{key}: random init {mean(s['random_init']):.2f} | from LargeAD (c) {mean(s['pretrained']):.2f} | {diff}")
