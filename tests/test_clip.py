@@ -182,3 +182,24 @@ def test_torchscript_archives_are_read_without_running_them(tmp_path):
     pooled = C.ClipVisual(clip.visual.arch, "quick_gelu", pooled=True).apply(clip.visual_vars, img)
     with torch.no_grad():
         _close(pooled, m.encode_image(_torch_image(img)).numpy())
+
+
+@pytest.mark.slow
+def test_vit_b16_at_full_size_matches_open_clip():
+    """ViT-B/16 itself (open_clip's architecture, random weights): the arch read off the state
+    dict is CLIP_VITB16's, and the dense and text towers match at 1e-4 of scale."""
+    from largead_jax.models.teachers import CLIP_VITB16
+
+    torch.manual_seed(0)
+    m = open_clip.create_model("ViT-B-16-quickgelu", pretrained=None).eval()
+    vis, txt, vv, tv = C.convert_state_dict({k: v.numpy() for k, v in m.state_dict().items()})
+    assert vis == CLIP_VITB16 and (txt.width, txt.layers, txt.embed) == (512, 12, 512)
+    img = np.random.default_rng(0).integers(0, 256, (1, 224, 224, 3)).astype(np.uint8)
+    with torch.no_grad():
+        _close(C.ClipVisual(vis, "quick_gelu", pooled=True).apply(vv, img), m.encode_image(_torch_image(img)).numpy())
+    wide = np.random.default_rng(1).integers(0, 256, (1, 160, 288, 3)).astype(np.uint8)
+    _close(C.ClipVisual(vis, "quick_gelu").apply(vv, wide), _maskclip_reference(m, wide))
+    tok = ClipTokenizer()
+    prompts = ["a car in a scene", "a driveable surface in a scene"]
+    with torch.no_grad():
+        _close(C.ClipText(txt, "quick_gelu").apply(tv, tok(prompts)), m.encode_text(torch.tensor(tok(prompts)).long()).numpy())
