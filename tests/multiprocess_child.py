@@ -22,6 +22,10 @@ c.data.dataset_dir = data
 c.model.update(arch="minkunet18", width=0.125, buckets=(16384,))
 c.pretrain.update(steps=2, batch_size=4, num_shards=2, image_hw=(48, 80), cameras_per_scan=1, log_every=1,
                   checkpoint_every=2, max_points_per_scan=3000, prefetch=1)
+# L_vfm alone: the collectives under test are the same for every term (test_sharding.py checks
+# each term's sharded step), and each term more is compile time in three processes
+c.loss.tmp.enabled = c.loss.p2s.enabled = c.loss.cdp.enabled = False
+c.teacher.endpoint = "stage3"  # the shallowest endpoint: less teacher to compile three times
 if pid >= 0:
     c.distributed.update(enabled=True, coordinator_address=f"localhost:{port}", num_processes=nproc, process_id=pid)
 maybe_initialize_distributed(c)

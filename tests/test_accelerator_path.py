@@ -148,6 +148,7 @@ def test_forcing_an_implementation_by_environment(tmp_path):
     assert counts["table"] == 0 and counts.get("native", 1) > 0
 
 
+@pytest.mark.slow  # 50 s of CI for a benchmark script; run before taking it to a GPU (-m slow)
 def test_the_gpu_benchmark_runs_dry_on_the_cpu(tmp_path):
     import json
 
