@@ -9,9 +9,8 @@ import jax
 import numpy as np
 
 from ..models.backbones import build_backbone
-from ..prepared.cache import PreparedSource
 from ..train.scans import collate
-from .target import probe_source
+from .target import Target
 
 
 @functools.partial(jax.jit, static_argnames="model")
@@ -44,7 +43,7 @@ def random_backbone(config, root, seed: int | None = None):
     """(params, batch_stats) of a randomly initialised backbone (the baseline), drawn with `seed`
     (default config.seed); the downstream source's first train scan gives the input shapes."""
     mc = config.model
-    f0 = PreparedSource(root, "train", probe_source(config).name)[0]
+    f0 = Target.of(config, root).train[0]
     b = scan_batch(mc, f0.points, f0.features[:, :len(mc.in_features)])  # values unused: shapes only
     v = init_variables(jax.random.key(int(config.seed if seed is None else seed)), b.point_feats, b.sparse,
                        model=backbone(config))
@@ -64,8 +63,8 @@ def reestimate_batch_stats(config, params, batch_stats, root, passes: int = 2, m
     has, and the probe of it is a weaker baseline than it needs to be."""
     from ..prepared.feature_stats import normalised_features
 
-    src = PreparedSource(root, "train", probe_source(config).name)
-    stats, names = src.stats(), tuple(config.model.in_features)
+    t = Target.of(config, root)
+    src, stats, names = t.train, t.stats, t.in_features
     model = backbone(config)
     for _ in range(passes):
         for i in range(min(len(src), max_frames)):

@@ -21,7 +21,7 @@ from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
 from .features import backbone_features
 from .metrics import confusion_matrix, miou
-from .target import probe_source
+from .target import Target
 
 
 class FeatureExtractor:
@@ -152,8 +152,8 @@ def fit_probe(config, root, params, batch_stats, num_classes, progress=True, see
     """The probe of one backbone, trained on the train split of the probe source (the frames
     `indices`, default all, or the first probe.max_train_frames)."""
     pc = config.probe
-    train = PreparedSource(root, "train", probe_source(config).name)
-    stats = train.stats()
+    t = Target.of(config, root)
+    train, stats = t.train, t.stats
     ex = FeatureExtractor(config, params, batch_stats)
     names = tuple(config.model.in_features)
     if indices is None:
@@ -187,10 +187,9 @@ def evaluate_predictor(predict_fn, frames, stats, names, class_names) -> dict:
 
 def linear_probe(config, root, params, batch_stats, class_names, progress=True, seed=0) -> dict:
     """Probe one backbone: train on the train split of the probe source, evaluate on its val split."""
-    src_cfg = probe_source(config)
+    t = Target.of(config, root)
     probe = fit_probe(config, root, params, batch_stats, len(class_names), progress, seed)
-    val = PreparedSource(root, "val", src_cfg.name)
-    frames = cropped((val[i] for i in progress_bar(range(len(val)), desc="probe (val)", unit="scan", enabled=progress)),
-                     config)
-    out = evaluate_frames(probe, frames, tuple(config.model.in_features), class_names)
-    return {**out, "source": src_cfg.name, "train_frames": probe.train_frames, "probe_history": probe.history}
+    frames = cropped((t.val[i] for i in progress_bar(range(len(t.val)), desc="probe (val)", unit="scan",
+                                                     enabled=progress)), config)
+    out = evaluate_frames(probe, frames, t.in_features, class_names)
+    return {**out, "source": t.name, "train_frames": probe.train_frames, "probe_history": probe.history}
