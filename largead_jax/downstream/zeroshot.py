@@ -62,8 +62,9 @@ class TeacherFeatures:
         self.teacher, self.src, self.dir = teacher, source, Path(cache_dir) / source.split
         self.dir.mkdir(parents=True, exist_ok=True)
 
-    def __call__(self, i: int) -> tuple[np.ndarray, np.ndarray]:
-        fr = self.src[i]
+    def __call__(self, i: int, frame=None) -> tuple[np.ndarray, np.ndarray]:
+        """frame: scan i when the caller has read it already (a prepared frame is decompressed once)."""
+        fr = self.src[i] if frame is None else frame
         path = self.dir / f"{fr.item}.npz"
         if path.exists():
             with np.load(path) as z:
@@ -98,7 +99,7 @@ class DistillLoader:
         for _ in range(int(fc.batch_size)):
             i = self.idx[int(rng.integers(len(self.idx)))]
             fr = self.src[i]
-            t, s = self.targets(i)
+            t, s = self.targets(i, fr)
             p = augment_from_config(fr.points, rng, fc.augment)
             arrays = dict(p=p, f=normalised_features(fr, self.stats, self.names), t=t, s=s)
             scan, _ = crop(arrays, int(fc.max_points_per_scan), rng, fc.crop, points=p)
@@ -187,7 +188,7 @@ def teacher_scores(teacher, val: PreparedSource, targets: TeacherFeatures, text,
     pts, pix, has_pixels = np.zeros((C, C), np.int64), np.zeros((C, C), np.int64), True
     for i in range(len(val)):
         fr = val[i]
-        f, seen = targets(i)
+        f, seen = targets(i, fr)
         if seen.any():
             pts += confusion_matrix(nearest_class(f[seen], text), fr.labels[seen], C)
         for cam in fr.cameras:
@@ -233,7 +234,7 @@ def zeroshot(config, root, backbones: dict, workdir, progress: bool = True) -> t
                 raise ValueError(f"{val.dir}: frame {fr.item} has no labels; zero-shot evaluation needs labelled scans")
             conf += confusion_matrix(pred.predict(fr.points, normalised_features(fr, stats, feat_names)), fr.labels,
                                      len(class_names))
-            out_of_view += int((~val_t(i)[1] & (fr.labels > 0)).sum())
+            out_of_view += int((~val_t(i, fr)[1] & (fr.labels > 0)).sum())
         models[name] = {**scores(conf, class_names), "val_points_out_of_view": out_of_view}
         first_scan[name] = pred.predict(f0.points, normalised_features(f0, stats, feat_names))
     first = next(iter(models.values()))
