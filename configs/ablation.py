@@ -6,8 +6,8 @@
 Tables (the paper's, on the three embedded sources N = nuscenes_like, K = kitti_like, W = waymo_like):
 - "ablation": random init (and random init with batch norm re-estimated), (a) SLIC, (b) SLIC + STC,
   (c) VFM (SAM-like and SEEM-like), (d) VFM + STC, (e) VFM + P2S, (f) VFM + STC + P2S, all pretrained
-  on N; (g) = (f) + CDP, pretrained on N, K and W. Columns: LP and few-shot fine-tuning on N,
-  few-shot fine-tuning on K and W.
+  on N; (g) = (f) + CDP, pretrained on N, K and W. Columns: LP on N (every row, 5 seeds) and
+  few-shot fine-tuning on N (random init, (a), (c) SAM, (f), (g), 3 seeds).
 - "sources": the full model pretrained on N, K, W, N+K, N+W, K+W, N+K+W (L_cdp when two sources
   meet), LP and few-shot fine-tuning on each of the three.
 - Controls of L_cdp: "(f) on N+K+W, no CDP" (Table "ablation") and "N+K+W, no CDP" (Table
@@ -70,7 +70,7 @@ NAMES = {"random": "random init", "random_bn": "random init, BN re-estimated", "
          "f": "(f) VFM+STC+P2S", "g": "(g) all+CDP",
          "f_nkw": "(f) on N+K+W, no CDP", "NKW_nocdp": "N+K+W, no CDP"}
 # evaluations per table: (kind, target source)
-EVALS = {"ablation": (("lp", "N"), ("ft", "N"), ("ft", "K"), ("ft", "W")),
+EVALS = {"ablation": (("lp", "N"), ("ft", "N")),
          "sources": tuple((k, s) for s in "NKW" for k in ("lp", "ft")),
          "sensors": (("lp", "N"), ("ft", "N")),
          "sweep": (("lp", "N"),), "budget": (("lp", "N"),)}
@@ -91,16 +91,25 @@ SETTINGS = {
                         "budget": (0, 1, 2)},
                  rows=None, steps=800, arch="minkunet18", width=0.25, scenes=(10, 5, 6), points=12000,
                  image_hw=(192, 320), buckets=(16384, 32768, 65536, 131072), finetune_steps=100, probe_steps=20000,
-                 fraction=10.0, evals=EVALS),
+                 fraction=10.0, evals=EVALS,
+                 # Table "ablation": rows and seeds that are also fine-tuned (few-shot on N)
+                 finetuned={"ablation": (("random", "a", "c_sam", "f", "g"), (0, 1, 2))}),
 }
 
 
-def evals(setting: str, table: str, row: str | None = None) -> tuple:
+def evals(setting: str, table: str, row: str | None = None, seed: int | None = None) -> tuple:
     """The (kind, target source) evaluations of a table's runs in a setting. The random row with
     batch norm re-estimated is only linear-probed: fine-tuning re-trains batch norm, and its
-    fine-tuning would be random init's (the same run directory, whose checkpoints it would restore)."""
+    fine-tuning would be random init's (the same run directory, whose checkpoints it would restore).
+    In the full setting's Table "ablation", few-shot fine-tuning runs for the rows and seeds of
+    FINETUNED only (the issue's plan: LP at 5 seeds for every row, FT on N for four rows at 3)."""
     e = SETTINGS[setting]["evals"][table]
-    return tuple(x for x in e if x[0] == "lp") if row == "random_bn" else e
+    if row == "random_bn":
+        return tuple(x for x in e if x[0] == "lp")
+    ft = SETTINGS[setting].get("finetuned", {}).get(table)
+    if ft is not None and row is not None and (row not in ft[0] or (seed is not None and seed not in ft[1])):
+        return tuple(x for x in e if x[0] == "lp")
+    return e
 
 
 def rows(setting: str, table: str) -> tuple:

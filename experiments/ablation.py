@@ -87,7 +87,7 @@ for seed, table in order:
                 continue
             r = json.loads(path.read_text())
         else:
-            r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.evals(SETTING, table, row), path,
+            r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.evals(SETTING, table, row, seed), path,
                                  configs.FRACTION_MODE, bn_reestimate=row == "random_bn")
         for col, ev in r["evals"].items():
             per_seed.setdefault(table, {}).setdefault(row, {}).setdefault(col, {})[seed] = ev["miou"]

@@ -68,7 +68,10 @@ def test_rows_switch_what_they_name_and_share_the_protocol():
     rnd, rbn = (cfg.get_config(f"setting=full,table=ablation,row={r},seed=1") for r in ("random", "random_bn"))
     assert ablation.run_key(rnd) == ablation.run_key(rbn)
     assert cfg.evals("full", "ablation", "random_bn") == (("lp", "N"),)
-    assert cfg.evals("full", "ablation", "random") == cfg.evals("full", "ablation", "a") == cfg.EVALS["ablation"]
+    assert cfg.evals("full", "ablation", "random", 0) == cfg.evals("full", "ablation", "a", 2) == cfg.EVALS["ablation"]
+    # few-shot fine-tuning in Table "ablation" only for its four rows (and random init) at seeds 0-2
+    assert cfg.evals("full", "ablation", "a", 3) == cfg.evals("full", "ablation", "b", 0) == (("lp", "N"),)
+    assert cfg.evals("full", "sources", "NK", 0) == cfg.EVALS["sources"]
 
 
 def test_notebook_runs_in_its_smoke_setting(tmp_path):
