@@ -42,7 +42,7 @@ def main():
         c.data.dataset_dir = str(root)
         state, last = pretrain(c, work / f"teacher_{weights}")
         state = jax.device_get(state)
-        r = linear_probe(c, root, state["params"]["backbone"], state["batch_stats"]["backbone"], CLASS_NAMES)
+        r = linear_probe(c, root, *state.backbone, CLASS_NAMES)
         res[f"teacher_{weights}_miou"] = r["miou"]
         res[f"teacher_{weights}_final_loss"] = last.get("loss")
     rp, rs = random_backbone(base, root)

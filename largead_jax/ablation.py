@@ -101,7 +101,7 @@ def run_row(config, scratch, dataset, evals, result_path, fraction_modes: dict, 
     if Objective.from_config(config).terms:
         state, last = pretrain(config, work, progress=progress)
         state = jax.device_get(state)
-        backbone = (state["params"]["backbone"], state["batch_stats"]["backbone"])
+        backbone = state.backbone
         res.setdefault("pretrain", {"final_loss": last.get("loss"),
                                     "terms": {k: v for k, v in last.items() if k.startswith("loss_")},
                                     "records": [_kept(r) for r in read_metrics(work / "metrics.jsonl")]})

@@ -84,7 +84,7 @@ def downstream_backbones(config, workdir, out: dict) -> dict:
     if ck == "":
         state, out["pretrain"] = _pretrain(config, workdir)
         state = jax.device_get(state)
-        return {"pretrained": (state["params"]["backbone"], state["batch_stats"]["backbone"])}
+        return {"pretrained": state.backbone}
     params, stats, meta = load_backbone(ck)
     print(f"backbone from {ck} (step {meta.get('step')})")
     return {"pretrained": (params, stats)}
@@ -94,7 +94,7 @@ def probe_both(config, root, state, workdir) -> dict:
     """Linear-probe the pretrained backbone and a random one the same way; write eval.json."""
     state = jax.device_get(state)
     CLASS_NAMES = probe_classes(config)[0]
-    pre = linear_probe(config, root, state["params"]["backbone"], state["batch_stats"]["backbone"], CLASS_NAMES)
+    pre = linear_probe(config, root, *state.backbone, CLASS_NAMES)
     rp, rs = random_backbone(config, root)
     rnd = linear_probe(config, root, rp, rs, CLASS_NAMES)
     rnd_bn = linear_probe(config, root, *reestimate_batch_stats(config, rp, rs, root), CLASS_NAMES)

@@ -31,6 +31,6 @@ if pid >= 0:
 maybe_initialize_distributed(c)
 assert len(jax.devices()) == 2, jax.devices()
 state, last = pretrain(c, work, progress=False)
-leaves = [np.asarray(x.addressable_data(0)) for x in jax.tree_util.tree_leaves(state["params"])]
+leaves = [np.asarray(x.addressable_data(0)) for x in jax.tree_util.tree_leaves(state.params)]
 np.save(f"{work}/params_{pid}.npy", np.concatenate([v.ravel() for v in leaves]))
 print("loss", last["loss"], flush=True)

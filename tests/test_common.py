@@ -79,7 +79,7 @@ def test_every_expected_failure_is_one_error_line(capsys):
     from largead_jax.sparse.native import NativeBuildError
     from largead_jax.superpixels.vfm_files import VFMFileError
     from largead_jax.train.checkpoint import CheckpointError
-    from largead_jax.train.loop import NonFiniteLoss
+    from largead_jax.common.errors import NonFiniteLoss
     from largead_jax.train.metric_log import MetricsFileError
 
     kinds = (ConfigError, CacheError, SourceError, VFMFileError, CapacityError, CheckpointError, TorchCheckpointError,

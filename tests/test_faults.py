@@ -111,7 +111,7 @@ def test_checkpoints_of_another_config_are_refused_then_moved_aside_on_request(t
     c2 = c.copy_and_resolve_references()
     c2.seed, c2.restart = 1, True  # another seed: the same compiled step as the fixture's run
     state, last = pretrain(c2, work, progress=False)
-    assert int(state["step"]) == 2 and last["step"] == 2
+    assert int(state.step) == 2 and last["step"] == 2
     stale = sorted(p.name for p in work.iterdir() if ".stale-" in p.name)
     assert [s.split(".stale-")[0] for s in stale] == ["checkpoints", "metrics.jsonl"]  # nothing lost
     _, last = pretrain(c, _copy(trained[1], tmp_path / "again"), progress=False)  # the same config: nothing to do
@@ -224,7 +224,8 @@ def jax_leaves(tree):
 
 
 def test_a_nan_loss_stops_training_and_saves_nothing(tiny_prepared, tmp_path):
-    from largead_jax.train.loop import NonFiniteLoss, pretrain
+    from largead_jax.common.errors import NonFiniteLoss
+    from largead_jax.train.loop import pretrain
 
     c, _ = tiny_prepared
     c = c.copy_and_resolve_references()

@@ -76,7 +76,7 @@ def test_killed_and_resumed_run_ends_like_an_uninterrupted_one(tiny_prepared, tm
     assert [r["step"] for r in lines] == [1, 2, 3, 4]
     assert all(np.isfinite(r["loss_vfm"]) and r["dropped_superpixels"] == 0 for r in lines)
     assert all(np.isfinite(r["loss_tmp"]) and r["loss_tmp"] > 0 and r["loss_p2s"] > 0 for r in lines)
-    assert int(full["step"]) == 4 and sorted(p.name for p in (tmp_path / "a" / "checkpoints").iterdir()) == ["2", "4"]
+    assert int(full.step) == 4 and sorted(p.name for p in (tmp_path / "a" / "checkpoints").iterdir()) == ["2", "4"]
     pretrain(c, tmp_path / "b", progress=False, stop_after=3)  # "killed" after step 3, checkpoint at 2
     with open(tmp_path / "b" / "metrics.jsonl", "a") as f:  # and killed mid-write of step 4's line
         f.write('{"step": 4, "loss": 1')
@@ -280,8 +280,8 @@ def test_pinned_loss_curve_of_a_tiny_run(tiny_prepared, tmp_path):
 
     @jax.jit
     def grad_of(weights):  # batch norm synchronises over "data": a vmap of one shard names it
-        f = lambda bb: jax.grad(lambda p: shard_loss(p, state["batch_stats"], bb, tv, weights, spec)[0])(  # noqa: E731
-            state["params"])
+        f = lambda bb: jax.grad(lambda p: shard_loss(p, state.batch_stats, bb, tv, weights, spec)[0])(  # noqa: E731
+            state.params)
         return jax.tree_util.tree_map(lambda a: a[0], jax.vmap(f, axis_name="data")(full))
 
     for term in ("vfm", "tmp", "p2s"):

@@ -23,13 +23,13 @@ from pathlib import Path
 
 import jax
 import numpy as np
-import optax
 
 from ..data.frame import Boxes
 from ..models.centerpoint import CenterPoint, detection_loss
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
 from ..train.scans import collate
+from ..train.state import gradient_step
 from .attributes import predicted_attribute
 from .box_nms import DEVKIT_MAX_BOXES, rotated_nms
 from .cbgs import cbgs_indices
@@ -181,15 +181,12 @@ class DetSpec:
 @functools.partial(jax.jit, static_argnames="spec", donate_argnums=0)
 def detection_step(state, b, spec: DetSpec):
     def loss_fn(p):
-        (hms, regs), upd = spec.model.apply({"params": p, "batch_stats": state["batch_stats"]}, b.point_feats,
+        (hms, regs), upd = spec.model.apply({"params": p, "batch_stats": state.batch_stats}, b.point_feats,
                                             b.sparse, b.bev_cell, train=True, mutable=["batch_stats"])
         loss, _ = detection_loss(hms, regs, b, spec.code_weights, spec.model.groups, spec.loc_weight)
         return loss, upd["batch_stats"]
 
-    (loss, bs), g = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
-    u, opt = spec.opt.optimizer().update(g, state["opt_state"], state["params"])
-    return {"params": optax.apply_updates(state["params"], u), "batch_stats": bs, "opt_state": opt,
-            "step": state["step"] + 1}, loss
+    return gradient_step(state, loss_fn, spec.opt.optimizer())
 
 
 def _model(config, task: DetTask, batch_size: int) -> CenterPoint:

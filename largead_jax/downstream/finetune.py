@@ -20,17 +20,16 @@ import numpy as np
 import optax
 
 from .. import losses
-from ..common.errors import NonFiniteLoss
-from ..common.fingerprint import fingerprint, flatten
-from ..common.progress import progress as progress_bar
+from ..common.fingerprint import flatten
+from ..common.prefetch import threaded
 from ..models.panoptic_net import PanopticNet
 from ..models.segmenter import Segmenter
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
 from ..train.augment import augment_from_config, crop
-from ..train.checkpoint import Checkpointer
-from ..train.metric_log import MetricLog
+from ..train.run_steps import LoopSpec, run_steps
 from ..train.scans import collate
+from ..train.state import TrainState, gradient_step
 from .features import apply_eval, init_variables, scan_batch
 
 
@@ -123,7 +122,7 @@ class FinetuneSpec:
 @functools.partial(jax.jit, static_argnames="spec", donate_argnums=0)
 def finetune_step(state, b, spec: FinetuneSpec):
     def loss_fn(p):
-        out, upd = spec.model.apply({"params": p, "batch_stats": state["batch_stats"]}, b.point_feats, b.sparse,
+        out, upd = spec.model.apply({"params": p, "batch_stats": state.batch_stats}, b.point_feats, b.sparse,
                                     train=True, mutable=["batch_stats"])
         logits, offsets = out if spec.offset_weight else (out, None)
         loss = losses.segmentation_loss(logits, b.labels, b.sparse.point_mask, 0, spec.lovasz_weight)
@@ -133,10 +132,7 @@ def finetune_step(state, b, spec: FinetuneSpec):
             loss = loss + spec.offset_weight * jnp.where(on, l1, 0.0).sum() / jnp.maximum(on.sum(), 1)
         return loss, upd["batch_stats"]
 
-    (loss, bs), g = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
-    u, opt = spec.optimizer().update(g, state["opt_state"], state["params"])
-    return {"params": optax.apply_updates(state["params"], u), "batch_stats": bs, "opt_state": opt,
-            "step": state["step"] + 1}, loss
+    return gradient_step(state, loss_fn, spec.optimizer())
 
 
 def finetune_config(config, backbone, source, indices) -> dict:
@@ -170,44 +166,33 @@ def finetune(config, source: PreparedSource, indices, stats, backbone, num_class
 
 def train_downstream(config, model, optimizer, step_fn, loader, backbone, workdir, name: str, parts: dict,
                      progress: bool = True, stop_after: int | None = None) -> dict:
-    """The resumable training loop of every downstream job: `model` initialised on the loader's
-    first batch, the pretrained backbone (params, batch_stats) put in, `step_fn(state, batch) ->
-    (state, loss)` for finetune.steps steps, checkpoints every finetune.checkpoint_every under
-    WORKDIR/finetune/<name>, fingerprinted by `parts`. Returns the trained variables."""
+    """Every downstream job's training: `model` initialised on the loader's first batch, the
+    pretrained backbone (params, batch_stats) put in, `step_fn(state, batch) -> (state, loss)`
+    for finetune.steps steps through the one training loop (train/run_steps.py), checkpoints
+    under WORKDIR/finetune/<name> fingerprinted by `parts`; batches are built in a thread while
+    the device runs the step. Returns the trained variables."""
     fc = config.finetune
-    first = loader.batch(0)
-    v = init_variables(jax.random.key(int(config.seed)), *loader.model_inputs(first), model=model)
+    v = init_variables(jax.random.key(int(config.seed)), *loader.model_inputs(loader.batch(0)), model=model)
     params, bstats = v["params"], v["batch_stats"]
     if backbone is not None:  # pretrained weights in, a fresh head on top
         params = dict(params, backbone=jax.tree_util.tree_map(jnp.asarray, backbone[0]))
         bstats = dict(bstats, backbone=jax.tree_util.tree_map(jnp.asarray, backbone[1]))
-    state = {"params": params, "batch_stats": bstats, "opt_state": optimizer.init(params),
-             "step": jnp.zeros((), jnp.int32)}
-    out = Path(workdir) / "finetune" / name
-    out.mkdir(parents=True, exist_ok=True)
-    metrics = out / "metrics.jsonl"
-    total = int(fc.steps)
-    with Checkpointer(out / "checkpoints", int(fc.checkpoint_every), 1) as ck:
-        state, _, start = ck.resume(state, metrics, parts, bool(config.restart))
-        end = total if stop_after is None else min(total, start + int(stop_after))
-        bar = progress_bar(total=total, initial=start, desc=f"finetune ({name})", unit="step", enabled=progress)
-        with MetricLog(metrics, out / "tensorboard") as mlog:
-            batch = loader.batch(start) if start < end else None
-            for s in range(start, end):
-                state, loss = step_fn(state, batch)
-                if s + 1 < end:  # the next batch is built on the host while this step runs (async dispatch)
-                    batch = loader.batch(s + 1)
-                if not np.isfinite(float(loss)):
-                    raise NonFiniteLoss(f"fine-tuning ({name}) step {s + 1}: loss {float(loss)}; stopped, nothing "
-                                             "of this step was saved (lower finetune.lr)")
-                if (s + 1) % int(fc.log_every) == 0 or s + 1 == end:
-                    mlog.write({"step": s + 1, "loss": float(loss)})
-                    bar.set_postfix(loss=f"{float(loss):.3f}")
-                bar.update()
-                if (s + 1) % int(fc.checkpoint_every) == 0 or s + 1 == total:
-                    ck.save(s + 1, state, {"step": s + 1, "fingerprint": fingerprint(parts), "config": parts}, force=True)
-        bar.close()
-    return {"params": state["params"], "batch_stats": state["batch_stats"]}
+    loop = LoopSpec(f"fine-tuning ({name})", int(fc.steps), int(fc.log_every), int(fc.checkpoint_every), 1,
+                    bool(config.restart), "lower finetune.lr")
+
+    def batches(start, end):
+        for s, b in threaded(loader.batch, start, end):
+            yield s, b, {}
+
+    state, _ = run_steps(TrainState.create(params, bstats, optimizer), Path(workdir) / "finetune" / name, loop, parts,
+                         batches, lambda st, b, logs: _as_metrics(step_fn(st, b)), progress=progress,
+                         stop_after=stop_after)
+    return state.variables
+
+
+def _as_metrics(out):
+    state, loss = out
+    return state, {"loss": loss}
 
 
 class SegPredictor:

@@ -26,7 +26,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from ..common.files import atomic_write_bytes
 from ..common.progress import progress as progress_bar
@@ -35,6 +34,7 @@ from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
 from ..train.augment import augment_from_config, crop
 from ..train.scans import collate
+from ..train.state import gradient_step
 from .features import apply_eval, scan_batch
 from .finetune import FinetuneSpec, finetune_config, train_downstream
 from .language_teacher import (RULES_VERSION, SIM_BLUR_PX, SIM_CONFUSE_MAX, SIM_DIM, SIM_NOISE, build_language_teacher,
@@ -129,14 +129,11 @@ def cosine_distill_loss(pred, target, mask):
 @functools.partial(jax.jit, static_argnames="spec", donate_argnums=0)
 def distill_step(state, b, spec: FinetuneSpec):
     def loss_fn(p):
-        out, upd = spec.model.apply({"params": p, "batch_stats": state["batch_stats"]}, b.point_feats, b.sparse,
+        out, upd = spec.model.apply({"params": p, "batch_stats": state.batch_stats}, b.point_feats, b.sparse,
                                     train=True, mutable=["batch_stats"])
         return cosine_distill_loss(out, b.point_target, b.target_mask & b.sparse.point_mask), upd["batch_stats"]
 
-    (loss, bs), g = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
-    u, opt = spec.optimizer().update(g, state["opt_state"], state["params"])
-    return {"params": optax.apply_updates(state["params"], u), "batch_stats": bs, "opt_state": opt,
-            "step": state["step"] + 1}, loss
+    return gradient_step(state, loss_fn, spec.optimizer())
 
 
 def distill(config, train: PreparedSource, indices, stats, backbone, targets: TeacherFeatures, dim: int, workdir,

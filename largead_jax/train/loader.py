@@ -14,13 +14,12 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import queue
-import threading
 import zlib
 
 import cv2
 import numpy as np
 
+from ..common.prefetch import threaded
 from ..data.projection import Projection, perturbed_cameras, project_points, scaled_intrinsics
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import FeatureNorm
@@ -320,31 +319,8 @@ class PretrainLoader:
         if workers > 0:
             yield from self._prefetch_processes(start_step, stop_step, depth, workers)
             return
-        q: queue.Queue = queue.Queue(maxsize=max(1, depth))
-        stop = threading.Event()
-
-        def work():
-            try:
-                for s in range(start_step, stop_step):
-                    if stop.is_set():
-                        return
-                    q.put((s, *self.batch(s)))
-                q.put(None)
-            except BaseException as e:  # surface loader errors in the consumer
-                q.put(e)
-
-        t = threading.Thread(target=work, daemon=True)
-        t.start()
-        try:
-            while True:
-                item = q.get()
-                if item is None:
-                    return
-                if isinstance(item, BaseException):
-                    raise item
-                yield item
-        finally:
-            stop.set()
+        for s, (batch, stats) in threaded(self.batch, start_step, stop_step, depth):
+            yield s, batch, stats
 
     def _prefetch_processes(self, start_step, stop_step, depth, workers):
         import concurrent.futures as cf

@@ -26,6 +26,7 @@ from ..models.pretrain_net import PretrainNet
 from .batch import shard
 from .distributed import data_mesh
 from .objective import Objective, loss_terms
+from .state import TrainState
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,9 +86,7 @@ def init_state(batch, teacher_vars, seed, spec: StepSpec):
     feats = _teacher_features(spec, teacher_vars, batch.images)
     v = spec.net(synchronised=False).init(jax.random.key(seed), batch.point_feats, batch.sparse, feats, spec.image_hw,
                                           train=True)
-    tx, _ = spec.optimizer.build()
-    return {"params": v["params"], "batch_stats": v["batch_stats"], "opt_state": tx.init(v["params"]),
-            "step": jnp.zeros((), jnp.int32)}
+    return TrainState.create(v["params"], v["batch_stats"], spec.optimizer.build()[0])
 
 
 def shard_loss(params, batch_stats, b, teacher_vars, weights, spec: StepSpec):
@@ -105,13 +104,13 @@ def device_gradients(state, lb, teacher_vars, weights, spec: StepSpec):
 
     def loss_fn(params):
         if spec.local_shards == 1:  # unbatched: under vmap the conv's loop would run as long as the longest shard's
-            tot, (terms, stats) = shard_loss(params, state["batch_stats"], shard(lb, 0), teacher_vars, weights, spec)
+            tot, (terms, stats) = shard_loss(params, state.batch_stats, shard(lb, 0), teacher_vars, weights, spec)
             return tot, jax.tree_util.tree_map(lambda a: a[None], (terms, stats))
-        tot, (terms, stats) = jax.vmap(lambda b: shard_loss(params, state["batch_stats"], b, teacher_vars, weights, spec),
+        tot, (terms, stats) = jax.vmap(lambda b: shard_loss(params, state.batch_stats, b, teacher_vars, weights, spec),
                                        axis_name="shard")(lb)
         return tot.mean(), (terms, stats)
 
-    (total, (terms, stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["params"])
+    (total, (terms, stats)), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
     grads = jax.lax.pmean(grads, "data")
     stats = jax.tree_util.tree_map(lambda a: a[0], stats)  # synchronised: equal on every shard
     return grads, total, terms, stats
@@ -120,11 +119,9 @@ def device_gradients(state, lb, teacher_vars, weights, spec: StepSpec):
 def _device_step(state, lb, teacher_vars, weights, spec: StepSpec):
     grads, total, terms, stats = device_gradients(state, lb, teacher_vars, weights, spec)
     tx, schedule = spec.optimizer.build()
-    updates, opt_state = tx.update(grads, state["opt_state"], state["params"])
-    new = {"params": optax.apply_updates(state["params"], updates), "batch_stats": stats, "opt_state": opt_state,
-           "step": state["step"] + 1}
+    new = state.apply_gradients(grads, stats, tx)
     metrics = {"loss": jax.lax.pmean(total, "data"), "grad_norm": optax.tree.norm(grads),
-               "lr": schedule(state["step"])}
+               "lr": schedule(state.step)}
     metrics.update({f"loss_{k}": jax.lax.pmean(v.mean(), "data") for k, v in terms.items()})
     return new, metrics
 
