@@ -1,7 +1,7 @@
 """The embedded ablation: one pretraining run per config, and the tables its runs fill.
 
     python -m largead_jax.main --config configs/ablation.py:setting=full,table=ablation,row=f,seed=1 --workdir DIR
-    ABLATION_SETTING=full python experiments/ablation.py        # every table, row and seed, resumable
+    python experiments/ablation.py --config configs/ablation_run.py:full        # every table, row and seed, resumable
 
 Tables (the paper's, on the three embedded sources N = nuscenes_like, K = kitti_like, W = waymo_like):
 - "ablation": random init (and random init with batch norm re-estimated), (a) SLIC, (b) SLIC + STC,

@@ -21,25 +21,25 @@
 #
 # Run as a script or open with jupytext:
 #
-#     ABLATION_SETTING=full python experiments/ablation.py      # smoke (CI) | full (docs/results/ablation.md's tables)
+#     python experiments/ablation.py --config configs/ablation_run.py:full   # smoke (CI) | full (docs/results/ablation.md's)
 #
-# Environment: ABLATION_RESULTS = folder of the per-run result files and the tables (default
-# docs/ablation/<setting> for full, a temporary folder for smoke: keep them, they are the
-# evidence); ABLATION_SCRATCH = prepared data and checkpoints (default /tmp/largead_ablation_<setting>);
-# ABLATION_TABLES = comma-separated tables to run (default all); ABLATION_SEEDS = comma-separated
-# seeds to run (default each table's seeds; the others' finished runs still enter the tables);
-# ABLATION_RUN=0 runs nothing and builds the tables from the result files there are.
-# A killed run resumes: finished evaluations are read back from ABLATION_RESULTS.
+# Its settings (configs/ablation_run.py): results = folder of the per-run result files and the
+# tables (default docs/ablation/<setting> for full, a temporary folder for smoke: keep them, they
+# are the evidence); scratch = prepared data and checkpoints (default /tmp/largead_ablation_<setting>);
+# tables = comma-separated tables to run (default all); seeds = comma-separated seeds to run
+# (default each table's seeds; the others' finished runs still enter the tables); run=False runs
+# nothing and builds the tables from the result files there are.
+# A killed run resumes: finished evaluations are read back from the results folder.
 
 # %%
 import importlib.util
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
 
 from largead_jax import ablation
+from largead_jax.common.cli import notebook_config
 from largead_jax.main import enable_compilation_cache
 from largead_jax.viz.curves import plot_budget, plot_sweep
 
@@ -48,15 +48,15 @@ _spec = importlib.util.spec_from_file_location("ablation_config", HERE.parent / 
 configs = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(configs)  # the tables, rows and settings live in the config file
 
-SETTING = os.environ.get("ABLATION_SETTING", "smoke")
+C = notebook_config(str(HERE.parent / "configs" / "ablation_run.py"))  # --config configs/ablation_run.py:full ...
+SETTING = C.setting
 S = configs.SETTINGS[SETTING]
-default_results = HERE.parent / "docs" / "ablation" / SETTING if SETTING == "full" else \
+RESULTS = Path(C.results) if C.results else HERE.parent / "docs" / "ablation" / SETTING if SETTING == "full" else \
     Path(tempfile.mkdtemp(prefix="largead_ablation_results_"))
-RESULTS = Path(os.environ.get("ABLATION_RESULTS", default_results))
-SCRATCH = Path(os.environ.get("ABLATION_SCRATCH", f"/tmp/largead_ablation_{SETTING}"))
-TABLES = [t for t in os.environ.get("ABLATION_TABLES", ",".join(configs.TABLES)).split(",") if t]
-RUN = os.environ.get("ABLATION_RUN", "1") != "0"
-SEEDS = [int(s) for s in os.environ.get("ABLATION_SEEDS", "").split(",") if s] or None
+SCRATCH = Path(C.scratch or f"/tmp/largead_ablation_{SETTING}")
+TABLES = [t for t in (C.tables or ",".join(configs.TABLES)).split(",") if t]
+RUN = bool(C.run)
+SEEDS = [int(s) for s in str(C.seeds).split(",") if s] or None
 DATA = SCRATCH / "data"
 
 

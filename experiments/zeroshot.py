@@ -17,32 +17,32 @@
 # 800 pretraining steps: the budget curve's runs), with the same distillation schedule; the
 # comparison is the paired difference over the seeds.
 #
-#     ABLATION_SCRATCH=/tmp/largead_ablation_full python experiments/zeroshot.py
+#     python experiments/zeroshot.py --config configs/zeroshot_run.py --config.ablation_scratch=/tmp/largead_ablation_full
 #
-# ABLATION_SCRATCH: the ablation's scratch folder (its run checkpoints are read, nothing there is
-# written: its data may be in use by a running ablation of another commit);
-# ZEROSHOT_SCRATCH: this experiment's prepared data (source N alone) and workdirs (default
-# /tmp/largead_zeroshot_full);
-# ZEROSHOT_RESULTS: where eval.json per seed and summary.json go (default docs/zeroshot/full);
-# ZEROSHOT_STEPS: distillation steps (default 300); ZEROSHOT_SEEDS: comma-separated seeds (default
+# Its settings (configs/zeroshot_run.py): ablation_scratch = the ablation's scratch folder (its run
+# checkpoints are read, nothing there is written: its data may be in use by a running ablation of
+# another commit); scratch = this experiment's prepared data (source N alone) and workdirs;
+# results = where eval.json per seed and summary.json go (default docs/zeroshot/full); steps =
+# distillation steps (300); seeds = comma-separated seeds (default
 # 0,1,2). Finished seeds are read back, not rerun.
 
 # %%
 import importlib.util
 import json
-import os
 import shutil
 from pathlib import Path
 
 from largead_jax.ablation import paired_difference
+from largead_jax.common.cli import notebook_config
 from largead_jax.main import enable_compilation_cache, run
 
 ROOT = Path(__file__).resolve().parents[1]
-ABLATION = Path(os.environ.get("ABLATION_SCRATCH", "/tmp/largead_ablation_full"))
-SCRATCH = Path(os.environ.get("ZEROSHOT_SCRATCH", "/tmp/largead_zeroshot_full"))
-RESULTS = Path(os.environ.get("ZEROSHOT_RESULTS", ROOT / "docs" / "zeroshot" / "full"))
-STEPS = int(os.environ.get("ZEROSHOT_STEPS", "300"))
-SEEDS = tuple(int(x) for x in os.environ.get("ZEROSHOT_SEEDS", "0,1,2").split(","))
+C = notebook_config(str(ROOT / "configs" / "zeroshot_run.py"))
+ABLATION = Path(C.ablation_scratch)
+SCRATCH = Path(C.scratch)
+RESULTS = Path(C.results or ROOT / "docs" / "zeroshot" / "full")
+STEPS = int(C.steps)
+SEEDS = tuple(int(x) for x in str(C.seeds).split(","))
 ROW = "c_sam_800"   # the budget table's row (c) at 800 steps: its run_key names the checkpoint
 
 
@@ -58,7 +58,8 @@ def checkpoint(seed: int) -> Path:
     path = ABLATION / "runs" / rec["run_key"] / "checkpoints"
     if not path.is_dir():
         raise SystemExit(f"{path}: the ablation checkpoint of {ROW} seed {seed} is not there; rerun "
-                         f"ABLATION_TABLES=budget experiments/ablation.py with ABLATION_SCRATCH={ABLATION}")
+                         "python experiments/ablation.py --config configs/ablation_run.py:full --config.tables=budget "
+                         f"--config.scratch={ABLATION}")
     return path
 
 

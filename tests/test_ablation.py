@@ -13,6 +13,7 @@ from largead_jax import ablation
 
 ROOT = Path(__file__).parents[1]
 NOTEBOOK = ROOT / "experiments" / "ablation.py"
+RUN_CONFIG = ROOT / "configs" / "ablation_run.py"
 
 
 def _configs():
@@ -75,9 +76,10 @@ def test_rows_switch_what_they_name_and_share_the_protocol():
 
 
 def test_notebook_runs_in_its_smoke_setting(tmp_path):
-    env = dict(os.environ, ABLATION_SETTING="smoke", ABLATION_RESULTS=str(tmp_path / "results"),
-               ABLATION_SCRATCH=str(tmp_path / "scratch"), LARGEAD_JAX_CACHE=str(tmp_path / "xla"))
-    r = subprocess.run([sys.executable, str(NOTEBOOK)], env=env, capture_output=True, text=True, timeout=1500)
+    env = dict(os.environ, LARGEAD_JAX_CACHE=str(tmp_path / "xla"))
+    args = [sys.executable, str(NOTEBOOK), f"--config={RUN_CONFIG}:smoke", f"--config.results={tmp_path / 'results'}",
+            f"--config.scratch={tmp_path / 'scratch'}"]
+    r = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1500)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     out = json.loads((tmp_path / "results" / "ablation.json").read_text())
     cfg = _configs()
@@ -94,8 +96,7 @@ def test_notebook_runs_in_its_smoke_setting(tmp_path):
     # nor any other (their files are untouched), and its tables still hold seed 0's finished runs
     (tmp_path / "results" / "ablation" / "g_seed0.json").unlink()
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "results").glob("*/*.json")}
-    r = subprocess.run([sys.executable, str(NOTEBOOK)], env=dict(env, ABLATION_SEEDS="7"), capture_output=True,
-                       text=True, timeout=600)
+    r = subprocess.run(args + ["--config.seeds=7"], env=env, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and not (tmp_path / "results" / "ablation" / "g_seed0.json").exists()
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "results").glob("*/*.json")} == before
     tables = json.loads((tmp_path / "results" / "ablation.json").read_text())["tables"]

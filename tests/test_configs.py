@@ -231,3 +231,20 @@ def test_the_loader_refuses_what_config_check_reports_by_the_same_rules(tiny_pre
         validate(c)
     with pytest.raises(ValueError, match=msg):
         PretrainLoader(c, root)
+
+
+def test_notebooks_take_their_settings_through_the_config_channel(monkeypatch):
+    from largead_jax.common.cli import notebook_config
+
+    default = str(CONFIGS / "ablation_run.py")
+    c = notebook_config(default, [])
+    assert (c.setting, c.tables, c.seeds, c.run) == ("smoke", "", "", True)
+    c = notebook_config(default, [f"--config={default}:full", "--config.tables=ablation", "--config.run=False"])
+    assert (c.setting, c.tables, c.run) == ("full", "ablation", False)
+    # opened in Jupyter: the kernel's own arguments are not the notebook's
+    monkeypatch.setattr("sys.argv", ["/x/ipykernel_launcher.py", "-f", "/tmp/kernel.json"])
+    assert notebook_config(str(CONFIGS / "zeroshot_run.py")).steps == 300
+    with pytest.raises(SystemExit, match="tabels"):
+        notebook_config(default, ["--config.tabels=ablation"])
+    with pytest.raises(SystemExit, match="unexpected arguments"):
+        notebook_config(default, ["--config.tables=ablation", "extra"])

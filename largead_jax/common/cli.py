@@ -46,3 +46,23 @@ def _parse_flags(argv):
         bad = next((a.split("=")[0] for a in argv[1:] if key and a.split("=")[0].endswith("." + key)), "--config")
         print(f"error: {bad}: no such config key ({text})", file=sys.stderr)
         sys.exit(2)
+
+
+def notebook_config(default: str, argv: list[str] | None = None):
+    """A notebook's config, through the same channel as the jobs: `--config FILE[:arg]` and
+    `--config.key=value` on the command line when run as a script, else `default` (a config file
+    path[:arg]) when opened in Jupyter, whose kernel arguments are not the notebook's."""
+    if argv is None:
+        argv = [] if "ipykernel" in (sys.argv[0] if sys.argv else "") else sys.argv[1:]
+    fv = flags.FlagValues()
+    args = ["notebook", *argv]  # sys_argv: the overrides config_flags defines are read from these
+    try:
+        config_flags.DEFINE_config_file("config", default, "configuration file (path[:arg])", flag_values=fv,
+                                        lock_config=True, sys_argv=args)
+        rest = fv(args)
+    except (flags.Error, AttributeError, KeyError) as e:  # a bad flag; an override of a key the config lacks
+        text = " ".join(str(e).replace("\\n", " ").split())
+        raise SystemExit(f"error: {text}") from None
+    if len(rest) > 1:
+        raise SystemExit(f"error: unexpected arguments {rest[1:]} (the notebook takes --config and --config.key=value)")
+    return fv.config
