@@ -1,7 +1,8 @@
-"""Progress bars off a terminal and the metric log's TensorBoard events."""
+"""Progress bars off a terminal, the metric log's TensorBoard events, the train state."""
 import io
 import struct
 
+import numpy as np
 import pytest
 
 from largead_jax.common import timing
@@ -93,3 +94,27 @@ def test_every_expected_failure_is_one_error_line(capsys):
         assert capsys.readouterr().err == f"error: {k.__name__}: the file at fault and the way out\n"
     with pytest.raises(KeyError), reported_errors():     # a bug is not an expected failure
         raise KeyError("x")
+
+
+def test_train_state_updates_like_optax_and_reads_checkpoints_of_the_old_dict_state(tmp_path):
+    import jax.numpy as jnp
+    import optax
+
+    from largead_jax.train.checkpoint import Checkpointer
+    from largead_jax.train.state import TrainState, gradient_step
+
+    tx = optax.sgd(0.5)
+    s = TrainState.create({"backbone": {"w": jnp.array([1.0, -2.0])}}, {"backbone": {"m": jnp.zeros(1)}}, tx)
+    # loss = sum(w^2): gradient 2w, so one SGD step at 0.5 takes w to 0; batch stats are replaced
+    s2, loss = gradient_step(s, lambda p: ((p["backbone"]["w"] ** 2).sum(), {"backbone": {"m": jnp.ones(1)}}), tx)
+    assert float(loss) == 5.0 and int(s2.step) == 1
+    np.testing.assert_allclose(np.asarray(s2.params["backbone"]["w"]), [0.0, 0.0])
+    assert float(s2.backbone[1]["m"][0]) == 1.0 and set(s2.variables) == {"params", "batch_stats"}
+    # a checkpoint written when the state was a dict of the same four keys restores into the dataclass
+    old = {"params": {"backbone": {"w": jnp.array([3.0, 4.0])}}, "batch_stats": {"backbone": {"m": jnp.full(1, 7.0)}},
+           "opt_state": s.opt_state, "step": jnp.array(9, jnp.int32)}
+    with Checkpointer(tmp_path / "ck", 1, 1) as ck:
+        ck.save(9, old, {"step": 9}, force=True)
+        back, meta = ck.restore(s)
+    assert isinstance(back, TrainState) and int(back.step) == 9 and meta["step"] == 9
+    np.testing.assert_allclose(np.asarray(back.params["backbone"]["w"]), [3.0, 4.0])
