@@ -19,17 +19,16 @@ from pathlib import Path
 import numpy as np
 
 from ..common.progress import progress as progress_bar
-from ..prepared.cache import PreparedSource
 from .corruptions import CORRUPTIONS, LEVELS, SourceInfo, corrupt
 from .features import random_backbone
 from .metrics import NUSCENES_C_MINKUNET18, mce_mrr
 from .probe import cropped, evaluate_frames, fit_probe
-from .target import probe_classes, probe_source
+from .target import Target, probe_source, roster
 
 
-def source_info(config) -> SourceInfo:
-    """What the corruptions need to know about the probe source (its vehicle classes)."""
-    return SourceInfo(vehicle_classes=probe_classes(config)[1])
+def source_info(target: Target) -> SourceInfo:
+    """What the corruptions need to know about the probed source (its vehicle classes)."""
+    return SourceInfo(vehicle_classes=target.vehicles)
 
 
 def corrupted_scores(probe, frames, names, class_names, info, seed, progress, label, sets=None) -> dict:
@@ -59,23 +58,23 @@ def robo3d_sets(config, n_max: int) -> dict:
 
 
 def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
-    """backbones: name -> (params, batch_stats); "random_init" is added when missing. Returns
-    and writes the table {model: {mCE, mRR, clean, per-corruption mIoU}}."""
+    """backbones: name -> (params, batch_stats); random init joins by the roster rule
+    (target.roster), and always when it is the CE baseline. Returns and writes the table
+    {model: {mCE, mRR, clean, per-corruption mIoU}}."""
     rc = config.robustness
-    src_cfg = probe_source(config)
-    val = PreparedSource(root, "val", src_cfg.name)
-    n_val = min(len(val), int(rc.max_frames) or len(val))
-    frames = list(cropped((val[i] for i in range(n_val)), config))
-    names = tuple(config.model.in_features)
-    info = source_info(config)
-    CLASS_NAMES = probe_classes(config)[0]
+    target = Target.of(config, root)
+    n_val = min(len(target.val), int(rc.max_frames) or len(target.val))
+    frames = list(cropped((target.val[i] for i in range(n_val)), config))
     sets = robo3d_sets(config, int(rc.max_frames) or 10**9) if rc.corrupted_root else None   # before any fitting
-    if "random_init" not in backbones:
-        backbones = dict(backbones, random_init=random_backbone(config, root))
+    models = roster(config, backbones)
+    if rc.baseline == "random_init":  # the CE baseline is scored like the others
+        models.setdefault("random_init", None)
     raw = {}
-    for model, (params, bstats) in backbones.items():
-        probe = fit_probe(config, root, params, bstats, len(CLASS_NAMES), progress, int(config.seed))
-        raw[model] = corrupted_scores(probe, frames, names, CLASS_NAMES, info, int(rc.seed), progress, model, sets)
+    for model, bb in models.items():
+        params, bstats = random_backbone(config, root) if bb is None else bb
+        probe = fit_probe(config, root, params, bstats, len(target.class_names), progress, int(config.seed))
+        raw[model] = corrupted_scores(probe, frames, target.in_features, target.class_names, source_info(target),
+                                      int(rc.seed), progress, model, sets)
     if rc.baseline == "random_init":
         base, base_name = raw["random_init"], "this project's random-init backbone (embedded data)"
     elif rc.baseline == "minkunet18_nuscenes_c":
@@ -88,7 +87,7 @@ def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
         s = mce_mrr(per, r["clean"], {c: base[c] for c in CORRUPTIONS})
         table[model] = {"mCE": s["mCE"], "mRR": s["mRR"], "clean": r["clean"],
                         "miou": {c: float(np.mean(v)) for c, v in per.items()}, "miou_per_level": per}
-    result = {"source": src_cfg.name, "baseline": base_name, "levels": list(LEVELS), "seed": int(rc.seed),
+    result = {"source": target.name, "baseline": base_name, "levels": list(LEVELS), "seed": int(rc.seed),
               "val_frames": n_val, "corruptions": rc.corrupted_root or "generated (downstream/corruptions.py)",
               "models": table}
     Path(workdir).mkdir(parents=True, exist_ok=True)

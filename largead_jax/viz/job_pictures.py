@@ -32,7 +32,7 @@ def data_pictures(config, root, out_dir) -> None:
 def corruption_picture(config, root, out_dir) -> Path:
     """OUT_DIR/corruptions.png: the first val scan under every corruption (the robustness job)."""
     t = Target.of(config, root)
-    return corruption_panel(t.val[0], Path(out_dir) / "corruptions.png", info=source_info(config),
+    return corruption_panel(t.val[0], Path(out_dir) / "corruptions.png", info=source_info(t),
                             palette=class_palette(len(t.class_names)))
 
 
