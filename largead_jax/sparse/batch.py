@@ -9,6 +9,7 @@ counted, if that is what you want).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from typing import Any
 
 import jax
@@ -165,16 +166,29 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
         coarse, pairs = downsample(coords[-1])
         downs.append(pairs)
         coords.append(coarse)
-    return assemble(point_sets, p2v, pb, coords, downs, (8,) * (levels - 1),
-                    lambda bucket: Capacity.for_bucket(bucket, levels, max_block), buckets, min_points, keys)
+    vox = Voxelised(tuple(len(p) for p in point_sets), p2v, pb, coords, downs, (8,) * (levels - 1))
+    return assemble(vox, functools.partial(Capacity.for_bucket, levels=levels, max_block=max_block), buckets,
+                    min_points, keys)
 
 
-def assemble(point_sets, p2v, pb, coords, downs, down_offsets: tuple, capacity_for, buckets, min_points, keys,
-             parents=(), outside: int = 0) -> SparseBatch:
-    """The padded SparseBatch of voxelised scans: coords per level, the strided maps' pairs
-    `downs[l]` (in, out, offset < down_offsets[l]) and a 3x3x3 submanifold map on each of the
-    first len(capacity.sub_block) levels, in the smallest bucket whose `capacity_for(bucket)`
-    holds them all."""
+@dataclasses.dataclass(frozen=True)
+class Voxelised:
+    """The voxelised scans of a batch, before padding: what `assemble` packs."""
+    scan_points: tuple          # points per scan
+    point_voxel: list           # per scan: each point's level-0 voxel in the batch, -1 = dropped (outside the grid)
+    point_scan: list            # per scan: the scan index of each point
+    coords: list                # per level: (V_l, 4) batch index + voxel coordinates
+    downs: list                 # per strided map l -> l+1: (in, out, offset) pairs
+    down_offsets: tuple         # per strided map: its number of kernel offsets
+    parents: tuple = ()         # per level with one: each voxel's parent at the next level, -1 = none
+    outside: int = 0            # points dropped outside the grid (counted, never silent)
+
+
+def assemble(v: Voxelised, capacity_for, buckets, min_points: int, keys: str) -> SparseBatch:
+    """The padded SparseBatch of voxelised scans: coords per level, the strided maps and a 3x3x3
+    submanifold map on each of the first len(capacity.sub_block) levels, in the smallest bucket
+    whose `capacity_for(bucket)` holds them all (CapacityError naming `keys` when none does)."""
+    coords, downs, down_offsets = v.coords, v.downs, v.down_offsets
     subs, full = [], []
     for c in coords[: len(capacity_for(buckets[0]).sub_block)]:
         # the blocked maps leave the centre offset to a dense matmul (see submanifold_map)
@@ -182,7 +196,7 @@ def assemble(point_sets, p2v, pb, coords, downs, down_offsets: tuple, capacity_f
         keep = k != CENTRE
         subs.append((i[keep], o[keep], k[keep]))
         full.append((i, o, k))
-    npts = int(sum(len(p) for p in point_sets))
+    npts = int(sum(v.scan_points))
     nvox = [len(c) for c in coords]
     sub_counts = [np.bincount(k, minlength=27) for (_, _, k) in subs]
     down_counts = [np.bincount(k, minlength=n) for (_, _, k), n in zip(downs, down_offsets)]
@@ -194,7 +208,7 @@ def assemble(point_sets, p2v, pb, coords, downs, down_offsets: tuple, capacity_f
             cap = c
             break
     if cap is None:
-        raise CapacityError(f"a batch of {len(point_sets)} scans ({npts} points, voxels per level {nvox}) fits no "
+        raise CapacityError(f"a batch of {len(v.scan_points)} scans ({npts} points, voxels per level {nvox}) fits no "
                             f"bucket of {tuple(buckets)}: in the largest, {why}; raise or add a bucket, or crop the "
                             f"scans ({keys})")
     want = max(npts, int(min_points))
@@ -206,33 +220,35 @@ def assemble(point_sets, p2v, pb, coords, downs, down_offsets: tuple, capacity_f
     levels = len(coords)
     out_coords, masks, sub_maps, down_maps = [], [], [], []
     for l in range(levels):
-        v = cap.voxels[l]
-        pad = np.full((v, 4), -1, np.int32)
+        nv = cap.voxels[l]
+        pad = np.full((nv, 4), -1, np.int32)
         pad[: nvox[l]] = coords[l]
         out_coords.append(pad)
-        masks.append(np.arange(v) < nvox[l])
+        masks.append(np.arange(nv) < nvox[l])
     for l, ((i, o, k), fl) in enumerate(zip(subs, full)):
-        v = cap.voxels[l]
-        km = blocks_from_pairs(i, o, k, 27, cap.sub_block[l], v, v, cap.sub_blocks[l])
-        km.table = neighbour_table(*fl, 27, v, v)
-        sub_maps.append(km)
+        nv = cap.voxels[l]
+        km = blocks_from_pairs(i, o, k, 27, cap.sub_block[l], nv, nv, cap.sub_blocks[l])
+        sub_maps.append(dataclasses.replace(km, table=neighbour_table(*fl, 27, nv, nv)))
     for l, (i, o, k) in enumerate(downs):
         vi, vo = cap.voxels[l], cap.voxels[l + 1]
         n = down_offsets[l]
         km = blocks_from_pairs(i, o, k, n, cap.down_block[l], vi, vo, cap.down_blocks[l])
-        km.table, km.table_t = neighbour_table(i, o, k, n, vi, vo), neighbour_table(o, i, k, n, vo, vi)
-        down_maps.append(km)
+        down_maps.append(dataclasses.replace(km, table=neighbour_table(i, o, k, n, vi, vo),
+                                             table_t=neighbour_table(o, i, k, n, vo, vi)))
     padded_parents = []
-    for l, par in enumerate(parents):  # (V_l,) -> padded, padding / none -> the dump row V_{l+1}
+    for l, par in enumerate(v.parents):  # (V_l,) -> padded, padding / none -> the dump row V_{l+1}
         a = np.full(cap.voxels[l], cap.voxels[l + 1], np.int32)
         a[: len(par)] = np.where(par < 0, cap.voxels[l + 1], par)
         padded_parents.append(a)
-    pv = np.full(cap.points, cap.voxels[0], np.int32)
-    pv[:npts] = np.concatenate(p2v)
+    pv = np.full(cap.points, cap.voxels[0], np.int32)  # padding and dropped points -> the dump row
+    if npts:
+        p2v = np.concatenate(v.point_voxel)
+        pv[:npts] = np.where(p2v < 0, cap.voxels[0], p2v)
     pbatch = np.full(cap.points, -1, np.int32)
-    pbatch[:npts] = np.concatenate(pb)
+    if npts:
+        pbatch[:npts] = np.concatenate(v.point_scan)
     return SparseBatch(cap, out_coords, masks, sub_maps, down_maps, pv, np.arange(cap.points) < npts, pbatch,
-                       [len(p) for p in point_sets], nvox, padded_parents, outside)
+                       list(v.scan_points), nvox, padded_parents, v.outside)
 
 
 __all__ = ["Capacity", "ConvMap", "SparseBatch", "SparseInput", "build_batch", "CapacityError", "KernelMap",

@@ -16,10 +16,12 @@ per-point features are zero and the batch counts them in `outside`.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ..defaults import GRID_RANGE, GRID_VOXEL
-from .batch import Capacity, SparseBatch, assemble
+from .batch import Capacity, SparseBatch, Voxelised, assemble
 from .kernel_map import conv_out_shape, conv_pairs
 
 # (kernel, stride, padding) of levels 0 -> 1 -> 2 -> 3 -> 4 (OpenPCDet's conv2, conv3, conv4, conv_out)
@@ -107,7 +109,6 @@ def build_grid_batch(point_sets, point_range=DEFAULT_RANGE, voxel_size=DEFAULT_V
         if l < SUB_LEVELS - 1:
             parents.append(_parents(len(coords[-1]), pairs, k))
         coords.append(coarse)
-    sb = assemble(point_sets, p2v, pb, coords, downs, tuple(int(np.prod(k)) for k, _, _ in STRIDED),
-                  lambda bucket: capacity(bucket, max_block), tuple(buckets), min_points, keys, parents, outside)
-    sb.point_voxel = np.where(sb.point_voxel < 0, sb.capacity.voxels[0], sb.point_voxel).astype(np.int32)
-    return sb
+    vox = Voxelised(tuple(len(p) for p in point_sets), p2v, pb, coords, downs,
+                    tuple(int(np.prod(k)) for k, _, _ in STRIDED), tuple(parents), outside)
+    return assemble(vox, functools.partial(capacity, max_block=max_block), tuple(buckets), min_points, keys)
