@@ -230,6 +230,19 @@ def chosen_budget(curve: dict, within: float = 1.0) -> int:
     return steps[-1]
 
 
+def converged_budget(values: dict, within: float = 1.0) -> tuple[int | None, bool]:
+    """(budget, converged) for one run's score at each fine-tuning budget {steps: score}: the
+    smallest budget whose score the next budget's beats by less than `within` (a drop counts as
+    converged); (the largest, False) when no pair of budgets run so far shows it, (None, False)
+    for no budget. The downstream evidence's stopping rule (experiments/downstream_evidence.py),
+    fixed before its runs."""
+    steps = sorted(values)
+    for a, b in zip(steps, steps[1:]):
+        if values[b] - values[a] < within:
+            return a, True
+    return (steps[-1] if steps else None), False
+
+
 def per_class_table(results: dict, column: str, names: dict) -> str:
     """Markdown: per row, the mean over its seeds of each class's IoU (%) in `column` (results:
     row -> [result file dicts]); shows which classes a row's mIoU comes from."""

@@ -146,6 +146,15 @@ def test_budget_rule_curves_and_the_vfm_gap_by_hand():
     assert ablation.vfm_gap([{"step": 1, "loss": 2.0}]) is None
 
 
+def test_downstream_stopping_rule_by_hand():
+    # 100 -> 200 gains 4 (not converged), 200 -> 400 gains 0.5 (< 1): 200 steps, converged
+    assert ablation.converged_budget({400: 30.5, 100: 26.0, 200: 30.0}) == (200, True)
+    assert ablation.converged_budget({100: 26.0, 200: 25.0}) == (100, True)   # a drop counts as converged
+    assert ablation.converged_budget({100: 20.0, 200: 22.0, 400: 24.0}) == (400, False)  # still rising: the cap
+    assert ablation.converged_budget({100: 20.0}) == (100, False) and ablation.converged_budget({}) == (None, False)
+    assert ablation.converged_budget({100: 20.0, 200: 20.9}, within=0.5) == (200, False)
+
+
 def test_per_class_table_averages_each_class_over_seeds():
     files = {"a": [{"evals": {"lp_N": {"per_class_iou": {"road": 0.5, "car": None}}}},
                    {"evals": {"lp_N": {"per_class_iou": {"road": 0.7, "car": 0.2}}}}],

@@ -1,0 +1,31 @@
+"""What experiments/downstream_evidence.py runs (issue: detection and panoptic evidence that means
+something): per task, one pretraining per seed, then fine-tuning of the pretrained and the
+random-init model at a ladder of step budgets until the stopping rule says each has converged.
+
+    python experiments/downstream_evidence.py --config configs/evidence_run.py:full [--config.tasks=detection]
+
+The stopping rule, fixed before the first run: for each model, label fraction and seed, the
+budget used is the smallest whose primary score (detection mAP, panoptic PQ, in %) the next
+budget's beats by less than `within` points; the ladder of a seed stops once every model and
+fraction has such a budget, or at its last rung (then reported as not converged).
+Argument: smoke (CI: the notebook runs; its numbers mean nothing) | full.
+"""
+from ml_collections import ConfigDict
+
+
+def get_config(arg: str = "smoke") -> ConfigDict:
+    full = (arg or "smoke") == "full"
+    c = ConfigDict()
+    c.setting = "full" if full else "smoke"
+    c.tasks = "detection,panoptic"
+    c.seeds = "0,1,2" if full else "0,1"
+    # the job configs: the README's detection table setting (VoxelNet x0.25, neck (32, 64), head 32)
+    # and the panoptic job's default model
+    c.detection = "configs/detection.py:small" if full else "configs/detection.py:smoke"
+    c.panoptic = "configs/panoptic.py" if full else "configs/panoptic.py:smoke"
+    c.budgets = "100,200,400,800,1600" if full else "2,4"
+    c.within = 1.0                  # points of mAP / PQ
+    c.results = ""                  # "" = docs/evidence/<setting> (full) or a temporary folder (smoke)
+    c.scratch = ""                  # prepared data, checkpoints, workdirs; "" = /tmp/largead_evidence_<setting>
+    c.run = True                    # False: tables from the result files there are
+    return c

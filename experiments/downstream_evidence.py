@@ -1,0 +1,141 @@
+# ---
+# jupyter:
+#   jupytext:
+#     formats: py:percent
+#     text_representation:
+#       extension: .py
+#       format_name: percent
+# ---
+
+# %% [markdown]
+# # Detection and panoptic evidence: pretraining seeds, fine-tuning to convergence
+#
+# Per task (detection: CenterPoint on a VoxelNet; panoptic: the MinkUNet with its offset branch)
+# and per seed s: pretrain once with seed s, then fine-tune the pretrained and the random-init
+# model (seed s too) at each label fraction with a ladder of step budgets, until the stopping rule
+# of configs/evidence_run.py says each has converged. The tables give each model at its chosen
+# budget, and the pretrained model's difference to random init paired by seed (so the spread is
+# the pretraining's and the fine-tuning's together, not one checkpoint's).
+#
+#     python experiments/downstream_evidence.py --config configs/evidence_run.py:full
+#
+# Resumable: each (task, seed, budget) leaves RESULTS/<task>/seed<s>_steps<B>.json, which a later
+# sitting reads back instead of rerunning; the pretraining and fine-tuning checkpoints under the
+# scratch folder resume a run killed midway.
+
+# %%
+import importlib.util
+import json
+import os
+import tempfile
+import time
+from pathlib import Path
+
+from largead_jax.ablation import converged_budget, format_table, table_cells
+from largead_jax.common.cli import notebook_config
+from largead_jax.main import enable_compilation_cache, run
+
+ROOT = Path(__file__).resolve().parents[1] if "__file__" in globals() else Path.cwd().parent
+C = notebook_config(str(ROOT / "configs" / "evidence_run.py"))
+RESULTS = Path(C.results) if C.results else ROOT / "docs" / "evidence" / C.setting if C.setting == "full" else \
+    Path(tempfile.mkdtemp(prefix="largead_evidence_results_"))
+SCRATCH = Path(C.scratch or f"/tmp/largead_evidence_{C.setting}")
+TASKS = [t for t in C.tasks.split(",") if t]
+SEEDS = [int(s) for s in C.seeds.split(",") if s]
+BUDGETS = [int(b) for b in C.budgets.split(",") if b]
+METRICS = {"detection": ("mAP", "NDS"), "panoptic": ("PQ", "mIoU")}   # the first decides the budget
+
+
+def job_config(task: str, seed: int):
+    path, _, arg = str(getattr(C, task)).partition(":")
+    spec = importlib.util.spec_from_file_location(f"{task}_config", ROOT / path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    c = mod.get_config(arg or None)
+    c.seed = seed
+    c.data.dataset_dir = str(SCRATCH / "data" / task)  # one prepared copy per task, shared by its seeds
+    return c
+
+
+def pretrained(task: str, seed: int) -> Path:
+    """The checkpoints of the task's pretraining with `seed` (pretrained here, or resumed)."""
+    work = SCRATCH / task / f"pretrain_seed{seed}"
+    c = job_config(task, seed)
+    c.job = "pretrain"
+    run(c, work)
+    return work / "checkpoints"
+
+
+def finetuned(task: str, seed: int, steps: int) -> dict:
+    """The job's eval.json at a fine-tuning budget, read back when an earlier sitting left it."""
+    out = RESULTS / task / f"seed{seed}_steps{steps}.json"
+    if out.exists():
+        return json.loads(out.read_text())
+    if not C.run:
+        return {}
+    ckpt = pretrained(task, seed)
+    c = job_config(task, seed)
+    c.downstream.update(checkpoint=str(ckpt), compare_random=True)
+    c.finetune.update(steps=steps, checkpoint_every=steps, log_every=max(1, steps // 10))
+    t0, c0 = time.perf_counter(), time.process_time()
+    res = run(c, SCRATCH / task / f"seed{seed}_steps{steps}")["eval"]
+    res = {**res, "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "steps": steps}
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(res, indent=1, default=str))
+    return res
+
+
+def primary(res: dict, task: str) -> dict:
+    """model@fraction -> the deciding score in % of one result."""
+    return {k: 100 * float(r[METRICS[task][0]]) for k, r in res.get("models", {}).items()}
+
+
+def ladder(task: str, seed: int) -> dict:
+    """steps -> result, up the budgets until every model and fraction has converged."""
+    done = {}
+    for steps in BUDGETS:
+        res = finetuned(task, seed, steps)
+        if not res:
+            break
+        done[steps] = res
+        keys = primary(res, task)
+        if all(converged_budget({b: primary(r, task)[k] for b, r in done.items()}, C.within)[1] for k in keys):
+            break
+    return done
+
+
+# %%
+if __name__ == "__main__":
+    enable_compilation_cache()
+    os.environ.setdefault("LARGEAD_PROGRESS_INTERVAL", "60")
+    summary, md = {"setting": C.setting, "budgets": BUDGETS, "within": C.within, "tasks": {}}, []
+    for task in TASKS:
+        per_seed, chosen = {}, {}   # model -> column -> {seed: value}; "model@frac" -> {seed: (steps, converged)}
+        cpu = 0.0
+        for seed in SEEDS:
+            runs = ladder(task, seed)
+            cpu += sum(r.get("cpu_s", 0.0) for r in runs.values())
+            if not runs:
+                continue
+            for key in primary(next(iter(runs.values())), task):
+                steps, ok = converged_budget({b: primary(r, task)[key] for b, r in runs.items()}, C.within)
+                chosen.setdefault(key, {})[seed] = (steps, ok)
+                model, _, frac = key.partition("@")
+                for metric in METRICS[task]:
+                    per_seed.setdefault(model, {}).setdefault(f"{metric} @ {frac}", {})[seed] = \
+                        100 * float(runs[steps]["models"][key][metric])
+        cells = table_cells(per_seed, "random_init" if "random_init" in per_seed else None)
+        columns = sorted({c for cols in per_seed.values() for c in cols},
+                         key=lambda c: (float(c.split("@ ")[1].rstrip("%")), c))
+        budgets = {k: {str(s): {"steps": b, "converged": ok} for s, (b, ok) in v.items()} for k, v in chosen.items()}
+        summary["tasks"][task] = {"cells": cells, "chosen_budget": budgets, "cpu_s_fine_tuning": cpu}
+        lines = [f"{k}: " + ", ".join(f"seed {s} {b} steps{'' if ok else ' (not converged)'}"
+                                      for s, (b, ok) in sorted(v.items())) for k, v in sorted(chosen.items())]
+        md.append(f"### {task}\n\n" + format_table(cells, columns, {"random_init": "random init"},
+                                                   "random init" if "random_init" in per_seed else None)
+                  + "\n\nChosen fine-tuning budgets:\n\n" + "\n".join(f"- {ln}" for ln in lines) + "\n")
+        print(md[-1])
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "summary.json").write_text(json.dumps(summary, indent=1))
+    (RESULTS / "evidence.md").write_text("\n".join(md))
+    print(f"tables in {RESULTS / 'evidence.md'}")
