@@ -23,8 +23,7 @@ from .downstream.features import random_backbone, reestimate_batch_stats
 from .downstream.finetune import SegPredictor, finetune
 from .downstream.label_fraction import fraction_subset
 from .downstream.probe import evaluate_predictor, linear_probe
-from .downstream.target import probe_classes
-from .prepared.cache import PreparedSource
+from .downstream.target import Target
 from .prepared.prepare import prepare
 from .train.loop import pretrain
 from .train.metric_log import read_metrics
@@ -61,16 +60,15 @@ def evaluate(config, root, backbone, kind: str, target: str, fraction_mode: str,
     "lp" = linear probe on the target's train split, "ft" = few-shot fine-tuning on the
     label-fraction subset; both scored on the target's val split."""
     c = _target(config, target, fraction_mode)
-    names = probe_classes(c)[0]
+    t = Target.of(c, root)
+    names = t.class_names
     if kind == "lp":
         r = linear_probe(c, root, backbone[0], backbone[1], names, progress=progress, seed=int(c.seed))
         return {"miou": 100 * r["miou"], "per_class_iou": r["per_class_iou"], "probe_steps": r["probe_history"][-1][0],
                 "probe_final_loss": r["probe_history"][-1][1]}
     if kind == "ft":
-        src_name = c.data.sources[target].name
-        train, val = PreparedSource(root, "train", src_name), PreparedSource(root, "val", src_name)
+        train, val, stats = t.train, t.val, t.stats
         idx, frac = fraction_subset(train.items, float(c.downstream.label_fraction), fraction_mode)
-        stats = train.stats()
         model, variables = finetune(c, train, idx, stats, backbone, len(names), workdir, f"ft_{target}", progress)
         r = evaluate_predictor(SegPredictor(c, model, variables).predict, (val[i] for i in range(len(val))), stats,
                                tuple(c.model.in_features), names)
