@@ -4,11 +4,11 @@ Each downstream job is one function (config, root, backbones, workdir) -> (resul
 scan's predictions) in JOBS, with the pictures drawn from them."""
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import jax
 
+from .common.files import write_result
 from .config_check import check_capacities
 from .downstream.detection import detection
 from .downstream.features import random_backbone, reestimate_batch_stats
@@ -100,7 +100,7 @@ def probe_both(config, root, state, workdir) -> dict:
     rnd_bn = linear_probe(config, root, *reestimate_batch_stats(config, rp, rs, root), CLASS_NAMES)
     result = {"miou": pre["miou"], "per_class_iou": pre["per_class_iou"], "pretrained": pre, "random_init": rnd,
               "random_init_bn": rnd_bn}
-    (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))
+    write_result(workdir, result)
     print(f"linear probe on {pre['source']} val ({pre['val_points']} points): pretrained mIoU "
           f"{100 * pre['miou']:.2f} | random init {100 * rnd['miou']:.2f} | random init, batch norm re-estimated "
           f"{100 * rnd_bn['miou']:.2f}")

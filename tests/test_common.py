@@ -118,3 +118,17 @@ def test_train_state_updates_like_optax_and_reads_checkpoints_of_the_old_dict_st
         back, meta = ck.restore(s)
     assert isinstance(back, TrainState) and int(back.step) == 9 and meta["step"] == 9
     np.testing.assert_allclose(np.asarray(back.params["backbone"]["w"]), [3.0, 4.0])
+
+
+def test_job_results_are_written_whole_with_numpy_values_as_plain_numbers(tmp_path):
+    import json
+
+    from largead_jax.common.files import write_result
+
+    out = write_result(tmp_path / "job", {"miou": np.float32(0.5), "per_class": np.array([0.25, 1.0]), "n": np.int64(3)})
+    assert out == tmp_path / "job" / "eval.json"
+    assert json.loads(out.read_text()) == {"miou": 0.5, "per_class": [0.25, 1.0], "n": 3}
+    with pytest.raises(TypeError, match="set in a result"):
+        write_result(tmp_path / "job", {"bad": {1, 2}})
+    # the failed write left the previous file whole and no temporary file behind
+    assert json.loads(out.read_text())["n"] == 3 and [p.name for p in (tmp_path / "job").iterdir()] == ["eval.json"]

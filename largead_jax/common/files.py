@@ -52,6 +52,19 @@ def atomic_write_bytes(path, data: bytes) -> str:
     return hashlib.sha256(data).hexdigest()
 
 
+def write_result(workdir, result: dict, name: str = "eval.json") -> Path:
+    """A job's result as WORKDIR/NAME: indented JSON, numpy scalars and arrays as plain numbers,
+    written atomically (a killed job leaves the previous file or the new one, never half)."""
+    def plain(v):
+        if hasattr(v, "tolist"):  # numpy scalars and arrays
+            return v.tolist()
+        raise TypeError(f"{type(v).__name__} in a result is not JSON")
+
+    path = Path(workdir) / name
+    atomic_write_bytes(path, json.dumps(result, indent=1, default=plain).encode())
+    return path
+
+
 def load_json(path, what: str, error=ValueError, limit: int = MAX_TABLE_BYTES):
     """Parsed JSON of `path`; a missing, oversized or corrupted file raises `error` naming it."""
     path = checked_file(path, what, error, limit)

@@ -17,13 +17,12 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import json
 import logging
-from pathlib import Path
 
 import jax
 import numpy as np
 
+from ..common.files import write_result
 from ..data.frame import Boxes
 from ..models.centerpoint import CenterPoint, detection_loss
 from ..prepared.cache import PreparedSource
@@ -300,15 +299,9 @@ def detection(config, root, backbones: dict, workdir, progress: bool = True) -> 
     result = {"job": "detection", "source": t.name, "checkpoint": dc.checkpoint, "classes": det_names,
               "groups": [[class_names[c] for c in g] for g in task.groups], "ground_truth_boxes": len(gt),
               "mAP": first["mAP"], "NDS": first["NDS"], "models": models}
-    (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1, default=_jsonable))
+    write_result(workdir, result)
     print(format_detection(result))
     return result, first_scan
-
-
-def _jsonable(v):
-    if isinstance(v, np.generic):
-        return v.item()
-    raise TypeError(f"{type(v)} is not JSON")
 
 
 def format_detection(result: dict) -> str:

@@ -14,12 +14,10 @@ and dynamic shifting, which need tuning a small embedded dataset cannot support.
 """
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 from scipy import ndimage
 
+from ..common.files import write_result
 from ..data.sources import is_synthetic
 from ..prepared.feature_stats import normalised_features
 from .features import apply_eval, scan_batch
@@ -122,7 +120,7 @@ def panoptic(config, root, backbones: dict, workdir, progress: bool = True) -> t
     result = {"job": "panoptic", "source": t.name, "checkpoint": dc.checkpoint, "things": list(things),
               "min_points": min_points, "min_points_from": min_points_from,
               **{k: first[k] for k in ("PQ", "PQ_dagger", "SQ", "RQ", "mIoU")}, "models": models}
-    (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))
+    write_result(workdir, result)
     print(format_panoptic(result))
     return result, first_scan
 

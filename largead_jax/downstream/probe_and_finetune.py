@@ -12,9 +12,7 @@ The predictions of the first val scan come back with the scores, for the picture
 """
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
+from ..common.files import write_result
 from ..prepared.feature_stats import normalised_features
 from .features import random_backbone
 from .label_fraction import fraction_subset
@@ -49,7 +47,7 @@ def downstream(config, root, backbones: dict, workdir, job: str, progress: bool 
     first = next(iter(models.values()))
     result = {"job": job, "source": t.name, "checkpoint": dc.checkpoint, "label_fraction": frac,
               "miou": first["miou"], "per_class_iou": first["per_class_iou"], "models": models}
-    (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))
+    write_result(workdir, result)
     print(format_eval(result))
     return result, first_scan
 

@@ -13,11 +13,9 @@ Writes DIR/robustness.json and prints the table (main draws DIR/pictures/corrupt
 """
 from __future__ import annotations
 
-import json
-from pathlib import Path
-
 import numpy as np
 
+from ..common.files import write_result
 from ..common.progress import progress as progress_bar
 from .corruptions import CORRUPTIONS, LEVELS, SourceInfo, corrupt
 from .features import random_backbone
@@ -90,8 +88,7 @@ def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
     result = {"source": target.name, "baseline": base_name, "levels": list(LEVELS), "seed": int(rc.seed),
               "val_frames": n_val, "corruptions": rc.corrupted_root or "generated (downstream/corruptions.py)",
               "models": table}
-    Path(workdir).mkdir(parents=True, exist_ok=True)
-    (Path(workdir) / "robustness.json").write_text(json.dumps(result, indent=1))
+    write_result(workdir, result, "robustness.json")
     print(format_table(result))
     return result
 

@@ -29,6 +29,7 @@ import numpy as np
 
 from ..common.files import atomic_write_bytes
 from ..common.progress import progress as progress_bar
+from ..common.files import write_result
 from ..models.segmenter import Segmenter
 from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
@@ -241,7 +242,7 @@ def zeroshot(config, root, backbones: dict, workdir, progress: bool = True) -> t
               "per_class_iou": first["per_class_iou"], "models": models,
               "teacher_zero_shot": teacher_scores(teacher, val, val_t, text, class_names),
               "distillation": {"steps": int(config.finetune.steps), "train_frames": len(train)}}
-    (Path(workdir) / "eval.json").write_text(json.dumps(result, indent=1))
+    write_result(workdir, result)
     print(format_zeroshot(result))
     return result, first_scan
 
