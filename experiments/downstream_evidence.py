@@ -24,6 +24,7 @@
 # scratch folder resume a run killed midway.
 
 # %%
+import functools
 import importlib.util
 import json
 import os
@@ -57,6 +58,7 @@ def job_config(task: str, seed: int):
     return c
 
 
+@functools.cache  # once per sitting: a finished pretraining re-run would still load, compile and draw
 def pretrained(task: str, seed: int) -> Path:
     """The checkpoints of the task's pretraining with `seed` (pretrained here, or resumed)."""
     work = SCRATCH / task / f"pretrain_seed{seed}"
