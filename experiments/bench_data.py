@@ -86,7 +86,7 @@ def real_sized(result, max_pixels=None):
     c = base_config()
     if max_pixels is not None:
         c.data.image_max_pixels = max_pixels
-    settings, params = superpixel_settings(c), temporal_params(c)
+    settings, params = superpixel_settings(c.data), temporal_params(c.data)
     full = {**settings, "max_pixels": 0}
     print(f"\nreal-sized frames, one core (working resolution: {settings['max_pixels']} pixels)")
     print(f"{'dataset':<14}{'points':>8}{'cams':>5}{'slic full s':>12}{'slic work s':>12}{'work hw':>11}"

@@ -44,7 +44,7 @@ def main():
     a = p.parse_args()
     config = load_config(a.config)
     prepare(config, a.workdir, progress=True)
-    loader = PretrainLoader(config, dataset_dir(config, a.workdir))
+    loader = PretrainLoader(config, dataset_dir(config.data, a.workdir))
     # loader alone
     t = time.perf_counter()
     batches = [loader.batch(s) for s in range(a.steps)]
@@ -53,7 +53,7 @@ def main():
     teacher, tv, _, _ = build_teacher(tc.name, tc.weights, tc.endpoint)
     spec = StepSpec.from_config(config, teacher)
     tv = replicate(tv, spec.mesh)
-    w = replicate(loss_weights(config, spec.objective), spec.mesh)
+    w = replicate(loss_weights(config.loss, spec.objective), spec.mesh)
     state = replicate(init_state(shard(batches[0][0], 0), tv, int(config.seed), spec=spec), spec.mesh)
     buckets = sorted({st["bucket"] for _, st in batches})
     # compile every bucket first, then time steady-state steps

@@ -19,9 +19,9 @@ sys.path.insert(0, str(Path(__file__).parent))
 from bench_pretrain import load_config  # noqa: E402
 
 from largead_jax.prepared.prepare import prepare  # noqa: E402
-from largead_jax.data.synthetic.classes import CLASS_NAMES  # noqa: E402
 from largead_jax.downstream.features import random_backbone  # noqa: E402
 from largead_jax.downstream.probe import linear_probe  # noqa: E402
+from largead_jax.downstream.spec import DownstreamSpec  # noqa: E402
 from largead_jax.train.loop import pretrain  # noqa: E402
 
 
@@ -42,12 +42,13 @@ def main():
         c.data.dataset_dir = str(root)
         state, last = pretrain(c, work / f"teacher_{weights}")
         state = jax.device_get(state)
-        r = linear_probe(c, root, *state.backbone, CLASS_NAMES)
+        r = linear_probe(DownstreamSpec.of(c, root), *state.backbone)
         res[f"teacher_{weights}_miou"] = r["miou"]
         res[f"teacher_{weights}_final_loss"] = last.get("loss")
-    rp, rs = random_backbone(base, root)
     base.data.dataset_dir = str(root)
-    res["random_backbone_miou"] = linear_probe(base, root, rp, rs, CLASS_NAMES)["miou"]
+    spec = DownstreamSpec.of(base, root)
+    rp, rs = random_backbone(spec)
+    res["random_backbone_miou"] = linear_probe(spec, rp, rs)["miou"]
     print(f"linear-probe mIoU after {a.steps} pretraining steps: ImageNet teacher "
           f"{100 * res['teacher_default_miou']:.2f} | random teacher {100 * res['teacher_random_miou']:.2f} | "
           f"no pretraining {100 * res['random_backbone_miou']:.2f}")

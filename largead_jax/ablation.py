@@ -23,7 +23,7 @@ from .downstream.features import random_backbone, reestimate_batch_stats
 from .downstream.finetune import SegPredictor, finetune
 from .downstream.label_fraction import fraction_subset
 from .downstream.probe import evaluate_predictor, linear_probe
-from .downstream.target import Target
+from .downstream.spec import DownstreamSpec
 from .prepared.prepare import prepare
 from .train.loop import pretrain
 from .train.metric_log import read_metrics
@@ -55,23 +55,28 @@ def _target(config, target: str, fraction_mode: str):
     return c
 
 
+def _spec(config, root, target: str, fraction_mode: str) -> DownstreamSpec:
+    return DownstreamSpec.of(_target(config, target, fraction_mode), root)
+
+
 def evaluate(config, root, backbone, kind: str, target: str, fraction_mode: str, workdir, progress=False) -> dict:
     """One evaluation of a backbone ((params, batch_stats), or None = random init for "ft"):
     "lp" = linear probe on the target's train split, "ft" = few-shot fine-tuning on the
     label-fraction subset; both scored on the target's val split."""
     c = _target(config, target, fraction_mode)
-    t = Target.of(c, root)
+    spec = DownstreamSpec.of(c, root)
+    t = spec.target
     names = t.class_names
     if kind == "lp":
-        r = linear_probe(c, root, backbone[0], backbone[1], names, progress=progress, seed=int(c.seed))
+        r = linear_probe(spec, backbone[0], backbone[1], progress=progress)
         return {"miou": 100 * r["miou"], "per_class_iou": r["per_class_iou"], "probe_steps": r["probe_history"][-1][0],
                 "probe_final_loss": r["probe_history"][-1][1]}
     if kind == "ft":
         train, val, stats = t.train, t.val, t.stats
         idx, frac = fraction_subset(train.items, float(c.downstream.label_fraction), fraction_mode)
-        model, variables = finetune(c, train, idx, stats, backbone, len(names), workdir, f"ft_{target}", progress)
-        r = evaluate_predictor(SegPredictor(c, model, variables).predict, (val[i] for i in range(len(val))), stats,
-                               tuple(c.model.in_features), names)
+        model, variables = finetune(spec, train, idx, stats, backbone, len(names), workdir, f"ft_{target}", progress)
+        r = evaluate_predictor(SegPredictor(spec.model, model, variables).predict, (val[i] for i in range(len(val))),
+                               stats, t.in_features, names)
         return {"miou": 100 * r["miou"], "per_class_iou": r["per_class_iou"], "label_fraction": frac}
     raise ValueError(f"unknown evaluation {kind!r}: 'lp' or 'ft'")
 
@@ -112,10 +117,10 @@ def run_row(config, scratch, dataset, evals, result_path, fraction_modes: dict, 
         t0, c0 = time.perf_counter(), time.process_time()
         bb = backbone
         if bb is None and (kind == "lp" or bn_reestimate):
-            c = _target(config, target, fraction_modes[target])
-            bb = random_backbone(c, root)
+            spec = _spec(config, root, target, fraction_modes[target])
+            bb = random_backbone(spec)
             if bn_reestimate:
-                bb = reestimate_batch_stats(c, *bb, root)
+                bb = reestimate_batch_stats(spec, *bb)
         res["evals"][f"{kind}_{target}"] = evaluate(config, root, bb, kind, target, fraction_modes[target], work,
                                                     progress)
         res["cpu_s"] += time.process_time() - c0

@@ -1,7 +1,9 @@
 """What a job does once its data are prepared: the data report and pictures, then pretraining
 (and its linear probe) or the downstream job named by config.job on the backbones it names.
-Each downstream job is one function (config, root, backbones, workdir) -> (result, first val
-scan's predictions) in JOBS, with the pictures drawn from them."""
+Each downstream job is one function (config, spec, models, workdir) -> (result, first val
+scan's predictions) in JOBS, with the pictures drawn from them: `spec` is what the downstream
+helpers read of the config (downstream/spec.py), resolved here once, and `models` the backbones
+it compares (spec.roster)."""
 from __future__ import annotations
 
 from pathlib import Path
@@ -16,7 +18,7 @@ from .downstream.panoptic import panoptic
 from .downstream.probe import linear_probe
 from .downstream.probe_and_finetune import downstream
 from .downstream.robustness import robustness
-from .downstream.target import probe_classes
+from .downstream.spec import DownstreamSpec
 from .downstream.zeroshot import zeroshot
 from .models.teachers import teacher_stride
 from .prepared.report import data_report, print_report, write_report
@@ -26,20 +28,20 @@ from .viz.job_pictures import (corruption_picture, data_pictures, detection_pict
                                loss_curve_picture, prediction_pictures)
 
 
-def _robustness(config, root, backbones, workdir):
-    print(f"corruption panel: {corruption_picture(config, root, Path(workdir) / 'pictures')}")
-    return robustness(config, root, backbones, workdir), None
+def _robustness(config, spec, models, workdir):
+    print(f"corruption panel: {corruption_picture(spec.target, Path(workdir) / 'pictures')}")
+    return robustness(config, spec, models, workdir), None
 
 
-# job -> (run(config, root, backbones, workdir) -> (result, first scan), picture(config, root, first scan, dir),
+# job -> (run(config, spec, models, workdir) -> (result, first scan), picture(target, first scan, dir),
 #         the key of `out` the result goes under)
 JOBS = {
-    "linear_probe": (lambda c, r, b, w: downstream(c, r, b, w, "linear_probe"), prediction_pictures, "eval"),
-    "finetune": (lambda c, r, b, w: downstream(c, r, b, w, "finetune"), prediction_pictures, "eval"),
+    "linear_probe": (lambda c, s, m, w: downstream(c, s, m, w, "linear_probe"), prediction_pictures, "eval"),
+    "finetune": (lambda c, s, m, w: downstream(c, s, m, w, "finetune"), prediction_pictures, "eval"),
     "robustness": (_robustness, None, "robustness"),
     "panoptic": (panoptic, instance_pictures, "eval"),
     "detection": (detection, detection_pictures, "eval"),
-    "zeroshot": (zeroshot, lambda c, r, f, d: prediction_pictures(c, r, f, d, prefix="zeroshot"), "eval"),
+    "zeroshot": (zeroshot, lambda t, f, d: prediction_pictures(t, f, d, prefix="zeroshot"), "eval"),
 }
 
 
@@ -54,13 +56,14 @@ def after_prepare(config, workdir: Path, root: Path) -> dict:
     if config.job == "pretrain":
         state, out["pretrain"] = _pretrain(config, workdir)
         if config.probe.enabled:
-            out["eval"] = probe_both(config, root, state, workdir)
+            out["eval"] = probe_both(DownstreamSpec.of(config, root), state, workdir)
         return out
     backbones = downstream_backbones(config, workdir, out)
+    spec = DownstreamSpec.of(config, root)
     job, picture, key = JOBS[config.job]
-    out[key], first_scan = job(config, root, backbones, workdir)
+    out[key], first_scan = job(config, spec, spec.roster(backbones), workdir)
     if picture is not None:
-        picture(config, root, first_scan, workdir / "pictures")
+        picture(spec.target, first_scan, workdir / "pictures")
     return out
 
 
@@ -90,14 +93,13 @@ def downstream_backbones(config, workdir, out: dict) -> dict:
     return {"pretrained": (params, stats)}
 
 
-def probe_both(config, root, state, workdir) -> dict:
+def probe_both(spec, state, workdir) -> dict:
     """Linear-probe the pretrained backbone and a random one the same way; write eval.json."""
     state = jax.device_get(state)
-    CLASS_NAMES = probe_classes(config)[0]
-    pre = linear_probe(config, root, *state.backbone, CLASS_NAMES)
-    rp, rs = random_backbone(config, root)
-    rnd = linear_probe(config, root, rp, rs, CLASS_NAMES)
-    rnd_bn = linear_probe(config, root, *reestimate_batch_stats(config, rp, rs, root), CLASS_NAMES)
+    pre = linear_probe(spec, *state.backbone)
+    rp, rs = random_backbone(spec)
+    rnd = linear_probe(spec, rp, rs)
+    rnd_bn = linear_probe(spec, *reestimate_batch_stats(spec, rp, rs))
     result = {"miou": pre["miou"], "per_class_iou": pre["per_class_iou"], "pretrained": pre, "random_init": rnd,
               "random_init_bn": rnd_bn}
     write_result(workdir, result)

@@ -45,7 +45,7 @@ def run(config, workdir, shard: tuple[int, int] = (0, 1)) -> dict:
 
 
 def _run(config, workdir: Path, shard) -> dict:
-    maybe_initialize_distributed(config)  # before any JAX computation
+    maybe_initialize_distributed(config.distributed)  # before any JAX computation
     if config.job == "prepare":
         return {"dataset": str(prepare(config, workdir, shard=shard))}
     if shard != (0, 1):

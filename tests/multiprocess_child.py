@@ -28,7 +28,7 @@ c.loss.tmp.enabled = c.loss.p2s.enabled = c.loss.cdp.enabled = False
 c.teacher.endpoint = "stage3"  # the shallowest endpoint: less teacher to compile three times
 if pid >= 0:
     c.distributed.update(enabled=True, coordinator_address=f"localhost:{port}", num_processes=nproc, process_id=pid)
-maybe_initialize_distributed(c)
+maybe_initialize_distributed(c.distributed)
 assert len(jax.devices()) == 2, jax.devices()
 state, last = pretrain(c, work, progress=False)
 leaves = [np.asarray(x.addressable_data(0)) for x in jax.tree_util.tree_leaves(state.params)]

@@ -160,7 +160,7 @@ def test_detection_job_trains_predicts_and_resumes(tmp_path):
     the metric's format, and a resumed run that continues from the checkpoint."""
     from largead_jax.data.sources import thing_classes
     from largead_jax.downstream.metrics import detection_scores
-    from largead_jax.downstream.target import probe_classes
+    from largead_jax.downstream.spec import DownstreamSpec
     from largead_jax.prepared.cache import PreparedSource
     from largead_jax.prepared.feature_stats import normalised_features
     from largead_jax.prepared.prepare import prepare
@@ -174,15 +174,16 @@ def test_detection_job_trains_predicts_and_resumes(tmp_path):
     root = prepare(c, tmp_path)
     train = PreparedSource(root, "train", "synthetic:nuscenes_like")
     stats = train.stats()
-    cn = probe_classes(c)[0]
+    spec = DownstreamSpec.of(c, root)
+    cn = spec.target.class_names
     task = D.DetTask(D.class_groups(cn, thing_classes("synthetic:nuscenes_like"), c.detection.groups),
                      BevGrid.of(c.model))
     assert task.grid.nx == task.grid.ny == 64 and task.grid.depth == 2
-    b = D.DetLoader(c, train, [0, 1], stats, task).batch(0)
+    b = D.DetLoader(c, cn, train, [0, 1], stats, task).batch(0)
     assert b.det_heatmap.shape == (1, 64, 64, len(task.channels)) and b.det_mask.sum() > 0
-    once = D.train_detector(c, train, [0, 1], stats, None, task, tmp_path / "wd", "t", progress=False, stop_after=1)
-    full = D.train_detector(c, train, [0, 1], stats, None, task, tmp_path / "wd", "t", progress=False)
-    again = D.train_detector(c, train, [0, 1], stats, None, task, tmp_path / "wd2", "t", progress=False)
+    once = D.train_detector(c, spec, train, [0, 1], stats, None, task, tmp_path / "wd", "t", progress=False, stop_after=1)
+    full = D.train_detector(c, spec, train, [0, 1], stats, None, task, tmp_path / "wd", "t", progress=False)
+    again = D.train_detector(c, spec, train, [0, 1], stats, None, task, tmp_path / "wd2", "t", progress=False)
     assert not np.allclose(np.asarray(once["params"]["neck"]["ConvBN2D_0"]["Conv_0"]["kernel"]),
                            np.asarray(full["params"]["neck"]["ConvBN2D_0"]["Conv_0"]["kernel"]))
     for leaf_a, leaf_b in zip(*(jax_leaves(v) for v in (full, again))):   # resumed == uninterrupted

@@ -54,10 +54,12 @@ def _job(tiny_prepared, job, **down):
 
 def test_finetune_resumes_exactly(tiny_prepared, tmp_path):
     from largead_jax.downstream.finetune import finetune
+    from largead_jax.downstream.spec import DownstreamSpec
 
     c = _job(tiny_prepared, "finetune")
+    spec = DownstreamSpec.of(c, c.data.dataset_dir)
     src = PreparedSource(c.data.dataset_dir, "train", c.data.sources.nusc.name)
-    args = (c, src, [0, 1], src.stats(), None, 12)
+    args = (spec, src, [0, 1], src.stats(), None, 12)
     _, full = finetune(*args, tmp_path / "a", "m", progress=False)
     finetune(*args, tmp_path / "b", "m", progress=False, stop_after=3)   # killed after 3, checkpoint at 2
     _, resumed = finetune(*args, tmp_path / "b", "m", progress=False)
@@ -79,7 +81,7 @@ def test_finetune_resumes_exactly(tiny_prepared, tmp_path):
     src2 = PreparedSource(other, "train", c.data.sources.nusc.name)
     assert src2.digest([0, 1]) != src.digest([0, 1]) and src2.digest([2]) == src.digest([2])
     with pytest.raises(CheckpointError, match="these keys differ:\n    data_digest: "):
-        finetune(c, src2, [0, 1], src.stats(), None, 12, tmp_path / "a", "m", progress=False)
+        finetune(spec, src2, [0, 1], src.stats(), None, 12, tmp_path / "a", "m", progress=False)
 
 
 @pytest.mark.parametrize("job", ["finetune", "linear_probe"])
@@ -130,17 +132,19 @@ def test_batch_norm_re_estimation_matches_the_scan_statistics(tiny_prepared):
     import jax
 
     from largead_jax.downstream.features import apply_eval, backbone, random_backbone, reestimate_batch_stats, scan_batch
+    from largead_jax.downstream.spec import DownstreamSpec
     from largead_jax.prepared.feature_stats import normalised_features
 
     c, root = tiny_prepared
     c = c.copy_and_resolve_references()
     c.probe.source = "nusc"
-    params, stats = random_backbone(c, root)
-    _, new = reestimate_batch_stats(c, params, stats, root, passes=120, max_frames=1)
+    spec = DownstreamSpec.of(c, root)
+    params, stats = random_backbone(spec)
+    _, new = reestimate_batch_stats(spec, params, stats, passes=120, max_frames=1)
     f = PreparedSource(root, "train", c.data.sources.nusc.name)[0]
     b = scan_batch(c.model, f.points, normalised_features(f, PreparedSource(root, "train", f.source).stats(),
                                                           tuple(c.model.in_features)))
-    m = backbone(c)
+    m = backbone(c.model)
     train_out, _ = m.apply({"params": params, "batch_stats": stats}, b.point_feats, b.sparse, train=True,
                            mutable=["batch_stats"])
     before = np.asarray(apply_eval({"params": params, "batch_stats": stats}, b.point_feats, b.sparse, model=m))

@@ -46,3 +46,52 @@ def test_each_import_against_the_contracts_is_reported(tmp_path):
               if ln.strip().startswith("-") and " (l." in ln}
     missing = [edge for *_, edge in PLANTED if edge not in direct]
     assert missing == [], r.stdout[-4000:]
+
+
+def _walk_module():
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import measure_config_walk
+
+    return measure_config_walk
+
+
+def test_the_config_walk_counts_what_a_reader_follows(tmp_path):
+    """A planted package: main.run passes the config to a same-file helper (no climb), to a
+    function of another module by name and by module attribute, to a classmethod of an imported
+    class, through a dispatch table's function and lambda; a sub-block (config.data) is not
+    followed. Expected by hand: 6 climbs (the lambda's call into helpers too), 4 files, 7 functions.
+    """
+    pkg = tmp_path / "largead_jax"
+    (pkg / "stage").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "stage" / "__init__.py").write_text("from .helpers import leaf\n")
+    (pkg / "stage" / "helpers.py").write_text(
+        "def leaf(cfg):\n    return cfg.x\n\n\ndef other(config):\n    return leaf(config)\n\n\n"
+        "def block(data_cfg):\n    return data_cfg\n")
+    (pkg / "spec.py").write_text(
+        "class Spec:\n    @classmethod\n    def of(cls, config):\n        return cls()\n")
+    (pkg / "jobs.py").write_text(
+        "from .stage import helpers\n\n\ndef job_a(config):\n    return helpers.block(config.data)\n\n\n"
+        "TABLE = {'a': job_a, 'b': lambda c: helpers.other(c)}\n")
+    (pkg / "main.py").write_text(
+        "from .stage import leaf\nfrom .stage import helpers\nfrom .spec import Spec\nfrom .jobs import TABLE\n\n\n"
+        "def _local(config):\n    return config\n\n\n"
+        "def run(config):\n    _local(config)\n    leaf(config)\n    helpers.other(config)\n"
+        "    Spec.of(config)\n    job = TABLE[config.job]\n    job(config)\n")
+    w = _walk_module()
+    got = w.walk(w.load_package(tmp_path))
+    climbs = {(f"{a[0]}.{a[1]}", f"{b[0]}.{b[1]}") for a, b in got["_climbs"]}
+    p = "largead_jax"
+    assert climbs == {(f"{p}.main.run", f"{p}.stage.helpers.leaf"), (f"{p}.main.run", f"{p}.stage.helpers.other"),
+                      (f"{p}.main.run", f"{p}.spec.Spec.of"), (f"{p}.main.run", f"{p}.jobs.job_a"),
+                      (f"{p}.main.run", f"{p}.jobs.TABLE[1].0"), (f"{p}.jobs.TABLE[1].0", f"{p}.stage.helpers.other")}
+    assert (got["files"], got["functions"], got["unresolved calls"]) == (4, 7, 0)
+    assert got["_files"] == sorted(f"{p}/{f}" for f in ("main.py", "stage/helpers.py", "spec.py", "jobs.py"))
+
+
+def test_the_whole_config_climbs_at_most_half_as_often_as_before_the_specs():
+    """Layout 2's measure: the config walk from main.run (experiments/measure_config_walk.py)
+    found 67 climbs at 2f59302; at most half of them remain."""
+    w = _walk_module()
+    got = w.walk(w.load_package(ROOT))
+    assert got["climbs"] <= 67 // 2, "\n".join(f"{a} -> {b}" for a, b in got["_climbs"])

@@ -518,6 +518,7 @@ def test_robo3d_semantickitti_c_is_read_as_written_and_scored_set_by_set(synth, 
     from largead_jax.defaults import base_config, dataset_source
     from largead_jax.downstream.corruptions import CORRUPTIONS
     from largead_jax.downstream.robustness import corrupted_scores, robo3d_sets
+    from largead_jax.downstream.spec import DownstreamSpec
 
     frames = synth["kitti_like"]
     drop = _kitti_c(tmp_path / "SemanticKITTI-C", frames)
@@ -531,7 +532,8 @@ def test_robo3d_semantickitti_c_is_read_as_written_and_scored_set_by_set(synth, 
     c = base_config()
     c.data.sources = mlc.ConfigDict(dict(k=dataset_source("semantickitti", str(tmp_path), sequences=[8])))
     c.robustness.corrupted_root = str(tmp_path / "SemanticKITTI-C")
-    sets = robo3d_sets(c, 10)
+    spec = DownstreamSpec.of(c, tmp_path)   # the job's view of the probed source (nothing prepared is read)
+    sets = robo3d_sets(c.robustness.corrupted_root, spec, 10)
     assert set(sets) == {(cr, lv) for cr in CORRUPTIONS for lv in range(3)}
     truth = {p.tobytes(): int(lm[TO_KITTI_RAW[int(y)]]) for f in frames for p, y in zip(f.points, f.labels)}
 
@@ -548,7 +550,7 @@ def test_robo3d_semantickitti_c_is_read_as_written_and_scored_set_by_set(synth, 
     # a set without one of its folders is named before any work
     shutil.rmtree(tmp_path / "SemanticKITTI-C" / "fog" / "moderate")
     with pytest.raises(ReaderError, match=r"fog/moderate: missing \(a Robo3D set holds <corruption>/<level>/"):
-        robo3d_sets(c, 10)
+        robo3d_sets(c.robustness.corrupted_root, spec, 10)
 
 
 def test_robo3d_nuscenes_c_reads_the_corrupted_files_through_the_sources_tables(nusc_root, tmp_path):

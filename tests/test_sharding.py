@@ -26,7 +26,7 @@ def test_loss_weights_are_an_input_of_one_compiled_step(tiny_prepared):
     out, sizes = {}, []
     for name, cfg in (("base", c), ("swept", c2)):
         state = init_state(shard(batch, 0), tv, 0, spec=spec)  # the step donates its state: a fresh one per call
-        _, m = train_step(state, batch, tv, loss_weights(cfg, spec.objective), spec=spec)
+        _, m = train_step(state, batch, tv, loss_weights(cfg.loss, spec.objective), spec=spec)
         out[name] = {k: float(v) for k, v in jax.device_get(m).items()}
         sizes.append(train_step._cache_size())
     assert sizes[0] == sizes[1]  # the second weight set compiled nothing
@@ -50,7 +50,7 @@ def _step_parts(c, devices):
     tv = replicate(tv, spec.mesh)
     batch, _ = PretrainLoader(c, c.data.dataset_dir).batch(0)
     state = replicate(init_state(shard(batch, 0), tv, 0, spec=spec), spec.mesh)
-    return spec, tv, replicate(loss_weights(c, spec.objective), spec.mesh), batch, state
+    return spec, tv, replicate(loss_weights(c.loss, spec.objective), spec.mesh), batch, state
 
 
 def test_two_device_step_equals_one_device_step(tiny_prepared):

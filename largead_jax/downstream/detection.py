@@ -38,7 +38,6 @@ from .features import apply_eval
 from .finetune import FinetuneSpec, finetune_config, train_downstream
 from .label_fraction import fraction_subset
 from .metrics import detection_scores
-from .target import Target, probe_classes, roster
 
 log = logging.getLogger(__name__)
 
@@ -82,7 +81,7 @@ class DetLoader:
     """Training batches of CenterPoint: whole scans with their boxes, augmented, voxelised on
     the VoxelNet grid, with the targets of every box."""
 
-    def __init__(self, config, source: PreparedSource, indices, stats, task: "DetTask"):
+    def __init__(self, config, class_names, source: PreparedSource, indices, stats, task: "DetTask"):
         if not len(indices):
             raise ValueError(f"{source.dir}: no training frames in the label-fraction subset")
         self.config, self.src, self.idx, self.stats, self.task = config, source, list(indices), stats, task
@@ -101,7 +100,7 @@ class DetLoader:
                 log.warning("detection: CBGS left no scan of %d (fewer box classes than detected classes); "
                             "training on them as they are", len(self.idx))
         gs = config.detection.gt_sampling
-        self.db, self.class_names = {}, probe_classes(config)[0]
+        self.db, self.class_names = {}, tuple(class_names)
         if gs.enabled:   # the database of the labelled scans' boxes (gt_sampling.py)
             self.db = build_database((source[i] for i in sorted(set(self.idx))), self.class_names,
                                      set(task.channels), int(gs.min_points))
@@ -195,18 +194,19 @@ def _model(config, task: DetTask, batch_size: int) -> CenterPoint:
                        int(config.detection.head))
 
 
-def train_detector(config, source, indices, stats, backbone, task: DetTask, workdir, name: str, progress=True,
+def train_detector(config, run, source, indices, stats, backbone, task: DetTask, workdir, name: str, progress=True,
                    stop_after=None):
-    """Fine-tune CenterPoint from `backbone` (params, batch_stats of a VoxelNet) or None; returns variables."""
+    """Fine-tune CenterPoint from `backbone` (params, batch_stats of a VoxelNet) or None; returns
+    variables. run: the job's DownstreamSpec (the fine-tuning's seed, restart rule, fingerprint)."""
     fc, dc = config.finetune, config.detection
     model = _model(config, task, int(fc.batch_size))
     opt = FinetuneSpec(model, int(fc.steps), float(fc.lr), float(fc.head_lr_mult), float(fc.weight_decay), 0.0)
     spec = DetSpec(model, opt, tuple(float(w) for w in dc.code_weights), float(dc.loc_weight))
-    parts = {**finetune_config(config, backbone, source, indices), "job": "detection",
+    parts = {**finetune_config(run, backbone, source, indices), "job": "detection",
              **{f"detection.{k}": str(v) for k, v in dc.items()}, "groups": str(task.groups)}
-    return train_downstream(config, model, opt.optimizer(), functools.partial(detection_step, spec=spec),
-                            DetLoader(config, source, indices, stats, task), backbone, workdir, name, parts, progress,
-                            stop_after)
+    loader = DetLoader(config, run.target.class_names, source, indices, stats, task)
+    return train_downstream(run, model, opt.optimizer(), functools.partial(detection_step, spec=spec), loader,
+                            backbone, workdir, name, parts, progress, stop_after)
 
 
 class DetPredictor:
@@ -262,11 +262,11 @@ def box_dicts(sample: str, boxes: Boxes, names, scores=None) -> list:
     return out
 
 
-def detection(config, root, backbones: dict, workdir, progress: bool = True) -> tuple[dict, dict]:
+def detection(config, spec, backbones: dict, workdir, progress: bool = True) -> tuple[dict, dict]:
     """(result as written to DIR/eval.json, model name -> (predicted Boxes, scores) of the first
-    val scan), every backbone and a random init at each of detection.fractions."""
+    val scan), every backbone of the job's roster at each of detection.fractions."""
     dc = config.downstream
-    t = Target.of(config, root)
+    t = spec.target
     train, val, stats, names, class_names, classes = t.train, t.val, t.stats, t.in_features, t.class_names, t.things
     task = DetTask(class_groups(class_names, classes, config.detection.groups), BevGrid.of(config.model))
     det_names = [class_names[c] for c in task.channels]
@@ -277,13 +277,12 @@ def detection(config, root, backbones: dict, workdir, progress: bool = True) -> 
             raise ValueError(f"{val.dir}: frame {f.item} has no boxes; detection scoring needs them")
         keep = task.channel_of(f.boxes.cls) >= 0
         gt += box_dicts(f.item, f.boxes.select(keep), class_names)
-    backbones = roster(config, backbones)
     models, first_scan = {}, {}
     f0 = val[0]
     for frac in config.detection.fractions:
         idx, rec = fraction_subset(train.items, float(frac), dc.fraction_mode)
         for name, bb in backbones.items():
-            variables = train_detector(config, train, idx, stats, bb, task, workdir, f"detection_{name}_{frac:g}",
+            variables = train_detector(config, spec, train, idx, stats, bb, task, workdir, f"detection_{name}_{frac:g}",
                                        progress)
             pred = DetPredictor(config, task, variables)
             pr = []

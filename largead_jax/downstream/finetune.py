@@ -1,7 +1,7 @@
 """Few-shot fine-tuning for LiDAR semantic segmentation (Sec. 5.2): the whole MinkUNet plus a
 linear head, cross-entropy + Lovasz-Softmax, the head at a larger learning rate.
 
-`finetune(config, source, indices, stats, backbone, num_classes, workdir, name)` trains on the
+`finetune(spec, source, indices, stats, backbone, num_classes, workdir, name)` trains on the
 label-fraction subset of the probe source's train split (label_fraction.py) and returns the
 model and its trained variables. Batches are a pure function of (seed, step) and the state is
 checkpointed with orbax under WORKDIR/finetune/<name>/checkpoints, so a killed run resumes
@@ -37,11 +37,11 @@ class SegLoader:
     """Labelled training batches: frames drawn from `indices`, LiDAR augmentation, crop, voxels;
     with `panoptic`, each point's instance id and its offset to its instance's centre too."""
 
-    def __init__(self, config, source: PreparedSource, indices, stats, panoptic: bool = False):
+    def __init__(self, spec, source: PreparedSource, indices, stats, panoptic: bool = False):
         if not len(indices):
             raise ValueError(f"{source.dir}: no training frames in the label-fraction subset")
-        self.cfg, self.mc, self.src, self.idx, self.stats = config.finetune, config.model, source, list(indices), stats
-        self.seed, self.names, self.panoptic = int(config.seed), tuple(config.model.in_features), panoptic
+        self.cfg, self.mc, self.src, self.idx, self.stats = spec.finetune, spec.model, source, list(indices), stats
+        self.seed, self.names, self.panoptic = int(spec.seed), tuple(spec.model.in_features), panoptic
 
     def batch(self, step: int):
         fc = self.cfg
@@ -99,12 +99,13 @@ class FinetuneSpec:
     offset_weight: float = 0.0   # > 0: the panoptic model, its offset branch's L1 loss on thing points
 
     @classmethod
-    def from_config(cls, config, num_classes: int, panoptic: bool = False) -> "FinetuneSpec":
-        fc, mc = config.finetune, config.model
+    def from_config(cls, spec, num_classes: int, panoptic: bool = False) -> "FinetuneSpec":
+        """From a job's DownstreamSpec (its finetune and model blocks)."""
+        fc, mc = spec.finetune, spec.model
         net = PanopticNet if panoptic else Segmenter
         return cls(net(mc.arch, float(mc.width), int(num_classes), str(mc.compute_dtype)), int(fc.steps),
                    float(fc.lr), float(fc.head_lr_mult), float(fc.weight_decay), float(fc.lovasz_weight),
-                   float(config.panoptic.offset_weight) if panoptic else 0.0)
+                   float(spec.offset_weight) if panoptic else 0.0)
 
     def optimizer(self):
         """AdamW + cosine decay; the head's learning rate is `head_lr_mult` times the backbone's."""
@@ -135,11 +136,11 @@ def finetune_step(state, b, spec: FinetuneSpec):
     return gradient_step(state, loss_fn, spec.optimizer())
 
 
-def finetune_config(config, backbone, source, indices) -> dict:
+def finetune_config(spec, backbone, source, indices) -> dict:
     """The flattened config a fine-tuning state depends on, with digests of the starting
     backbone, the label-fraction subset and the prepared items it trains on (its checkpoints'
     fingerprint: a workdir pointed at other data retrains instead of reusing the old model)."""
-    flat = flatten({"model": config.model, "finetune": config.finetune, "seed": {"seed": config.seed}})
+    flat = flatten({"model": spec.model, "finetune": spec.finetune, "seed": {"seed": spec.seed}})
     for k in ("finetune.log_every", "finetune.checkpoint_every", "model.probe_buckets"):
         flat.pop(k)
     h = hashlib.sha256()
@@ -151,34 +152,34 @@ def finetune_config(config, backbone, source, indices) -> dict:
     return flat
 
 
-def finetune(config, source: PreparedSource, indices, stats, backbone, num_classes: int, workdir, name: str,
+def finetune(spec, source: PreparedSource, indices, stats, backbone, num_classes: int, workdir, name: str,
              progress: bool = True, stop_after: int | None = None, panoptic: bool = False):
     """Fine-tune `backbone` = (params, batch_stats) or None (random init); returns (model, variables).
     panoptic: the panoptic model (semantic head + offset branch) on instance-labelled scans."""
-    spec = FinetuneSpec.from_config(config, num_classes, panoptic)
-    loader = SegLoader(config, source, indices, stats, panoptic)
-    parts = {**finetune_config(config, backbone, source, indices), "num_classes": int(num_classes),
-             "panoptic": spec.offset_weight}
-    variables = train_downstream(config, spec.model, spec.optimizer(), functools.partial(finetune_step, spec=spec),
+    step = FinetuneSpec.from_config(spec, num_classes, panoptic)
+    loader = SegLoader(spec, source, indices, stats, panoptic)
+    parts = {**finetune_config(spec, backbone, source, indices), "num_classes": int(num_classes),
+             "panoptic": step.offset_weight}
+    variables = train_downstream(spec, step.model, step.optimizer(), functools.partial(finetune_step, spec=step),
                                  loader, backbone, workdir, name, parts, progress, stop_after)
-    return spec.model, variables
+    return step.model, variables
 
 
-def train_downstream(config, model, optimizer, step_fn, loader, backbone, workdir, name: str, parts: dict,
+def train_downstream(spec, model, optimizer, step_fn, loader, backbone, workdir, name: str, parts: dict,
                      progress: bool = True, stop_after: int | None = None) -> dict:
     """Every downstream job's training: `model` initialised on the loader's first batch, the
     pretrained backbone (params, batch_stats) put in, `step_fn(state, batch) -> (state, loss)`
     for finetune.steps steps through the one training loop (train/run_steps.py), checkpoints
     under WORKDIR/finetune/<name> fingerprinted by `parts`; batches are built in a thread while
     the device runs the step. Returns the trained variables."""
-    fc = config.finetune
-    v = init_variables(jax.random.key(int(config.seed)), *loader.model_inputs(loader.batch(0)), model=model)
+    fc = spec.finetune
+    v = init_variables(jax.random.key(int(spec.seed)), *loader.model_inputs(loader.batch(0)), model=model)
     params, bstats = v["params"], v["batch_stats"]
     if backbone is not None:  # pretrained weights in, a fresh head on top
         params = dict(params, backbone=jax.tree_util.tree_map(jnp.asarray, backbone[0]))
         bstats = dict(bstats, backbone=jax.tree_util.tree_map(jnp.asarray, backbone[1]))
     loop = LoopSpec(f"fine-tuning ({name})", int(fc.steps), int(fc.log_every), int(fc.checkpoint_every), 1,
-                    bool(config.restart), "lower finetune.lr")
+                    bool(spec.restart), "lower finetune.lr")
 
     def batches(start, end):
         for s, b in threaded(loader.batch, start, end):
@@ -198,8 +199,8 @@ def _as_metrics(out):
 class SegPredictor:
     """Eval-mode fine-tuned model -> per-point class (never the ignore class 0)."""
 
-    def __init__(self, config, model, variables):
-        self.mc, self.model, self.v = config.model, model, variables
+    def __init__(self, model_cfg, model, variables):
+        self.mc, self.model, self.v = model_cfg, model, variables
 
     def predict(self, points, feats) -> np.ndarray:
         b = scan_batch(self.mc, points, feats)

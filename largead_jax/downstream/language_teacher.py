@@ -161,8 +161,8 @@ def bilinear(fmap: np.ndarray, y: np.ndarray, x: np.ndarray) -> np.ndarray:
     return ((1 - wy) * ((1 - wx) * fmap[y0, x0] + wx * fmap[y0, x1]) + wy * ((1 - wx) * fmap[y1, x0] + wx * fmap[y1, x1]))
 
 
-def build_language_teacher(config, class_names):
-    zc = config.zeroshot
+def build_language_teacher(zc, class_names):
+    """The teacher named by config.zeroshot (`zc`)."""
     if zc.teacher == "simulated":
         return SimulatedClip(class_names)
     if zc.teacher == "clip":

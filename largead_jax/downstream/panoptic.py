@@ -24,7 +24,6 @@ from .features import apply_eval, scan_batch
 from .finetune import finetune
 from .label_fraction import fraction_subset
 from .metrics import panoptic_scores
-from .target import Target, roster
 
 
 # The smallest unmatched segment that counts as a false positive / negative, per protocol:
@@ -83,22 +82,21 @@ class PanopticPredictor:
         return sem, cluster_instances(points, sem, np.asarray(offsets)[: len(points)], self.things, self.cell)
 
 
-def panoptic(config, root, backbones: dict, workdir, progress: bool = True) -> tuple[dict, dict]:
-    """Fine-tune each backbone (and a random-initialised one) at each of panoptic.fractions of
-    the probe source's train split; score on its val split. Returns (result as written to
+def panoptic(config, spec, backbones: dict, workdir, progress: bool = True) -> tuple[dict, dict]:
+    """Fine-tune each backbone of the job's roster at each of panoptic.fractions of the target
+    source's train split; score on its val split. Returns (result as written to
     DIR/eval.json, model name -> (class, instance) predictions of the first val scan)."""
     dc, pc = config.downstream, config.panoptic
-    t = Target.of(config, root)
+    t = spec.target
     train, val, stats, names, class_names, things = t.train, t.val, t.stats, t.in_features, t.class_names, t.things
     min_points, min_points_from = min_points_rule(t.name, int(pc.min_points))
-    backbones = roster(config, backbones)
     models, first_scan = {}, {}
     f0 = val[0]
     for frac in pc.fractions:
         idx, rec = fraction_subset(train.items, float(frac), dc.fraction_mode)
         for name, bb in backbones.items():
             key = f"{name}@{frac:g}%"
-            model, variables = finetune(config, train, idx, stats, bb, len(class_names), workdir,
+            model, variables = finetune(spec, train, idx, stats, bb, len(class_names), workdir,
                                         f"panoptic_{name}_{frac:g}", progress, panoptic=True)
             pred = PanopticPredictor(config, model, variables, things)
             ps, pi, gs, gi = [], [], [], []

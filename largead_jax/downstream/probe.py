@@ -21,28 +21,27 @@ from ..prepared.cache import PreparedSource
 from ..prepared.feature_stats import normalised_features
 from .features import backbone_features
 from .metrics import confusion_matrix, miou
-from .target import Target
 
 
 class FeatureExtractor:
     """Frozen backbone -> per-point features of one scan (jit, one compile per bucket)."""
 
-    def __init__(self, config, params, batch_stats):
-        self.config = config
+    def __init__(self, model_cfg, params, batch_stats):
+        self.model_cfg = model_cfg
         self.variables = {"params": params, "batch_stats": batch_stats}
 
     def point_features(self, points, feats) -> np.ndarray:
-        return backbone_features(self.config, self.variables, points, feats)
+        return backbone_features(self.model_cfg, self.variables, points, feats)
 
 
-def cropped(frames, config):
+def cropped(frames, spec):
     """The probe's scans cropped to probe.max_points_per_scan (0: whole scans), deterministically
-    per scan; the scores are then over the points kept."""
+    per scan (from the job's seed); the scores are then over the points kept."""
     from ..train.augment import crop_indices
 
-    cap, mode = int(config.probe.max_points_per_scan), config.probe.crop
+    cap, mode = int(spec.probe.max_points_per_scan), spec.probe.crop
     for k, fr in enumerate(frames):
-        keep = crop_indices(fr.points, cap, np.random.default_rng([int(config.seed), k, 23]), mode)
+        keep = crop_indices(fr.points, cap, np.random.default_rng([int(spec.seed), k, 23]), mode)
         if keep is None:
             yield fr
         else:
@@ -51,11 +50,11 @@ def cropped(frames, config):
                                       instances=None if fr.instances is None else fr.instances[keep])
 
 
-def collect(extractor, source: PreparedSource, stats, names, indices=None, progress=False, desc="features"):
+def collect(extractor, spec, source: PreparedSource, indices=None, progress=False, desc="features"):
     feats, labels = [], []
     indices = range(len(source)) if indices is None else indices
-    frames = cropped((source[i] for i in progress_bar(indices, desc=desc, unit="scan", enabled=progress)),
-                     extractor.config)
+    stats, names = spec.target.stats, spec.target.in_features
+    frames = cropped((source[i] for i in progress_bar(indices, desc=desc, unit="scan", enabled=progress)), spec)
     for i, fr in zip(indices, frames):
         if fr.labels is None:
             raise ValueError(f"{source.dir}: frame {i} has no labels; the probe needs labelled scans")
@@ -79,8 +78,8 @@ class ProbeSpec:
     ignore_index: int = 0
 
     @classmethod
-    def from_config(cls, config, num_classes: int) -> "ProbeSpec":
-        pc = config.probe
+    def from_config(cls, pc, num_classes: int) -> "ProbeSpec":
+        """From config.probe."""
         return cls(int(num_classes), int(pc.steps), float(pc.lr), check_every=int(pc.check_every),
                    tolerance=float(pc.tolerance), patience=int(pc.patience))
 
@@ -148,19 +147,19 @@ class Probe:
         return predict(self.classifier, self.extractor.point_features(points, feats))
 
 
-def fit_probe(config, root, params, batch_stats, num_classes, progress=True, seed=0, indices=None) -> Probe:
-    """The probe of one backbone, trained on the train split of the probe source (the frames
-    `indices`, default all, or the first probe.max_train_frames)."""
-    pc = config.probe
-    t = Target.of(config, root)
-    train, stats = t.train, t.stats
-    ex = FeatureExtractor(config, params, batch_stats)
-    names = tuple(config.model.in_features)
+def fit_probe(spec, params, batch_stats, progress=True, seed=None, indices=None) -> Probe:
+    """The probe of one backbone, trained on the train split of the target source (the frames
+    `indices`, default all, or the first probe.max_train_frames); the classifier's minibatches
+    drawn with `seed` (default the job's)."""
+    pc, t = spec.probe, spec.target
+    train = t.train
+    ex = FeatureExtractor(spec.model, params, batch_stats)
     if indices is None:
         indices = range(min(len(train), int(pc.max_train_frames) or len(train)))
-    ftr, ltr = collect(ex, train, stats, names, indices, progress, "probe features (train)")
-    clf, history = train_classifier(ftr, ltr, ProbeSpec.from_config(config, num_classes), seed)
-    return Probe(ex, clf, stats, len(ftr), history)
+    ftr, ltr = collect(ex, spec, train, indices, progress, "probe features (train)")
+    clf, history = train_classifier(ftr, ltr, ProbeSpec.from_config(pc, len(t.class_names)),
+                                    int(spec.seed if seed is None else seed))
+    return Probe(ex, clf, t.stats, len(ftr), history)
 
 
 def evaluate_frames(probe: Probe, frames, names, class_names) -> dict:
@@ -185,11 +184,11 @@ def evaluate_predictor(predict_fn, frames, stats, names, class_names) -> dict:
             "val_frames": n, "val_points": int(conf.sum())}
 
 
-def linear_probe(config, root, params, batch_stats, class_names, progress=True, seed=0) -> dict:
-    """Probe one backbone: train on the train split of the probe source, evaluate on its val split."""
-    t = Target.of(config, root)
-    probe = fit_probe(config, root, params, batch_stats, len(class_names), progress, seed)
+def linear_probe(spec, params, batch_stats, progress=True, seed=None) -> dict:
+    """Probe one backbone: train on the train split of the target source, evaluate on its val split."""
+    t = spec.target
+    probe = fit_probe(spec, params, batch_stats, progress, seed)
     frames = cropped((t.val[i] for i in progress_bar(range(len(t.val)), desc="probe (val)", unit="scan",
-                                                     enabled=progress)), config)
-    out = evaluate_frames(probe, frames, t.in_features, class_names)
+                                                     enabled=progress)), spec)
+    out = evaluate_frames(probe, frames, t.in_features, t.class_names)
     return {**out, "source": t.name, "train_frames": probe.train_frames, "probe_history": probe.history}

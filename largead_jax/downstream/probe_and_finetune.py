@@ -17,31 +17,30 @@ from ..prepared.feature_stats import normalised_features
 from .features import random_backbone
 from .label_fraction import fraction_subset
 from .probe import evaluate_predictor, fit_probe
-from .target import Target, roster
 
 JOBS = ("linear_probe", "finetune")
 
 
-def downstream(config, root, backbones: dict, workdir, job: str, progress: bool = True) -> tuple[dict, dict]:
-    """(result as written to eval.json, model name -> predicted classes of the first val scan)."""
+def downstream(config, spec, backbones: dict, workdir, job: str, progress: bool = True) -> tuple[dict, dict]:
+    """backbones: the job's roster (name -> (params, batch_stats) or None: random init).
+    Returns (result as written to eval.json, model name -> predicted classes of the first val scan)."""
     if job not in JOBS:
         raise ValueError(f"unknown downstream job {job!r}; choose from {JOBS}")
-    dc, t = config.downstream, Target.of(config, root)
+    dc, t = config.downstream, spec.target
     train, val, stats, names, CLASS_NAMES = t.train, t.val, t.stats, t.in_features, t.class_names
     idx, frac = fraction_subset(train.items, float(dc.label_fraction), dc.fraction_mode)
-    backbones = roster(config, backbones)
     models, first_scan = {}, {}
     f0 = val[0]
     for name, bb in backbones.items():
         if job == "linear_probe":
             if bb is None:
-                bb = random_backbone(config, root)
-            predict_fn = fit_probe(config, root, bb[0], bb[1], len(CLASS_NAMES), progress, int(config.seed), idx).predict
+                bb = random_backbone(spec)
+            predict_fn = fit_probe(spec, bb[0], bb[1], progress, indices=idx).predict
         else:
             from .finetune import SegPredictor, finetune
 
-            model, variables = finetune(config, train, idx, stats, bb, len(CLASS_NAMES), workdir, name, progress)
-            predict_fn = SegPredictor(config, model, variables).predict
+            model, variables = finetune(spec, train, idx, stats, bb, len(CLASS_NAMES), workdir, name, progress)
+            predict_fn = SegPredictor(spec.model, model, variables).predict
         models[name] = evaluate_predictor(predict_fn, (val[i] for i in range(len(val))), stats, names, CLASS_NAMES)
         first_scan[name] = predict_fn(f0.points, normalised_features(f0, stats, names))
     first = next(iter(models.values()))

@@ -21,7 +21,7 @@ from .corruptions import CORRUPTIONS, LEVELS, SourceInfo, corrupt
 from .features import random_backbone
 from .metrics import NUSCENES_C_MINKUNET18, mce_mrr
 from .probe import cropped, evaluate_frames, fit_probe
-from .target import Target, probe_source, roster
+from .target import Target
 
 
 def source_info(target: Target) -> SourceInfo:
@@ -40,37 +40,36 @@ def corrupted_scores(probe, frames, names, class_names, info, seed, progress, la
     return out
 
 
-def robo3d_sets(config, n_max: int) -> dict:
+def robo3d_sets(corrupted_root, spec, n_max: int) -> dict:
     """(corruption, level index) -> a function giving that set's frames (cropped as the clean
     ones), for robustness.corrupted_root; every one of the 24 folders is opened first."""
     from ..data.readers.robo3d import corrupted_set
 
-    src_cfg = probe_source(config)
-    sets = {(c, lv): corrupted_set(config.robustness.corrupted_root, c, level, src_cfg)
+    sets = {(c, lv): corrupted_set(corrupted_root, c, level, spec.target.entry)
             for c in CORRUPTIONS for lv, level in enumerate(LEVELS)}
 
     def frames(s):
-        return lambda: cropped((s[i] for i in range(min(len(s), n_max))), config)
+        return lambda: cropped((s[i] for i in range(min(len(s), n_max))), spec)
 
     return {k: frames(s) for k, s in sets.items()}
 
 
-def robustness(config, root, backbones: dict, workdir, progress=True) -> dict:
-    """backbones: name -> (params, batch_stats); random init joins by the roster rule
-    (target.roster), and always when it is the CE baseline. Returns and writes the table
+def robustness(config, spec, models: dict, workdir, progress=True) -> dict:
+    """models: the job's roster, name -> (params, batch_stats) or None (random init, which
+    joins always when it is the CE baseline). Returns and writes the table
     {model: {mCE, mRR, clean, per-corruption mIoU}}."""
-    rc = config.robustness
-    target = Target.of(config, root)
+    rc, target = config.robustness, spec.target
     n_val = min(len(target.val), int(rc.max_frames) or len(target.val))
-    frames = list(cropped((target.val[i] for i in range(n_val)), config))
-    sets = robo3d_sets(config, int(rc.max_frames) or 10**9) if rc.corrupted_root else None   # before any fitting
-    models = roster(config, backbones)
+    frames = list(cropped((target.val[i] for i in range(n_val)), spec))
+    sets = (robo3d_sets(rc.corrupted_root, spec, int(rc.max_frames) or 10**9)
+            if rc.corrupted_root else None)   # before any fitting
+    models = dict(models)
     if rc.baseline == "random_init":  # the CE baseline is scored like the others
         models.setdefault("random_init", None)
     raw = {}
     for model, bb in models.items():
-        params, bstats = random_backbone(config, root) if bb is None else bb
-        probe = fit_probe(config, root, params, bstats, len(target.class_names), progress, int(config.seed))
+        params, bstats = random_backbone(spec) if bb is None else bb
+        probe = fit_probe(spec, params, bstats, progress)
         raw[model] = corrupted_scores(probe, frames, target.in_features, target.class_names, source_info(target),
                                       int(rc.seed), progress, model, sets)
     if rc.baseline == "random_init":

@@ -32,13 +32,14 @@ class Target:
     vehicles: tuple           # vehicle classes (the incomplete-echo corruption)
     things: tuple             # countable classes (panoptic instances, detection boxes)
     in_features: tuple        # the point features the backbone reads (config.model.in_features)
+    entry: object = None      # its config.data.sources entry (the raw data's root, for Robo3D's sets)
 
     @classmethod
     def of(cls, config, root) -> "Target":
         src = probe_source(config)
         names, vehicles = class_info(src.name, src.options)
         return cls(src.name, dict(src.options), Path(root), tuple(names), tuple(vehicles),
-                   thing_classes(src.name, src.options), tuple(config.model.in_features))
+                   thing_classes(src.name, src.options), tuple(config.model.in_features), src)
 
     @functools.cached_property
     def train(self) -> PreparedSource:
@@ -53,12 +54,3 @@ class Target:
         """Feature statistics of the train split (Eq. 11's normalisation, train and val alike)."""
         return self.train.stats()
 
-
-def roster(config, backbones: dict) -> dict:
-    """The backbones a downstream job compares: name -> (params, batch_stats) as given, then
-    "random_init" -> None (each job draws its own random initialisation) when
-    downstream.compare_random, or when none is given."""
-    out = dict(backbones)
-    if config.downstream.compare_random or not out:
-        out.setdefault("random_init", None)
-    return out

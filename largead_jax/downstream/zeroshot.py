@@ -41,12 +41,10 @@ from .finetune import FinetuneSpec, finetune_config, train_downstream
 from .language_teacher import (RULES_VERSION, SIM_BLUR_PX, SIM_CONFUSE_MAX, SIM_DIM, SIM_NOISE, build_language_teacher,
                                prompts)
 from .metrics import confusion_matrix, mean_class_accuracy, miou
-from .target import Target, roster
 
 
-def teacher_identity(config) -> dict:
-    """What the cached teacher features depend on."""
-    zc = config.zeroshot
+def teacher_identity(zc) -> dict:
+    """What the cached teacher features depend on (config.zeroshot)."""
     if zc.teacher == "simulated":
         return {"teacher": "simulated", "rules_version": RULES_VERSION, "dim": SIM_DIM, "confuse_max": SIM_CONFUSE_MAX,
                 "blur_px": SIM_BLUR_PX, "noise": SIM_NOISE}
@@ -87,11 +85,11 @@ class DistillLoader:
     """Distillation batches: train frames drawn by (seed, step), LiDAR augmentation, crop,
     voxels, and each point's teacher feature and whether a camera sees it."""
 
-    def __init__(self, config, source: PreparedSource, indices, stats, targets: TeacherFeatures, dim: int):
+    def __init__(self, spec, source: PreparedSource, indices, stats, targets: TeacherFeatures, dim: int):
         if not len(indices):
             raise ValueError(f"{source.dir}: no training frames to distil on")
-        self.cfg, self.mc, self.src, self.idx, self.stats = config.finetune, config.model, source, list(indices), stats
-        self.seed, self.names, self.targets, self.dim = int(config.seed), tuple(config.model.in_features), targets, dim
+        self.cfg, self.mc, self.src, self.idx, self.stats = spec.finetune, spec.model, source, list(indices), stats
+        self.seed, self.names, self.targets, self.dim = int(spec.seed), tuple(spec.model.in_features), targets, dim
 
     def batch(self, step: int):
         fc = self.cfg
@@ -137,26 +135,26 @@ def distill_step(state, b, spec: FinetuneSpec):
     return gradient_step(state, loss_fn, spec.optimizer())
 
 
-def distill(config, train: PreparedSource, indices, stats, backbone, targets: TeacherFeatures, dim: int, workdir,
+def distill(spec, train: PreparedSource, indices, stats, backbone, targets: TeacherFeatures, dim: int, workdir,
             name: str, identity: dict, progress: bool = True, stop_after: int | None = None):
     """Distil the teacher into `backbone` (params, batch_stats) or a random-init one; (model, variables)."""
-    fc, mc = config.finetune, config.model
-    spec = FinetuneSpec(Segmenter(mc.arch, float(mc.width), int(dim), str(mc.compute_dtype)), int(fc.steps),
+    fc, mc = spec.finetune, spec.model
+    step = FinetuneSpec(Segmenter(mc.arch, float(mc.width), int(dim), str(mc.compute_dtype)), int(fc.steps),
                         float(fc.lr), float(fc.head_lr_mult), float(fc.weight_decay), 0.0)
-    loader = DistillLoader(config, train, indices, stats, targets, dim)
-    parts = {**finetune_config(config, backbone, train, indices), "zeroshot": json.dumps(identity, sort_keys=True),
+    loader = DistillLoader(spec, train, indices, stats, targets, dim)
+    parts = {**finetune_config(spec, backbone, train, indices), "zeroshot": json.dumps(identity, sort_keys=True),
              "dim": int(dim)}
-    variables = train_downstream(config, spec.model, spec.optimizer(), functools.partial(distill_step, spec=spec),
+    variables = train_downstream(spec, step.model, step.optimizer(), functools.partial(distill_step, spec=step),
                                  loader, backbone, workdir, f"zeroshot_{name}", parts, progress, stop_after)
-    return spec.model, variables
+    return step.model, variables
 
 
 class ZeroShotPredictor:
     """Eval-mode distilled model -> per-point class: the nearest text embedding by cosine, over
     the evaluated classes (class ids 1..C-1; never the ignore class)."""
 
-    def __init__(self, config, model, variables, text: np.ndarray):
-        self.mc, self.model, self.v, self.text = config.model, model, variables, np.asarray(text, np.float32)
+    def __init__(self, model_cfg, model, variables, text: np.ndarray):
+        self.mc, self.model, self.v, self.text = model_cfg, model, variables, np.asarray(text, np.float32)
 
     def predict(self, points, feats) -> np.ndarray:
         b = scan_batch(self.mc, points, feats)
@@ -203,27 +201,27 @@ def teacher_scores(teacher, val: PreparedSource, targets: TeacherFeatures, text,
     return out
 
 
-def zeroshot(config, root, backbones: dict, workdir, progress: bool = True) -> tuple[dict, dict]:
-    """(result as written to DIR/eval.json, model name -> predicted classes of the first val scan)."""
+def zeroshot(config, spec, backbones: dict, workdir, progress: bool = True) -> tuple[dict, dict]:
+    """backbones: the job's roster. Returns (result as written to DIR/eval.json, model name ->
+    predicted classes of the first val scan)."""
     zc, dc = config.zeroshot, config.downstream
-    t = Target.of(config, root)
+    t = spec.target
     train, val, stats, feat_names, class_names = t.train, t.val, t.stats, t.in_features, t.class_names
     names = tuple(zc.class_names) or tuple(class_names[1:])
-    teacher = build_language_teacher(config, class_names)
-    identity = teacher_identity(config)
+    teacher = build_language_teacher(zc, class_names)
+    identity = teacher_identity(zc)
     digest = hashlib.sha256(json.dumps({**identity, "source": train.source}, sort_keys=True).encode()).hexdigest()[:12]
     cache = Path(workdir) / "zeroshot" / f"teacher_{digest}"
     train_t, val_t = TeacherFeatures(teacher, train, cache), TeacherFeatures(teacher, val, cache)
     train_t.fill(range(len(train)), progress, "teacher features (train)")
     val_t.fill(range(len(val)), progress, "teacher features (val)")
     text = teacher.text_embeddings(names, zc.prompt)
-    backbones = roster(config, backbones)
     models, first_scan = {}, {}
     f0 = val[0]
     for name, bb in backbones.items():
-        model, variables = distill(config, train, range(len(train)), stats, bb, train_t, teacher.dim, workdir, name,
+        model, variables = distill(spec, train, range(len(train)), stats, bb, train_t, teacher.dim, workdir, name,
                                    identity, progress)
-        pred = ZeroShotPredictor(config, model, variables, text)
+        pred = ZeroShotPredictor(spec.model, model, variables, text)
         conf = np.zeros((len(class_names),) * 2, np.int64)
         out_of_view = 0
         for i in progress_bar(range(len(val)), desc=f"zero-shot ({name})", unit="scan", enabled=progress):

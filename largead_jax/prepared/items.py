@@ -32,10 +32,10 @@ def open_source(src_cfg, split: str):
     return load_source(name, root=src_cfg.root or None, split=split, **options)
 
 
-def superpixel_settings(config) -> dict:
+def superpixel_settings(data_cfg) -> dict:
     """What the superpixel maps depend on besides the image: SLIC's parameters and the working
-    resolution (data.image_max_pixels; superpixels/kinds.working_hw)."""
-    return {**dict(config.data.slic), "max_pixels": int(config.data.image_max_pixels)}
+    resolution (config.data's slic and image_max_pixels; superpixels/kinds.working_hw)."""
+    return {**dict(data_cfg.slic), "max_pixels": int(data_cfg.image_max_pixels)}
 
 
 def stored_frame(frame, max_pixels: int):

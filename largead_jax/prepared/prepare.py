@@ -28,8 +28,9 @@ from .temporal import prepare_temporal, temporal_params, temporal_todo
 log = logging.getLogger(__name__)
 
 
-def dataset_dir(config, workdir) -> Path:
-    d = config.data.dataset_dir
+def dataset_dir(data_cfg, workdir) -> Path:
+    """config.data.dataset_dir, or WORKDIR/data when it is unset."""
+    d = data_cfg.dataset_dir
     return Path(d) if d else Path(workdir) / "data"
 
 
@@ -51,7 +52,7 @@ def prepare(config, workdir, shard: tuple[int, int] = (0, 1), workers: int | Non
     """Prepare every source of config.data.sources; returns the dataset folder. The folder is
     locked while it is written: alone by a full prepare, with its kin by one shard of a sharded
     prepare or one process of a multi-process job (common/lock.py)."""
-    root = dataset_dir(config, workdir)
+    root = dataset_dir(config.data, workdir)
     dc = config.distributed
     if shard[1] > 1:
         tag = f".shard{shard[0]}of{shard[1]}"
@@ -61,7 +62,7 @@ def prepare(config, workdir, shard: tuple[int, int] = (0, 1), workers: int | Non
         with hold_data(root, tag=tag):
             if is_prepared(config, workdir, splits, skipped_done=False):
                 return root
-    check_sources(config, splits)   # seconds: a bad root, an empty split named before any work
+    check_sources(config.data, splits)   # seconds: a bad root, an empty split named before any work
     log.info("preparing data under %s", root)
     with hold_data(root, writing=not tag, tag=tag):
         return _prepare(config, root, shard, workers, splits, progress)
@@ -72,12 +73,12 @@ def _prepare(config, root: Path, shard, workers, splits, progress) -> Path:
     for k in kinds:
         if k not in SUPERPIXEL_KINDS:
             raise ValueError(f"config.data.superpixel_kinds: unknown kind {k!r}; choose from {SUPERPIXEL_KINDS}")
-    slic_cfg = superpixel_settings(config)
+    slic_cfg = superpixel_settings(config.data)
     si, sn = shard
     if not 0 <= si < sn:
         raise ValueError(f"shard {si}/{sn}: need 0 <= i < n")
     workers = workers or int(config.data.prepare_workers) or usable_cores()
-    tparams = temporal_params(config)
+    tparams = temporal_params(config.data)
     manifest = {"version": cache.FORMAT_VERSION, "sources": {}, "superpixel_kinds": list(kinds)}
     for key, src_cfg in sorted(config.data.sources.items()):
         fp = item_fingerprint(src_cfg, kinds, slic_cfg)
@@ -126,12 +127,12 @@ def _prepare(config, root: Path, shard, workers, splits, progress) -> Path:
 def is_prepared(config, workdir, splits=("train", "val"), skipped_done: bool = True) -> bool:
     """Whether prepare() would find nothing to do (skipped_done: frames skipped as bad count as
     done; prepare itself tries them again, so a fixed frame is taken)."""
-    root = dataset_dir(config, workdir)
+    root = dataset_dir(config.data, workdir)
     if not (root / "manifest.json").exists():
         return False
-    tparams = temporal_params(config)
+    tparams = temporal_params(config.data)
     for src_cfg in config.data.sources.values():
-        fp = item_fingerprint(src_cfg, tuple(config.data.superpixel_kinds), superpixel_settings(config))
+        fp = item_fingerprint(src_cfg, tuple(config.data.superpixel_kinds), superpixel_settings(config.data))
         for split in splits:
             d = cache.source_dir(root, src_cfg.name, split)
             src = open_source(src_cfg, split)

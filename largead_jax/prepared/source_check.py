@@ -27,12 +27,12 @@ def _where(key, s) -> str:
 
 
 
-def check_sources(config, splits=("train", "val")) -> dict:
-    """{(key, split): frames} of every disk source; raises SourceError on the first that cannot
-    be prepared."""
-    kinds = set(config.data.superpixel_kinds) & set(VFM_KINDS)
+def check_sources(data_cfg, splits=("train", "val")) -> dict:
+    """{(key, split): frames} of every disk source of config.data; raises SourceError on the
+    first that cannot be prepared."""
+    kinds = set(data_cfg.superpixel_kinds) & set(VFM_KINDS)
     counts = {}
-    for key, s in sorted(config.data.sources.items()):
+    for key, s in sorted(data_cfg.sources.items()):
         if not source_kind(s.name).on_disk:
             continue
         if kinds and s.vfm_dir and not Path(s.vfm_dir).is_dir():   # unset: config_check names it

@@ -14,9 +14,9 @@ from .pool import run_jobs
 from .temporal_segments import SegmentParams, temporal_segments
 
 
-def temporal_params(config) -> SegmentParams | None:
+def temporal_params(data_cfg) -> SegmentParams | None:
     """SegmentParams of config.data.temporal, or None when temporal segments are off."""
-    tc = config.data.temporal
+    tc = data_cfg.temporal
     if not tc.enabled:
         return None
     return SegmentParams.from_config({k: v for k, v in tc.items() if k != "enabled"})

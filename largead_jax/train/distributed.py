@@ -7,10 +7,9 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 
-def maybe_initialize_distributed(config) -> None:
+def maybe_initialize_distributed(dc) -> None:
     """jax.distributed.initialize() when config.distributed.enabled (multi-host runs; the
     launcher starts one process per host). Call before any JAX computation."""
-    dc = config.distributed
     if not dc.enabled:
         return
     kw = {}

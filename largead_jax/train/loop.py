@@ -43,7 +43,7 @@ def pretrain(config, workdir, progress: bool = True, stop_after: int | None = No
 
     stop_after: stop (as if killed) after that many steps of this call — for resume tests.
     """
-    with hold(workdir, process_tag()), hold_data(dataset_dir(config, workdir)):
+    with hold(workdir, process_tag()), hold_data(dataset_dir(config.data, workdir)):
         return _pretrain(config, Path(workdir), progress, stop_after)
 
 
@@ -55,11 +55,11 @@ def process_tag() -> str:
 
 def _pretrain(config, workdir: Path, progress: bool, stop_after: int | None):
     pc, tc = config.pretrain, config.teacher
-    loader = PretrainLoader(config, dataset_dir(config, workdir))
+    loader = PretrainLoader(config, dataset_dir(config.data, workdir))
     teacher, teacher_vars, _, _ = build_teacher(tc.name, tc.weights, tc.endpoint, seed=int(config.seed))
     spec = StepSpec.from_config(config, teacher)
     teacher_vars = replicate(teacher_vars, spec.mesh)
-    weights = replicate(loss_weights(config, spec.objective), spec.mesh)
+    weights = replicate(loss_weights(config.loss, spec.objective), spec.mesh)
     first, _ = loader.batch(0)
     state = replicate(init_state(shard(first, 0), teacher_vars, int(config.seed), spec=spec), spec.mesh)
     parts = {**state_config(config), **{f"data_digest.{s.key}": s.data.digest() for s in loader.sources}}

@@ -45,10 +45,10 @@ class Objective:
         return "tmp" in self.terms or "p2s" in self.terms
 
 
-def loss_weights(config, objective: Objective) -> dict:
-    """The enabled terms' weights: an input of the compiled step, so configs that differ only in
-    weights (a sweep) share one compiled step."""
-    return {t: jnp.float32(config.loss[t].weight) for t in objective.terms}
+def loss_weights(loss_cfg, objective: Objective) -> dict:
+    """The enabled terms' weights (config.loss): an input of the compiled step, so configs that
+    differ only in weights (a sweep) share one compiled step."""
+    return {t: jnp.float32(loss_cfg[t].weight) for t in objective.terms}
 
 
 def cross_source_term(point_emb, batch, num_sources: int, num_classes: int, temperature: float):

@@ -7,7 +7,6 @@ from pathlib import Path
 
 from ..data.sources import class_info
 from ..downstream.robustness import source_info
-from ..downstream.target import Target
 from ..prepared.cache import PreparedSource
 from ..train.metric_log import read_metrics
 from .corruption_panel import corruption_panel
@@ -29,9 +28,9 @@ def data_pictures(config, root, out_dir) -> None:
         temporal_pair_picture(src, 0, out_dir)
 
 
-def corruption_picture(config, root, out_dir) -> Path:
-    """OUT_DIR/corruptions.png: the first val scan under every corruption (the robustness job)."""
-    t = Target.of(config, root)
+def corruption_picture(t, out_dir) -> Path:
+    """OUT_DIR/corruptions.png: the first val scan of the target `t` under every corruption (the
+    robustness job)."""
     return corruption_panel(t.val[0], Path(out_dir) / "corruptions.png", info=source_info(t),
                             palette=class_palette(len(t.class_names)))
 
@@ -44,18 +43,18 @@ def loss_curve_picture(workdir):
     return loss_curves(records, Path(workdir) / "pictures" / "loss_curves.png", f"pretraining, {Path(workdir).name}")
 
 
-def prediction_pictures(config, root, first_scan: dict, out_dir, prefix: str = "prediction") -> None:
-    """The first val scan in BEV coloured by each model's prediction, errors in red
-    (OUT_DIR/<prefix>_<model>.png)."""
-    t = Target.of(config, root)
+def prediction_pictures(t, first_scan: dict, out_dir, prefix: str = "prediction") -> None:
+    """The first val scan of the target `t` in BEV coloured by each model's prediction, errors in
+    red (OUT_DIR/<prefix>_<model>.png)."""
     f, palette = t.val[0], class_palette(len(t.class_names))
     for name, pred in first_scan.items():
         prediction_bev(f, pred, Path(out_dir) / f"{prefix}_{name}.png", palette)
 
 
-def instance_pictures(config, root, first_scan: dict, out_dir) -> None:
-    """The first val scan in BEV coloured by each model's predicted instance (stuff grey)."""
-    f = Target.of(config, root).val[0]
+def instance_pictures(t, first_scan: dict, out_dir) -> None:
+    """The first val scan of the target `t` in BEV coloured by each model's predicted instance
+    (stuff grey)."""
+    f = t.val[0]
     for name, (_, inst) in first_scan.items():
         instance_bev(f, inst, Path(out_dir) / f"panoptic_{name}.png")
 
@@ -63,9 +62,9 @@ def instance_pictures(config, root, first_scan: dict, out_dir) -> None:
 PICTURE_SCORE = 0.3  # the detection pictures draw predictions scoring at least this
 
 
-def detection_pictures(config, root, first_scan: dict, out_dir) -> None:
-    """The first val scan in BEV with its ground-truth boxes (blue) and each model's scoring at
-    least PICTURE_SCORE (red), as the paper's qualitative figure."""
-    f = Target.of(config, root).val[0]
+def detection_pictures(t, first_scan: dict, out_dir) -> None:
+    """The first val scan of the target `t` in BEV with its ground-truth boxes (blue) and each
+    model's scoring at least PICTURE_SCORE (red), as the paper's qualitative figure."""
+    f = t.val[0]
     for name, (boxes, scores) in first_scan.items():
         detection_bev(f, boxes, Path(out_dir) / f"detection_{name}.png", scores, PICTURE_SCORE)
