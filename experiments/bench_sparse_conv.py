@@ -17,6 +17,10 @@ Measures (medians over --reps, taken in rounds that alternate torch and JAX, see
   and pure-XLA conv;
 - jit compilations over 20 scans of different sizes, against the number of capacity classes used
   (a voxel bucket and a point tier, sparse/batch.py: every static shape derives from the pair).
+Then the same conv pinned to one core with one thread on each side (a child process under
+`taskset -c 0`, torch.set_num_threads(1), XLA's Eigen pool off): the ratio on an idle machine
+with both cores against the ratio when each framework gets one core, side by side
+(--no-pinned skips it; --one-thread is the child's mode).
 Last line: one JSON object. torch is optional (`pip install torch==2.13.0`); without it the torch
 fields are null.
 """
@@ -25,6 +29,9 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
+import subprocess
+import sys
 import time
 
 import jax
@@ -78,6 +85,8 @@ def torch_conv_fns(i, o, k, V):
         x.grad = W.grad = None
         (conv(x, W) ** 2).sum().backward()
 
+    if os.environ.get("LARGEAD_BENCH_ONE_THREAD"):
+        torch.set_num_threads(1)
     return fwd, fwd_bwd, torch.get_num_threads()
 
 
@@ -112,8 +121,11 @@ def main():
     p.add_argument("--reps", type=int, default=10)
     p.add_argument("--no-minkunet", action="store_true")
     p.add_argument("--max-block", type=int, default=2048)
+    p.add_argument("--no-pinned", action="store_true", help="skip the one-core, one-thread child run")
+    p.add_argument("--one-thread", action="store_true", help=argparse.SUPPRESS)  # the child's mode
     a = p.parse_args()
-    res = {"device": str(jax.devices()[0]), "backend": jax.default_backend()}
+    res = {"device": str(jax.devices()[0]), "backend": jax.default_backend(),
+           "cores": len(os.sched_getaffinity(0))}
 
     coords = surface_grid()
     V = len(coords)
@@ -215,9 +227,36 @@ def main():
     print(f"one block's product ({a.max_block}x{C} @ {C}x{C}, {nblk} in a loop): XLA {res['block_matmul_gflops']:.0f} "
           f"GFLOP/s, torch {'n/a' if tb is None else f'{tb:.0f}'} GFLOP/s")
 
-    if not a.no_minkunet:
+    if not a.no_minkunet and not a.one_thread:
         res.update(minkunet_and_compilations(a.reps, a.max_block, impl))
+    if not a.no_pinned and not a.one_thread:
+        res["pinned_one_thread"] = pinned = one_thread_run(a.reps, a.max_block)
+        if pinned is not None:
+            print(f"\n{'speed-up over torch':<34}{'2 threads':>12}{'1 core, 1 thread':>18}")
+            for key, label in (("speedup_vs_torch_fwd", "forward"), ("speedup_vs_torch_fwd_bwd", "forward+backward")):
+                print(f"{label:<34}{_x(res.get(key)):>12}{_x(pinned.get(key)):>18}")
     print(json.dumps(res))
+
+
+def one_thread_run(reps, max_block) -> dict | None:
+    """This benchmark's conv part in a child pinned to core 0 with one thread per framework; its
+    JSON result, or None where taskset is missing."""
+    if shutil.which("taskset") is None:
+        print("taskset not found: the pinned one-thread run is skipped")
+        return None
+    env = dict(os.environ, LARGEAD_BENCH_ONE_THREAD="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1",
+               XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip())
+    out = subprocess.run(["taskset", "-c", "0", sys.executable, __file__, "--one-thread", "--no-minkunet",
+                          "--reps", str(reps), "--max-block", str(max_block)],
+                         env=env, check=True, capture_output=True, text=True).stdout
+    res = json.loads(out.strip().splitlines()[-1])
+    if res["cores"] != 1 or (res["torch_threads"] not in (None, 1)):
+        raise RuntimeError(f"the pinned child saw {res['cores']} cores and {res['torch_threads']} torch threads")
+    return res
+
+
+def _x(v):
+    return "n/a" if v is None else f"{v:.2f}x"
 
 
 def _f(v):

@@ -5,6 +5,7 @@ the tables of real-sized batches pair for pair, and whole networks' gradients in
 import os
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import jax
@@ -161,7 +162,46 @@ def test_the_gpu_benchmark_runs_dry_on_the_cpu(tmp_path):
     assert last == json.loads((tmp_path / "b.json").read_text())  # the partial file ends as the result
     cases = last["cases"]["1scans"]
     assert cases["conv_l0_32_table"]["fwd_ms"] > 0 and cases["minkunet18_table"]["fwd_bwd_ms"] > 0
-    assert cases["map_build_ms"] > 0 and "conv_l0_32_torch" in cases
+    assert cases["minkunet18_table"]["compiled_fwd_bwd_bytes"]["temp"] > 0
+    assert cases["map_build_ms"] > 0 and "conv_l0_32_torch_fp32" in cases
+    lines = [json.loads(s) for s in (tmp_path / "b.jsonl").read_text().splitlines()]   # one line per finished case
+    assert [d["case"] for d in lines][:1] == ["1scans/conv_l0_32_table"] and len(lines) == len(cases) - 2
+
+
+def test_a_failing_gpu_benchmark_case_is_recorded_and_the_next_runs(tmp_path, monkeypatch):
+    """One formulation that fails (Pallas not lowering, say) leaves an error line; the rest run;
+    a case that cannot finish in the time left is skipped, named as such."""
+    import json
+
+    sys.path.insert(0, str(Path(__file__).parents[1] / "experiments"))
+    import bench_gpu
+
+    calls = []
+
+    def conv_case(sb, lvl, c, impl, reps):
+        calls.append((lvl, impl))
+        if impl == "pallas":
+            raise NotImplementedError("reduce_or")
+        return {"fwd_ms": 1.0}
+
+    monkeypatch.setattr(bench_gpu, "conv_case", conv_case)
+    monkeypatch.setattr(bench_gpu, "minkunet_case", lambda *a: time.sleep(0.3) or {"fwd_bwd_ms": 2.0})
+    monkeypatch.setattr(bench_gpu, "_importable", lambda name: False)
+    monkeypatch.setattr(bench_gpu, "RESERVE_S", {"conv": 0, "torch": 0, "minkunet": 0.2, "child": 1e9})
+    monkeypatch.setattr(bench_gpu, "batches", lambda scans, dry: [(4, _FakeBatch(), 1.0)])
+    bench_gpu.main(["--impls", "pallas,table", "--out", str(tmp_path / "b.json"), "--budget-s", "0.45", "--reps", "1"])
+    cases = json.loads((tmp_path / "b.json").read_text())["cases"]["4scans"]
+    assert cases["conv_l0_32_pallas"] == {"error": "NotImplementedError: reduce_or"}
+    assert cases["conv_l0_32_table"] == {"fwd_ms": 1.0} and cases["conv_l3_256_table"] == {"fwd_ms": 1.0}
+    assert len(calls) == 4
+    # the first network case starts (0.45 s left > 0.2), the second finds < 0.2 s left
+    assert cases["minkunet34_pallas"] == {"fwd_bwd_ms": 2.0}
+    assert cases["minkunet34_table"]["skipped"].startswith("time budget")
+
+
+class _FakeBatch:
+    sub = [None] * 4
+    num_voxels = [10, 5, 3, 2]
 
 
 # --- full depth: every map of a real-sized batch, and gradients through whole networks ---------
