@@ -12,10 +12,11 @@ carried folder, then `pip install --no-index --find-links <folder> spconv-cu126`
 The cases, cheapest first, on the embedded nuScenes-like 4-scan batch (then the 8-scan one):
 - single convs (level 0 at 32 -> 32 channels, the deepest level at 256 -> 256), forward and
   forward + backward, for each formulation: "table" (fp32 at matmul precision "highest", the
-  project's default: JAX's GPU default would be TF32), "table_bf16", "pallas", "loop" (the
-  blocked fori_loop, sparse/ops.py);
+  project's default: JAX's GPU default would be TF32), "table_bf16", "pallas" and
+  "pallas_bf16" (the implicit-GEMM Triton kernels, sparse/pallas_conv.py), "loop" (the blocked
+  fori_loop, sparse/ops.py);
 - the fair pairs beside them: torch gather-mm-scatter and spconv SubMConv3d in fp32 (against
-  table fp32) and fp16 (against table_bf16 / pallas), forward and forward + backward;
+  table / pallas fp32) and fp16 (against table_bf16 / pallas_bf16), forward and forward + backward;
 - MinkUNet-34 (width 1.0) forward and forward + backward with the batch and the variables as
   arguments of the jitted program (the training step's shape: no constants), one compile per
   formulation, on the 4-scan batch only;
@@ -46,7 +47,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))   # the repository,
 from largead_jax.common.timing import median_ms  # noqa: E402
 
 IMPLS = {"table": ("table", "float32"), "table_bf16": ("table", "bfloat16"), "pallas": ("pallas", "float32"),
-         "loop": ("xla", "float32")}
+         "pallas_bf16": ("pallas", "bfloat16"), "loop": ("xla", "float32")}
 RESERVE_S = {"conv": 20, "torch": 15, "minkunet": 150, "child": 120}   # what a case may need, compile included
 
 
@@ -264,7 +265,7 @@ def main(argv=None):
     p.add_argument("--reps", type=int, default=10)
     p.add_argument("--budget-s", type=float, default=330.0, help="start no case that cannot finish in the time left")
     p.add_argument("--dry-run", action="store_true", help="CPU, tiny sizes: checks the script runs")
-    p.add_argument("--impls", default="table,table_bf16,pallas,loop")
+    p.add_argument("--impls", default="table,table_bf16,pallas,pallas_bf16,loop")
     p.add_argument("--child", action="store_true", help=argparse.SUPPRESS)   # the command-buffer run
     a = p.parse_args(argv)
     if a.dry_run:

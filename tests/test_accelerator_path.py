@@ -105,7 +105,7 @@ def test_bfloat16_products_stay_close_and_accumulate_in_float32():
     assert 1e-5 < err < 3e-2  # bf16's 8-bit mantissa, not fp32 and not garbage
 
 
-def _minkunet34_program(platforms):
+def _minkunet34_program(platforms, impl=None, counter=None):
     from largead_jax.data import load_source
     from largead_jax.models.minkunet import MinkUNet
     from largead_jax.sparse.batch import build_batch
@@ -121,14 +121,107 @@ def _minkunet34_program(platforms):
         y, _ = m.apply({"params": p, "batch_stats": bs}, x, sp, train=True, mutable=["batch_stats"])
         return (y ** 2).mean()
 
-    return jax.jit(jax.value_and_grad(loss)).trace(v["params"], v["batch_stats"]).lower(
-        lowering_platforms=platforms).as_text()
+    with native.configured(impl or "auto"):
+        return jax.jit(jax.value_and_grad(loss)).trace(v["params"], v["batch_stats"]).lower(
+            lowering_platforms=platforms).as_text()
 
 
 def test_minkunet34_lowered_for_cuda_has_no_loop_and_no_cpu_kernel():
     gpu = _minkunet34_program(("cuda",))
     assert "stablehlo.while" not in gpu and "largead_gather" not in gpu
     assert gpu.count("stablehlo.dot_general") >= 3 * 56  # forward, dx, dW of MinkUNet-34's convs
+
+
+def test_minkunet34_with_the_pallas_kernel_lowers_for_cuda_to_triton_calls_only(monkeypatch):
+    """The Pallas path lowered for cuda from this CPU machine: Triton kernels, not the
+    interpreter (which would be a while loop), one per conv and pass (forward, dx, dW), and no
+    operand holding K x Cin gathered columns per row (what the table formulation builds)."""
+    import re
+
+    from largead_jax.sparse import ops
+
+    calls = []
+    real = ops.pallas_conv
+
+    def counted(x, w, *a):
+        calls.append((x.shape, w.shape))
+        return real(x, w, *a)
+
+    monkeypatch.setattr(ops, "pallas_conv", counted)
+    gpu = _minkunet34_program(("cuda",), "pallas")
+    convs = len(calls) // 2   # each conv traces both platform branches once
+    assert convs >= 56
+    assert gpu.count("__gpu$xla.gpu.triton") == 3 * convs
+    assert "stablehlo.while" not in gpu and "largead_gather" not in gpu
+    # 27 x Cin (or its padded Cin) is no channel count of the network; 8 x Cin could be one
+    widths = {27 * c for (_, cin), (k, _, _) in calls if k == 27 for c in (cin, _pow2(cin))}
+    shapes = {tuple(int(d) for d in m.split("x")) for m in re.findall(r"tensor<((?:\d+x)+)\w+>", gpu) for m in [m[:-1]]}
+    wide = [sh for sh in shapes if len(sh) == 2 and sh[1] in widths and sh[0] > 1000]
+    gathered = [sh for sh in shapes if len(sh) == 3 and sh[1] in (8, 27, 32) and sh[0] > 1000]
+    assert wide == [] and gathered == [], (wide, gathered)
+
+
+def test_table_backward_keeps_no_conv_s_gathered_rows_alive_from_the_forward():
+    """Ten table convs in a chain, forward and backward compiled (the CPU proxy of the GPU
+    program): the weight gradient's (n, K x Cin) gathers run in the backward, one at a time, so
+    the temporaries hold a few of them, not one per conv (11.3 before the dependency on dy)."""
+    from largead_jax.sparse.table import table_conv
+
+    n, K, C, L = 20000, 27, 32, 10
+    t = jnp.asarray(np.random.default_rng(0).integers(0, n + 1, size=(n, K)), jnp.int32)
+
+    def f(x, ws):
+        for w in ws:
+            x = jax.nn.relu(table_conv(x, w, t, t))
+        return (x ** 2).sum()
+
+    c = jax.jit(jax.grad(f, argnums=(0, 1))).trace(jax.ShapeDtypeStruct((n, C), jnp.float32),
+                                                   [jax.ShapeDtypeStruct((K, C, C), jnp.float32)] * L).lower().compile()
+    assert c.memory_analysis().temp_size_in_bytes < 4 * n * K * C * 4
+
+
+def _pow2(n):
+    return max(16, 1 << max(0, int(n - 1).bit_length()))
+
+
+@pytest.mark.parametrize("cin,cout,dtype", [(96, 80, "float32"), (130, 70, "float32"), (64, 64, "bfloat16")])
+def test_pallas_kernel_tiles_channels_and_matches_the_table(cin, cout, dtype):
+    """Cin and Cout over several tiles (64 channels each), the weight gradient's row chunks, and
+    bf16 inputs with fp32 accumulation, against the table formulation (one gather, one matmul)."""
+    from largead_jax.sparse.pallas_conv import pallas_conv
+    from largead_jax.sparse.table import table_conv
+
+    rng = np.random.default_rng(5)
+    n_in, n_out, K = 300, 4200, 27   # 66 row tiles: more than one tile per weight-gradient chunk
+    t = rng.integers(0, n_in, size=(n_out, K))
+    t[rng.random((n_out, K)) < 0.7] = n_in
+    tt = rng.integers(0, n_out, size=(n_in, K))
+    tt[rng.random((n_in, K)) < 0.7] = n_out
+    t, tt = jnp.asarray(t, jnp.int32), jnp.asarray(tt, jnp.int32)
+    x = jnp.asarray(rng.normal(size=(n_in, cin)).astype(np.float32))
+    w = jnp.asarray(rng.normal(size=(K, cin, cout)).astype(np.float32) * 0.1)
+    dy = jnp.asarray(rng.normal(size=(n_out, cout)).astype(np.float32))
+    got, vjp = jax.vjp(lambda x, w: pallas_conv(x, w, t, tt, True, dtype), x, w)
+    want, vjp_ref = jax.vjp(lambda x, w: table_conv(x, w, t, tt, dtype), x, w)
+    tol = 1e-5 if dtype == "float32" else 1e-2
+    assert got.dtype == jnp.float32
+    for a, b in zip((got, *vjp(dy)), (want, *vjp_ref(dy))):
+        assert float(jnp.abs(a - b).max() / jnp.abs(b).max()) < tol
+
+
+def test_sorting_rows_by_their_neighbour_mask_raises_the_useful_share():
+    """On a real MinkUNet level-0 table: the share of the kernel's (row, offset) products that are
+    real pairs, tiles in voxel order against tiles of rows sorted by mask."""
+    from largead_jax.data import load_source
+    from largead_jax.sparse.batch import build_batch
+    from largead_jax.sparse.pallas_conv import useful_fraction
+
+    f = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=1, cameras=False)[0]
+    sb = build_batch([f.points])
+    n = int(sb.num_voxels[0])
+    t = np.asarray(sb.sub[0].table)[:n]
+    plain, srt = useful_fraction(t, t.max(), sort=False), useful_fraction(t, t.max(), sort=True)
+    assert 0 < plain < srt <= 1 and srt > 1.3 * plain, (plain, srt)
 
 
 def test_forcing_an_implementation_by_environment(tmp_path):

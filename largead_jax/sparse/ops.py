@@ -197,8 +197,9 @@ def conv(x: jax.Array, weight: jax.Array, m, num_out: int, transposed: bool = Fa
         return blocked(choice)
     if choice == "table":
         return table_conv(x, weight, t, tt, compute_dtype)
-    if choice == "pallas":
-        return pallas_conv(x, weight, t, tt, jax.default_backend() == "cpu")
+    if choice == "pallas":  # the interpreter on a CPU, Triton elsewhere: chosen when lowering, not tracing
+        return jax.lax.platform_dependent(x, weight, cpu=lambda x, w: pallas_conv(x, w, t, tt, True, compute_dtype),
+                                          default=lambda x, w: pallas_conv(x, w, t, tt, False, compute_dtype))
     cpu = "native" if native.available(x.dtype) else "xla"
     return jax.lax.platform_dependent(x, weight, cpu=lambda x, w: blocked(cpu),
                                       default=lambda x, w: table_conv(x, w, t, tt, compute_dtype))

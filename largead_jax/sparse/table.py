@@ -55,7 +55,11 @@ def _bwd(compute_dtype, res, dy):
     dt = jnp.dtype(compute_dtype)
     dx = _apply(dy, jnp.swapaxes(w, 1, 2), table_t, dt).astype(x.dtype)
     n, k = table.shape
-    g = _gather(x, table, dt).reshape(n, k * x.shape[1])
+    # x made to depend on dy (0 x dy[0, 0], which XLA does not fold for floats): the dW gather then
+    # cannot run in the forward, where the scheduler otherwise puts it (its inputs are ready
+    # there), keeping every conv's (n, K x Cin) gathered rows alive until the backward
+    xb = x + jnp.zeros((), x.dtype) * dy[0, 0].astype(x.dtype)
+    g = _gather(xb, table, dt).reshape(n, k * x.shape[1])
     dw = jax.lax.dot_general(g, dy.astype(dt), (((0,), (0,)), ((), ())), preferred_element_type=_acc(dt))
     return dx, dw.reshape(w.shape).astype(w.dtype), None, None
 
