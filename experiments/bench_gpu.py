@@ -28,12 +28,14 @@ room to copy the results) is recorded as skipped. Every case appends its JSON li
 OUT.jsonl as it finishes and rewrites OUT (the whole result so far), so a killed run keeps
 every finished number. Per case: median ms over --reps after 2 warm-ups, compile seconds, the
 compiled program's memory (arguments, outputs, temporaries: XLA's memory analysis) and the
-device's peak bytes so far; convs also useful TFLOP/s (2 x pairs x Cin x Cout / time) and the
-host's map-building ms. Last line: the result as one JSON object.
+device's peak bytes so far; convs also useful TFLOP/s (2 x pairs x Cin x Cout / time). Per
+batch: the host's ms building every map and building the coordinates only, and the case
+"device_maps": the jitted program building the tables from those coordinates on the device. Last line: the result as one JSON object.
 """
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import subprocess
@@ -52,7 +54,8 @@ RESERVE_S = {"conv": 20, "torch": 15, "minkunet": 150, "child": 120}   # what a 
 
 
 def batches(scans_list, dry):
-    """(n scans, SparseBatch, map-building ms) of the embedded nuScenes-like scans."""
+    """(n scans, SparseBatch, {host ms building every map, host ms of the coordinates only
+    (model.maps="device")}) of the embedded nuScenes-like scans."""
     from largead_jax.data import load_source
     from largead_jax.sparse.batch import build_batch
 
@@ -62,8 +65,23 @@ def batches(scans_list, dry):
         pts = [src[i % len(src)].points[: 3000 if dry else None] for i in range(n)]
         t = time.perf_counter()
         sb = build_batch(pts)
-        out.append((n, sb, 1e3 * (time.perf_counter() - t)))
+        t1 = time.perf_counter()
+        build_batch(pts, maps="device")
+        out.append((n, sb, {"map_build_ms": 1e3 * (t1 - t), "coords_build_ms": 1e3 * (time.perf_counter() - t1)}))
     return out
+
+
+def device_maps_case(sb, reps):
+    """The jitted program's own map building (model.maps="device") on the accelerator."""
+    import jax
+    import jax.numpy as jnp
+
+    from largead_jax.sparse.device_maps import with_device_maps
+
+    sp = jax.tree_util.tree_map(jnp.asarray, dataclasses.replace(sb, maps="device").arrays())
+    f, s, mem = _compiled(jax.jit(with_device_maps), sp)
+    return dict(build_ms=median_ms(lambda: jax.block_until_ready(f(sp)), reps, warmup=2), compile_s=s,
+                compiled_bytes=mem, peak_bytes=_peak_bytes())
 
 
 def _peak_bytes():
@@ -239,6 +257,7 @@ def plan(data, impls, reps, dry, arch_width, with_minkunet=True):
     cases = []
     for n, sb, _ in data:
         key = f"{n}scans"
+        cases.append((f"{key}/device_maps", "conv", lambda sb=sb: device_maps_case(sb, reps)))
         for lvl, c in conv_levels(sb, dry):
             for impl in impls:
                 cases.append((f"{key}/conv_l{lvl}_{c}_{impl}", "conv",
@@ -295,8 +314,8 @@ def main(argv=None):
         print(key, brief or value, flush=True)
 
     data = batches([1] if a.dry_run else [4, 8], a.dry_run)
-    for n, sb, map_ms in data:
-        res["cases"][f"{n}scans"] = {"voxels": [int(v) for v in sb.num_voxels], "map_build_ms": map_ms}
+    for n, sb, host_ms in data:
+        res["cases"][f"{n}scans"] = {"voxels": [int(v) for v in sb.num_voxels], **host_ms}
     for key, kind, thunk in plan(data, impls, reps, a.dry_run, arch, with_minkunet=not a.child):
         left = a.budget_s - (time.perf_counter() - t_start)
         if left < RESERVE_S[kind] and not a.dry_run:

@@ -12,7 +12,8 @@ Measures (medians over --reps, taken in rounds that alternate torch and JAX, see
 - a dense matmul's GFLOP/s and the conv's useful GFLOP/s (2 * pairs * Cin * Cout / time);
 - one block's (block x 64) @ (64 x 64) product in a loop, XLA against torch: the rate that
   bounds the blocked conv's forward and dx passes;
-- host kernel-map building time for that grid (numpy, done in the loader thread);
+- host kernel-map building time for that grid (numpy, done in the loader thread), and its
+  neighbour table built by the host and by the jitted program (model.maps="device");
 - MinkUNet-34 forward+backward on a nuScenes-sized embedded scan (~30k points), default conv
   and pure-XLA conv;
 - jit compilations over 20 scans of different sizes, against the number of capacity classes used
@@ -43,7 +44,8 @@ from largead_jax.data import load_source
 from largead_jax.models.minkunet import MinkUNet
 from largead_jax.sparse.batch import build_batch
 from largead_jax.sparse import native
-from largead_jax.sparse.kernel_map import CENTRE, blocks_from_pairs, submanifold_pairs
+from largead_jax.sparse.device_maps import submanifold_table
+from largead_jax.sparse.kernel_map import CENTRE, blocks_from_pairs, neighbour_table, submanifold_pairs
 from largead_jax.sparse.ops import sparse_conv, sparse_conv_reference
 
 C = 64
@@ -136,6 +138,12 @@ def main():
     res["host_kernel_map_ms"] = (time.perf_counter() - t0) * 1e3
     pairs = len(i)
     res.update(voxels=V, pairs=pairs, neighbours_per_voxel=pairs / V, block=a.max_block, blocks=km.num_blocks)
+    # the same grid's neighbour table built by the jitted program (model.maps="device"), on this CPU
+    c32, vmask = jnp.asarray(coords, jnp.int32), jnp.ones(V, bool)
+    dev_table = jax.jit(submanifold_table)
+    jax.block_until_ready(dev_table(c32, vmask))
+    res["device_table_ms"] = median_ms(lambda: jax.block_until_ready(dev_table(c32, vmask)), max(3, a.reps // 3))
+    res["host_table_ms"] = median_ms(lambda: neighbour_table(*submanifold_pairs(coords), 27, V, V), max(3, a.reps // 3))
     rng = np.random.default_rng(0)
     x = jnp.asarray(rng.normal(size=(V, C)).astype(np.float32))
     W = jnp.asarray(rng.normal(size=(27, C, C)).astype(np.float32) * 0.05)
@@ -213,7 +221,8 @@ def main():
     res["xla_blocked_speedup_vs_torch_fwd_bwd"] = med.get("torch_fb") / med["xla_fb"] if med.get("torch_fb") else None
 
     print(f"submanifold 3x3x3 conv {C}->{C}, {V} voxels, {pairs} pairs ({pairs / V:.1f}/voxel), "
-          f"host map build {res['host_kernel_map_ms']:.0f} ms")
+          f"host map build {res['host_kernel_map_ms']:.0f} ms; neighbour table: host {res['host_table_ms']:.0f} ms, "
+          f"jitted on this {res['backend']} (model.maps='device') {res['device_table_ms']:.0f} ms")
     print(f"{'':<34}{'forward ms':>12}{'fwd+bwd ms':>12}")
     print(f"{'torch gather-mm-scatter':<34}{_f(med.get('torch_fwd')):>12}{_f(med.get('torch_fb')):>12}")
     print(f"{'jax, whole-array XLA ops':<34}{_f(med['xla3_fwd']):>12}{_f(med['xla3_fb']):>12}")

@@ -82,6 +82,7 @@ _CHOICES = {
     "model.compute_dtype": ("float32", "bfloat16"),
     "model.matmul_precision": ("default", "high", "highest"),
     "model.sparse_kernel": ("auto", "native", "xla", "table", "pallas"),
+    "model.maps": ("host", "device"),
     "zeroshot.teacher": ("simulated", "clip"),
     "zeroshot.clip_activation": ("quick_gelu", "gelu"),
 }
@@ -127,6 +128,11 @@ def problems(config) -> list[str]:
             teacher_stride(config.teacher.name, config.teacher.endpoint)
         except KeyError:
             out.append(f"teacher.endpoint: {config.teacher.endpoint!r} is not an endpoint of {config.teacher.name}")
+    mc = config.model
+    if mc.maps == "device" and (mc.arch == "voxelnet" or mc.sparse_kernel in ("native", "xla")):
+        out.append(f"model.maps: 'device' builds the MinkUNet's neighbour tables only, which the 'table' and 'pallas' "
+                   f"kernels read (and 'auto' on a GPU / TPU); arch {mc.arch!r} with sparse_kernel "
+                   f"{mc.sparse_kernel!r} needs model.maps='host'")
     v = tuple(config.model.voxel_size)
     if not v or not all(_number(x, False) and x > 0 for x in v):
         out.append(f"model.voxel_size: {v} must be positive numbers")

@@ -256,9 +256,10 @@ def test_the_gpu_benchmark_runs_dry_on_the_cpu(tmp_path):
     cases = last["cases"]["1scans"]
     assert cases["conv_l0_32_table"]["fwd_ms"] > 0 and cases["minkunet18_table"]["fwd_bwd_ms"] > 0
     assert cases["minkunet18_table"]["compiled_fwd_bwd_bytes"]["temp"] > 0
-    assert cases["map_build_ms"] > 0 and "conv_l0_32_torch_fp32" in cases
+    assert cases["map_build_ms"] > cases["coords_build_ms"] > 0 and "conv_l0_32_torch_fp32" in cases
+    assert cases["device_maps"]["build_ms"] > 0
     lines = [json.loads(s) for s in (tmp_path / "b.jsonl").read_text().splitlines()]   # one line per finished case
-    assert [d["case"] for d in lines][:1] == ["1scans/conv_l0_32_table"] and len(lines) == len(cases) - 2
+    assert [d["case"] for d in lines][:1] == ["1scans/device_maps"] and len(lines) == len(cases) - 3
 
 
 def test_a_failing_gpu_benchmark_case_is_recorded_and_the_next_runs(tmp_path, monkeypatch):
@@ -280,8 +281,9 @@ def test_a_failing_gpu_benchmark_case_is_recorded_and_the_next_runs(tmp_path, mo
     monkeypatch.setattr(bench_gpu, "conv_case", conv_case)
     monkeypatch.setattr(bench_gpu, "minkunet_case", lambda *a: time.sleep(0.3) or {"fwd_bwd_ms": 2.0})
     monkeypatch.setattr(bench_gpu, "_importable", lambda name: False)
+    monkeypatch.setattr(bench_gpu, "device_maps_case", lambda sb, reps: {"build_ms": 0.5})
     monkeypatch.setattr(bench_gpu, "RESERVE_S", {"conv": 0, "torch": 0, "minkunet": 0.2, "child": 1e9})
-    monkeypatch.setattr(bench_gpu, "batches", lambda scans, dry: [(4, _FakeBatch(), 1.0)])
+    monkeypatch.setattr(bench_gpu, "batches", lambda scans, dry: [(4, _FakeBatch(), {"map_build_ms": 1.0})])
     bench_gpu.main(["--impls", "pallas,table", "--out", str(tmp_path / "b.json"), "--budget-s", "0.45", "--reps", "1"])
     cases = json.loads((tmp_path / "b.json").read_text())["cases"]["4scans"]
     assert cases["conv_l0_32_pallas"] == {"error": "NotImplementedError: reduce_or"}
@@ -452,3 +454,106 @@ def test_the_configs_sparse_kernel_chooses_the_implementation_over_the_environme
     with pytest.raises(ValueError, match="model.sparse_kernel='nope'"):
         with native.configured("nope"):
             pass
+
+
+# --- kernel maps built on the device ----------------------------------------------------------
+
+def test_device_tables_equal_the_host_tables_at_every_level():
+    """model.maps='device': the jitted program's tables (sort + binary search on the coordinates)
+    equal the host's neighbour tables entry for entry, padding rows included, on a real 3-scan
+    MinkUNet batch (5 levels: 3x3x3 tables, strided tables and their transposes)."""
+    from largead_jax.data import load_source
+    from largead_jax.sparse.batch import build_batch
+    from largead_jax.sparse.device_maps import strided_tables, submanifold_table
+
+    src = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=3, cameras=False)
+    sb = build_batch([src[i].points[:8000] for i in range(3)])
+    C, M = [jnp.asarray(c) for c in sb.coords], [jnp.asarray(m) for m in sb.voxel_mask]
+    subs, downs = jax.jit(lambda C, M: ([submanifold_table(c, m) for c, m in zip(C, M)],
+                                        [strided_tables(C[l], M[l], C[l + 1], M[l + 1]) for l in range(len(C) - 1)]))(C, M)
+    for l, t in enumerate(subs):
+        np.testing.assert_array_equal(np.asarray(t), sb.sub[l].table)
+    for l, (t, tt) in enumerate(downs):
+        np.testing.assert_array_equal(np.asarray(t), sb.down[l].table)
+        np.testing.assert_array_equal(np.asarray(tt), sb.down[l].table_t)
+
+
+def test_device_tables_by_hand_at_the_key_range_edges():
+    """Voxels at coordinate 0 and at the largest key coordinate (their outer neighbours are out
+    of range: absent, not wrapped), in two scans that share coordinates (the batch index keeps
+    them apart), and one padding row."""
+    from largead_jax.sparse.device_maps import submanifold_table
+
+    top = (1 << 15) - 1
+    c = np.array([[0, 0, 0, 0], [0, 0, 0, 1], [1, 0, 0, 0], [1, top, top, top], [-1, -1, -1, -1]], np.int32)
+    mask = np.array([True, True, True, True, False])
+    t = np.asarray(submanifold_table(jnp.asarray(c), jnp.asarray(mask)))
+    up, down, centre = 14, 12, 13   # offsets (0, 0, +1), (0, 0, -1)
+    assert t[0, up] == 1 and t[1, down] == 0 and t[0, centre] == 0 and t[3, centre] == 3
+    assert t[2, up] == 5 and (t[2] == 5).sum() == 26   # scan 1's voxel at (0, 0, 0) sees nothing of scan 0
+    assert (t[3] == 5).sum() == 26 and (t[4] == 5).all()   # the corner voxel; the padding row reads the zero row
+    assert (t[0] == 5).sum() == 25 and (t[1] == 5).sum() == 25
+
+
+def test_a_batch_shipped_with_coordinates_completes_to_the_host_maps_and_refuses_the_cpu_kernels():
+    """maps='device': the batch carries coordinates and no maps; with_device_maps (what the
+    MinkUNet calls first) gives every ConvMap the host's tables; a conv over such a map runs the
+    table formulation under 'auto' and refuses the CPU kernels, naming the setting."""
+    from largead_jax.data import load_source
+    from largead_jax.sparse.batch import build_batch
+    from largead_jax.sparse.device_maps import with_device_maps
+
+    f = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=1, cameras=False)[0]
+    hb, db = build_batch([f.points[:5000]]), build_batch([f.points[:5000]], maps="device")
+    assert db.sub == [] and db.down == [] and hb.capacity == db.capacity
+    ds = jax.tree_util.tree_map(jnp.asarray, db.arrays())
+    assert ds.sub == () and ds.down == () and len(ds.coords) == 5
+    full = jax.jit(with_device_maps)(ds)
+    for got, want in zip(full.sub + full.down, hb.sub + hb.down):
+        assert got.in_idx is None
+        np.testing.assert_array_equal(np.asarray(got.table), want.table)
+        if want.table_t is not None:
+            np.testing.assert_array_equal(np.asarray(got.table_t), want.table_t)
+    x = jnp.ones((hb.capacity.voxels[0], 4))
+    w = jnp.asarray(np.random.default_rng(0).normal(size=(27, 4, 3)).astype(np.float32))
+    mask = jnp.asarray(hb.voxel_mask[0])
+    np.testing.assert_allclose(conv(x, w, full.sub[0], len(mask), centre_mask=mask, impl="auto"),
+                               conv(x, w, hb.sub[0].conv_map(), len(mask), centre_mask=mask, impl="table"), rtol=1e-6)
+    with pytest.raises(ValueError, match="model.maps='device'"):
+        conv(x, w, full.sub[0], len(mask), centre_mask=mask, impl="xla")
+
+
+@pytest.mark.slow  # a MinkUNet compiled twice; the maps' equality above is the fast check
+def test_a_batch_shipped_with_coordinates_gives_the_same_network_output():
+    """The same scans batched with host maps and with maps='device' (coordinates only, tables
+    built inside the jitted forward): MinkUNet's output is identical through the table kernel;
+    the CPU kernels refuse the device batch with a message naming the setting."""
+    from largead_jax.data import load_source
+    from largead_jax.models.minkunet import MinkUNet
+    from largead_jax.sparse.batch import build_batch
+
+    f = load_source("synthetic:nuscenes_like", num_scenes=1, frames_per_scene=1, cameras=False)[0]
+    hb, db = build_batch([f.points[:5000]]), build_batch([f.points[:5000]], maps="device")
+    assert db.sub == [] and db.down == [] and hb.capacity == db.capacity
+    hs, ds = (jax.tree_util.tree_map(jnp.asarray, b.arrays()) for b in (hb, db))
+    assert ds.sub == () and len(ds.coords) == 5
+    x = jnp.asarray(np.random.default_rng(0).normal(size=(hb.capacity.points, 2)).astype(np.float32))
+    m = MinkUNet("minkunet18", 0.25)
+    with native.configured("table"):
+        v = m.init(jax.random.key(0), x, hs, train=False)
+        run = jax.jit(lambda v, x, sp: m.apply(v, x, sp, train=False))
+        np.testing.assert_array_equal(np.asarray(run(v, x, hs)), np.asarray(run(v, x, ds)))
+    with native.configured("xla"), pytest.raises(ValueError, match="model.maps='device'"):
+        m.apply(v, x, ds, train=False)
+
+
+def test_device_maps_with_a_cpu_kernel_is_refused_by_the_config_check():
+    from largead_jax.config_check import problems
+    from largead_jax.defaults import base_config
+
+    c = base_config()
+    c.model.maps = "device"
+    c.model.sparse_kernel = "native"
+    assert any(p.startswith("model.maps: 'device'") for p in problems(c))
+    c.model.sparse_kernel = "table"
+    assert not any(p.startswith("model.maps") for p in problems(c))

@@ -141,7 +141,7 @@ def finetune_config(spec, backbone, source, indices) -> dict:
     backbone, the label-fraction subset and the prepared items it trains on (its checkpoints'
     fingerprint: a workdir pointed at other data retrains instead of reusing the old model)."""
     flat = flatten({"model": spec.model, "finetune": spec.finetune, "seed": {"seed": spec.seed}})
-    for k in ("finetune.log_every", "finetune.checkpoint_every", "model.probe_buckets"):
+    for k in ("finetune.log_every", "finetune.checkpoint_every", "model.probe_buckets", "model.maps"):
         flat.pop(k)
     h = hashlib.sha256()
     for leaf in jax.tree_util.tree_leaves(backbone):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import flax.linen as nn
 import jax.numpy as jnp
 
+from ..sparse.device_maps import with_device_maps
 from ..sparse.ops import segment_mean_rows
 from .sparse_layers import BasicBlock, ConvBNReLU
 
@@ -43,6 +44,7 @@ class MinkUNet(nn.Module):
             raise ValueError(f"unknown arch {self.arch!r}; choose from {sorted(LAYERS)}")
         layers = LAYERS[self.arch]
         planes = [_w(p, self.width) for p in PLANES]
+        sp = with_device_maps(sp)   # a batch shipped with coordinates only (model.maps="device")
         nv0 = sp.voxel_mask[0].shape[0]
         pv = sp.point_voxel
         # points -> voxels: mean of the point features in each voxel (padding points drop out)

@@ -92,6 +92,8 @@ class SparseInput:
                        # MinkUNet; VoxelNet's kernel-3 maps, grid_batch.py), reversed: the transposed conv
     parents: tuple = ()  # VoxelNet only: per transition l -> l+1, (V_l,) int32 row of each voxel's coarse
                          # voxel (the centre-most tap), V_{l+1} for none: per-point features from every stage
+    coords: tuple = ()   # model.maps = "device" only: per level (V_l, 4) int32 voxel coordinates (padding -1),
+                         # with sub and down empty until device_maps.with_device_maps builds their tables
 
 
 @dataclasses.dataclass
@@ -110,8 +112,12 @@ class SparseBatch:
     num_voxels: list          # real voxels per level
     parents: list = dataclasses.field(default_factory=list)  # VoxelNet grids only (SparseInput.parents)
     outside: int = 0          # points outside a bounded grid's range (no voxel; grid_batch.py)
+    maps: str = "host"        # "device": sub and down are empty, the coordinates travel instead
 
     def arrays(self) -> SparseInput:
+        if self.maps == "device":
+            return SparseInput(self.point_voxel, self.point_mask, self.point_batch, tuple(self.voxel_mask), (), (),
+                               tuple(self.parents), tuple(self.coords))
         return SparseInput(self.point_voxel, self.point_mask, self.point_batch, tuple(self.voxel_mask),
                            tuple(k.conv_map() for k in self.sub), tuple(k.conv_map() for k in self.down),
                            tuple(self.parents))
@@ -149,10 +155,11 @@ def point_features(feats: np.ndarray, capacity: int) -> np.ndarray:
 
 def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_size=(0.1, 1.0, 0.1),
                 buckets=DEFAULT_BUCKETS, max_block: int = 2048, min_points: int = 0,
-                keys: str = CAPACITY_KEYS) -> SparseBatch:
+                keys: str = CAPACITY_KEYS, maps: str = "host") -> SparseBatch:
     """Voxelise scans (list of (N_b, 3) arrays) into one padded sparse batch. The point capacity
     is the smallest POINT_TIERS multiple of the bucket holding max(points, min_points). A batch
-    that fits no bucket raises CapacityError naming the limit hit and `keys` (what to change)."""
+    that fits no bucket raises CapacityError naming the limit hit and `keys` (what to change).
+    maps "device": no kernel maps here, the coordinates of every level instead (device_maps.py)."""
     coords0, p2v, pb, offs = [], [], [], 0
     for b, pts in enumerate(point_sets):
         c, inv = unique_voxels(grid_coords(pts, grid, voxel_size))
@@ -168,7 +175,7 @@ def build_batch(point_sets, levels: int = 5, grid: str = "cylindrical", voxel_si
         coords.append(coarse)
     vox = Voxelised(tuple(len(p) for p in point_sets), p2v, pb, coords, downs, (8,) * (levels - 1))
     return assemble(vox, functools.partial(Capacity.for_bucket, levels=levels, max_block=max_block), buckets,
-                    min_points, keys)
+                    min_points, keys, maps)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -184,13 +191,19 @@ class Voxelised:
     outside: int = 0            # points dropped outside the grid (counted, never silent)
 
 
-def assemble(v: Voxelised, capacity_for, buckets, min_points: int, keys: str) -> SparseBatch:
+def assemble(v: Voxelised, capacity_for, buckets, min_points: int, keys: str, maps: str = "host") -> SparseBatch:
     """The padded SparseBatch of voxelised scans: coords per level, the strided maps and a 3x3x3
     submanifold map on each of the first len(capacity.sub_block) levels, in the smallest bucket
-    whose `capacity_for(bucket)` holds them all (CapacityError naming `keys` when none does)."""
+    whose `capacity_for(bucket)` holds them all (CapacityError naming `keys` when none does).
+    maps "device": coords only; the bucket then holds the points and voxels (the tables built on
+    the device have one row per voxel, no blocks to fit)."""
+    if maps not in ("host", "device"):
+        raise ValueError(f"maps={maps!r}: 'host' or 'device'")
+    if maps == "device" and (v.parents or v.down_offsets and set(v.down_offsets) != {8}):
+        raise ValueError("maps='device' builds the MinkUNet's kernel-2 maps only; VoxelNet grids keep host maps")
     coords, downs, down_offsets = v.coords, v.downs, v.down_offsets
     subs, full = [], []
-    for c in coords[: len(capacity_for(buckets[0]).sub_block)]:
+    for c in coords[: len(capacity_for(buckets[0]).sub_block) if maps == "host" else 0]:
         # the blocked maps leave the centre offset to a dense matmul (see submanifold_map)
         i, o, k = submanifold_pairs(c)
         keep = k != CENTRE
@@ -199,7 +212,8 @@ def assemble(v: Voxelised, capacity_for, buckets, min_points: int, keys: str) ->
     npts = int(sum(v.scan_points))
     nvox = [len(c) for c in coords]
     sub_counts = [np.bincount(k, minlength=27) for (_, _, k) in subs]
-    down_counts = [np.bincount(k, minlength=n) for (_, _, k), n in zip(downs, down_offsets)]
+    down_counts = ([np.bincount(k, minlength=n) for (_, _, k), n in zip(downs, down_offsets)] if maps == "host"
+                   else [])
     cap, why = None, None
     for bucket in buckets:
         c = capacity_for(bucket)
@@ -229,7 +243,7 @@ def assemble(v: Voxelised, capacity_for, buckets, min_points: int, keys: str) ->
         nv = cap.voxels[l]
         km = blocks_from_pairs(i, o, k, 27, cap.sub_block[l], nv, nv, cap.sub_blocks[l])
         sub_maps.append(dataclasses.replace(km, table=neighbour_table(*fl, 27, nv, nv)))
-    for l, (i, o, k) in enumerate(downs):
+    for l, (i, o, k) in enumerate(downs if maps == "host" else []):
         vi, vo = cap.voxels[l], cap.voxels[l + 1]
         n = down_offsets[l]
         km = blocks_from_pairs(i, o, k, n, cap.down_block[l], vi, vo, cap.down_blocks[l])
@@ -248,7 +262,7 @@ def assemble(v: Voxelised, capacity_for, buckets, min_points: int, keys: str) ->
     if npts:
         pbatch[:npts] = np.concatenate(v.point_scan)
     return SparseBatch(cap, out_coords, masks, sub_maps, down_maps, pv, np.arange(cap.points) < npts, pbatch,
-                       list(v.scan_points), nvox, padded_parents, v.outside)
+                       list(v.scan_points), nvox, padded_parents, v.outside, maps)
 
 
 __all__ = ["Capacity", "ConvMap", "SparseBatch", "SparseInput", "build_batch", "CapacityError", "KernelMap",

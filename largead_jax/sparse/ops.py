@@ -184,6 +184,12 @@ def conv(x: jax.Array, weight: jax.Array, m, num_out: int, transposed: bool = Fa
     choice = native.mode() if impl is None else impl
     if choice not in IMPLS:
         raise ValueError(f"impl={choice!r}: expected one of {IMPLS}")
+    if m.in_idx is None:   # tables built on the device (device_maps.py): no blocked pair lists
+        if choice in ("native", "xla"):
+            raise ValueError(f"sparse kernel {choice!r} needs the host's kernel maps; this batch has tables built on "
+                             "the device (model.maps='device'): use model.sparse_kernel 'table' or 'pallas', or "
+                             "model.maps='host'")
+        choice = "table" if choice == "auto" else choice
     i, o = (m.out_idx, m.in_idx) if transposed else (m.in_idx, m.out_idx)
     if m.table_t is None:  # a 3x3x3 map: its transpose is its mirror
         t, tt = m.table, mirror(m.table)

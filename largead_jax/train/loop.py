@@ -30,7 +30,7 @@ log = logging.getLogger(__name__)
 _NOT_STATE = ("job", "downstream", "finetune", "robustness", "probe", "distributed", "restart", "data.prepare_workers",
               "data.dataset_dir", "pretrain.log_every", "pretrain.checkpoint_every", "pretrain.keep_checkpoints",
               "pretrain.prefetch", "pretrain.num_devices", "pretrain.loader_workers", "pretrain.term_grad_norms",
-              "model.probe_buckets")
+              "model.probe_buckets", "model.maps")   # model.maps: where identical tables are built
 
 
 def state_config(config) -> dict:

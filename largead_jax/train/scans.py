@@ -24,7 +24,7 @@ def voxelise(points: list, model_cfg, buckets, min_points: int = 0, keys: str = 
         return build_grid_batch(points, tuple(mc.point_range), tuple(mc.voxel_size), tuple(buckets),
                                 min_points=min_points, keys=keys)
     return build_batch(points, levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size), buckets=tuple(buckets),
-                       min_points=min_points, keys=keys)
+                       min_points=min_points, keys=keys, maps=mc.maps)
 
 
 def collate(points: list, feats: list, model_cfg, buckets, per_point: dict | None = None, fill: dict | None = None,
