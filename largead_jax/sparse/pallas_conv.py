@@ -23,6 +23,7 @@ with lax.platform_dependent, so lowering for cuda from a CPU machine gets the Tr
 """
 from __future__ import annotations
 
+import dataclasses
 from functools import partial
 
 import jax
@@ -106,17 +107,40 @@ def _fwd_kernel(mask_ref, table_ref, x_ref, w_ref, o_ref, *, tk: int, n_ci: int,
     o_ref[...] = jax.lax.fori_loop(0, offsets, offset, acc)
 
 
+@dataclasses.dataclass(frozen=True)
+class _Operands:
+    """What both kernels start from: sizes, padded channel counts and tiles, the sorted table
+    with its tile mask, and x padded to power-of-two rows and channels in the compute dtype."""
+    n_out: int
+    k: int
+    cin: int
+    cout: int
+    dt: object
+    ci: int
+    co: int
+    tk: int
+    tn: int
+    order: jax.Array
+    ts: jax.Array
+    mask: jax.Array
+    xp: jax.Array
+
+    @staticmethod
+    def of(x, table, cout: int, compute_dtype) -> "_Operands":
+        n_out, k = table.shape
+        dt = jnp.dtype(compute_dtype)
+        ci, co = _pow2(x.shape[1], 16), _pow2(cout, 16)
+        order, ts, mask = sorted_table(table, x.shape[0])
+        return _Operands(n_out, k, x.shape[1], cout, dt, ci, co, min(ci, TILE_C), min(co, TILE_C), order, ts, mask,
+                         _padded_x(x, ci, dt))
+
+
 def _apply(x, w, table, interpret: bool, compute_dtype):
     """x (n_in, Cin), w (K, Cin, Cout), table (n_out, K) -> (n_out, Cout) float32."""
-    n_out, k = table.shape
-    n_in, cin = x.shape
-    cout = w.shape[2]
-    dt = jnp.dtype(compute_dtype)
-    ci, co = _pow2(cin, 16), _pow2(cout, 16)
-    tk, tn = min(ci, TILE_C), min(co, TILE_C)
-    order, ts, mask = sorted_table(table, n_in)
+    op = _Operands.of(x, table, w.shape[2], compute_dtype)
+    n_out, k, cin, cout, dt, ci, co, tk, tn = op.n_out, op.k, op.cin, op.cout, op.dt, op.ci, op.co, op.tk, op.tn
+    order, ts, mask, xp = op.order, op.ts, op.mask, op.xp
     n_pad = ts.shape[0]
-    xp = _padded_x(x, ci, dt)
     wp = jnp.zeros((KP, ci, co), dt).at[:k, :cin, :cout].set(w.astype(dt))
     out = pl.pallas_call(
         partial(_fwd_kernel, tk=tk, n_ci=ci // tk, offsets=k),
@@ -150,15 +174,10 @@ def _wgrad_kernel(mask_ref, table_ref, x_ref, dy_ref, o_ref, *, tk: int, tn: int
 
 def _wgrad(x, dy, table, interpret: bool, compute_dtype):
     """dW (K, Cin, Cout) = sum over rows o of x[table[o, k]]^T dy[o], float32."""
-    n_out, k = table.shape
-    n_in, cin = x.shape
-    cout = dy.shape[1]
-    dt = jnp.dtype(compute_dtype)
-    ci, co = _pow2(cin, 16), _pow2(cout, 16)
-    tk, tn = min(ci, TILE_C), min(co, TILE_C)
-    order, ts, mask = sorted_table(table, n_in)
+    op = _Operands.of(x, table, dy.shape[1], compute_dtype)
+    n_out, k, cin, cout, dt, ci, co, tk, tn = op.n_out, op.k, op.cin, op.cout, op.dt, op.ci, op.co, op.tk, op.tn
+    order, ts, mask, xp = op.order, op.ts, op.mask, op.xp
     n_pad, per_chunk, chunks = _layout(n_out)
-    xp = _padded_x(x, ci, dt)
     dyp = jnp.zeros((n_pad, co), dt).at[:n_out, :cout].set(dy[order].astype(dt))   # rows in the table's order
     n_co = co // tn
     part = pl.pallas_call(
