@@ -82,7 +82,7 @@ _CHOICES = {
     "model.compute_dtype": ("float32", "bfloat16"),
     "model.matmul_precision": ("default", "high", "highest"),
     "model.sparse_kernel": ("auto", "native", "xla", "table", "pallas"),
-    "model.maps": ("host", "device"),
+    "model.maps": ("auto", "host", "device"),
     "zeroshot.teacher": ("simulated", "clip"),
     "zeroshot.clip_activation": ("quick_gelu", "gelu"),
 }

@@ -148,8 +148,9 @@ def base_config() -> mlc.ConfigDict:
                                   # "device": the host ships voxel coordinates and the jitted step
                                   # builds the neighbour tables (sparse/device_maps.py), for the
                                   # table / Pallas kernels of a GPU; "host": the loader builds every
-                                  # map (the CPU kernels need its blocked pair lists)
-                                  maps="host"))
+                                  # map (the CPU kernels need its blocked pair lists); "auto":
+                                  # device on an accelerator with a table kernel, else host
+                                  maps="auto"))
     c.teacher = mlc.ConfigDict(dict(name="efficientnet_lite0", weights="default", endpoint="stage5"))
     c.pretrain = mlc.ConfigDict(dict(
         steps=200, batch_size=2, lr=1e-3, weight_decay=1e-4, warmup_frac=0.1, clip_norm=1.0,

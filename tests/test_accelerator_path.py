@@ -557,3 +557,19 @@ def test_device_maps_with_a_cpu_kernel_is_refused_by_the_config_check():
     assert any(p.startswith("model.maps: 'device'") for p in problems(c))
     c.model.sparse_kernel = "table"
     assert not any(p.startswith("model.maps") for p in problems(c))
+
+
+def test_maps_auto_means_device_tables_only_on_an_accelerator_with_a_table_kernel(monkeypatch):
+    from largead_jax.defaults import base_config
+    from largead_jax.train.scans import resolved_maps
+
+    mc = base_config().model
+    assert mc.maps == "auto" and resolved_maps(mc) == "host"   # this CPU: the native kernel's host maps
+    monkeypatch.setattr(jax, "default_backend", lambda: "gpu")
+    assert resolved_maps(mc) == "device"
+    for key, value in (("sparse_kernel", "xla"), ("arch", "voxelnet")):
+        other = mc.copy_and_resolve_references()
+        other[key] = value
+        assert resolved_maps(other) == "host"
+    mc.maps = "host"
+    assert resolved_maps(mc) == "host"

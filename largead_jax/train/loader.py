@@ -29,7 +29,7 @@ from ..superpixels.superpoints import superpoints
 from .augment import augment_from_config, crop
 from .shapes import batch_shape_problems
 from .objective import Objective
-from .scans import collate
+from .scans import collate, resolved_maps
 
 log = logging.getLogger(__name__)
 
@@ -328,8 +328,10 @@ class PretrainLoader:
 
         # spawned, not forked: a fork of a process whose JAX threads run can deadlock
         ctx = mp.get_context("spawn")
+        config = self.config.copy_and_resolve_references()
+        config.model.maps = resolved_maps(config.model)   # decided here: a worker must not start the backend
         with cf.ProcessPoolExecutor(workers, mp_context=ctx, initializer=_worker_init,
-                                    initargs=(self.config, self.root)) as ex:
+                                    initargs=(config, self.root)) as ex:
             pending, nxt = {}, start_step
             for s in range(start_step, min(stop_step, start_step + workers + depth)):
                 pending[s] = ex.submit(_worker_batch, s)

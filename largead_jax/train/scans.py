@@ -15,6 +15,21 @@ from .batch import Batch
 from ..sparse.grid_batch import build_grid_batch
 
 
+def resolved_maps(model_cfg) -> str:
+    """Where a batch's kernel maps are built: model.maps, with "auto" = "device" (coordinates
+    only, tables in the jitted step) when this process's JAX backend is an accelerator and the
+    conv reads tables (the MinkUNet, sparse_kernel auto / table / pallas), else "host". Decided
+    in the process that runs the steps (the pretraining loader resolves it before it spawns
+    workers, which must not start the accelerator's backend)."""
+    mc = model_cfg
+    if mc.maps != "auto":
+        return mc.maps
+    import jax
+
+    tables = mc.arch != "voxelnet" and mc.sparse_kernel in ("auto", "table", "pallas")
+    return "device" if tables and jax.default_backend() != "cpu" else "host"
+
+
 def voxelise(points: list, model_cfg, buckets, min_points: int = 0, keys: str = CAPACITY_KEYS):
     """The SparseBatch of the scans for `model_cfg.arch`: the MinkUNet's unbounded grid
     (model.grid, model.voxel_size, model.levels) or VoxelNet's bounded Cartesian one
@@ -24,7 +39,7 @@ def voxelise(points: list, model_cfg, buckets, min_points: int = 0, keys: str = 
         return build_grid_batch(points, tuple(mc.point_range), tuple(mc.voxel_size), tuple(buckets),
                                 min_points=min_points, keys=keys)
     return build_batch(points, levels=mc.levels, grid=mc.grid, voxel_size=tuple(mc.voxel_size), buckets=tuple(buckets),
-                       min_points=min_points, keys=keys, maps=mc.maps)
+                       min_points=min_points, keys=keys, maps=resolved_maps(mc))
 
 
 def collate(points: list, feats: list, model_cfg, buckets, per_point: dict | None = None, fill: dict | None = None,
