@@ -230,8 +230,9 @@ def embedded_config(profiles, smoke: bool = False) -> mlc.ConfigDict:
     c.probe.source = profiles[0]
     if smoke:
         c.model.update(arch="minkunet18", width=0.25, buckets=(32768,))
+        # no per-term gradient norms: a diagnostic whose extra backward is 12 s of compile here
         c.pretrain.update(steps=6, batch_size=2, image_hw=(96, 160), cameras_per_scan=1, log_every=2,
-                          checkpoint_every=3, max_points_per_scan=20000)
+                          checkpoint_every=3, max_points_per_scan=20000, term_grad_norms=False)
         c.finetune.update(steps=6, max_points_per_scan=20000, log_every=2, checkpoint_every=3)
     else:
         c.model.update(arch="minkunet34", width=0.5, buckets=(32768, 65536))
