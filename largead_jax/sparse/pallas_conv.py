@@ -138,21 +138,20 @@ class _Operands:
 def _apply(x, w, table, interpret: bool, compute_dtype):
     """x (n_in, Cin), w (K, Cin, Cout), table (n_out, K) -> (n_out, Cout) float32."""
     op = _Operands.of(x, table, w.shape[2], compute_dtype)
-    n_out, k, cin, cout, dt, ci, co, tk, tn = op.n_out, op.k, op.cin, op.cout, op.dt, op.ci, op.co, op.tk, op.tn
-    order, ts, mask, xp = op.order, op.ts, op.mask, op.xp
-    n_pad = ts.shape[0]
-    wp = jnp.zeros((KP, ci, co), dt).at[:k, :cin, :cout].set(w.astype(dt))
+    n_pad = op.ts.shape[0]
+    wp = jnp.zeros((KP, op.ci, op.co), op.dt).at[:op.k, :op.cin, :op.cout].set(w.astype(op.dt))
     out = pl.pallas_call(
-        partial(_fwd_kernel, tk=tk, n_ci=ci // tk, offsets=k),
-        out_shape=jax.ShapeDtypeStruct((n_pad, co), jnp.float32),
-        grid=(n_pad // TM, co // tn),
+        partial(_fwd_kernel, tk=op.tk, n_ci=op.ci // op.tk, offsets=op.k),
+        out_shape=jax.ShapeDtypeStruct((n_pad, op.co), jnp.float32),
+        grid=(n_pad // TM, op.co // op.tn),
         in_specs=[pl.BlockSpec((1, KP), lambda i, j: (i, 0)), pl.BlockSpec((TM, KP), lambda i, j: (i, 0)),
-                  pl.BlockSpec(xp.shape, lambda i, j: (0, 0)), pl.BlockSpec((KP, ci, tn), lambda i, j: (0, 0, j))],
-        out_specs=pl.BlockSpec((TM, tn), lambda i, j: (i, j)),
+                  pl.BlockSpec(op.xp.shape, lambda i, j: (0, 0)),
+                  pl.BlockSpec((KP, op.ci, op.tn), lambda i, j: (0, 0, j))],
+        out_specs=pl.BlockSpec((TM, op.tn), lambda i, j: (i, j)),
         interpret=interpret,
         compiler_params=None if interpret else _compiler_params(),
-    )(mask, ts, xp, wp)
-    return jnp.zeros((n_out, cout), jnp.float32).at[order].set(out[:n_out, :cout])
+    )(op.mask, op.ts, op.xp, wp)
+    return jnp.zeros((op.n_out, op.cout), jnp.float32).at[op.order].set(out[:op.n_out, :op.cout])
 
 
 def _wgrad_kernel(mask_ref, table_ref, x_ref, dy_ref, o_ref, *, tk: int, tn: int, n_co: int, per_chunk: int):
@@ -175,24 +174,22 @@ def _wgrad_kernel(mask_ref, table_ref, x_ref, dy_ref, o_ref, *, tk: int, tn: int
 def _wgrad(x, dy, table, interpret: bool, compute_dtype):
     """dW (K, Cin, Cout) = sum over rows o of x[table[o, k]]^T dy[o], float32."""
     op = _Operands.of(x, table, dy.shape[1], compute_dtype)
-    n_out, k, cin, cout, dt, ci, co, tk, tn = op.n_out, op.k, op.cin, op.cout, op.dt, op.ci, op.co, op.tk, op.tn
-    order, ts, mask, xp = op.order, op.ts, op.mask, op.xp
-    n_pad, per_chunk, chunks = _layout(n_out)
-    dyp = jnp.zeros((n_pad, co), dt).at[:n_out, :cout].set(dy[order].astype(dt))   # rows in the table's order
-    n_co = co // tn
+    n_pad, per_chunk, chunks = _layout(op.n_out)
+    dyp = jnp.zeros((n_pad, op.co), op.dt).at[:op.n_out, :op.cout].set(dy[op.order].astype(op.dt))  # table's row order
+    n_co = op.co // op.tn
     part = pl.pallas_call(
-        partial(_wgrad_kernel, tk=tk, tn=tn, n_co=n_co, per_chunk=per_chunk),
-        out_shape=jax.ShapeDtypeStruct((chunks, KP, ci, co), jnp.float32),
-        grid=(chunks, k, (ci // tk) * n_co),
+        partial(_wgrad_kernel, tk=op.tk, tn=op.tn, n_co=n_co, per_chunk=per_chunk),
+        out_shape=jax.ShapeDtypeStruct((chunks, KP, op.ci, op.co), jnp.float32),
+        grid=(chunks, op.k, (op.ci // op.tk) * n_co),
         in_specs=[pl.BlockSpec((per_chunk, KP), lambda r, q, t: (r, 0)),
                   pl.BlockSpec((per_chunk * TM, KP), lambda r, q, t: (r, 0)),
-                  pl.BlockSpec(xp.shape, lambda r, q, t: (0, 0)),
-                  pl.BlockSpec((per_chunk * TM, co), lambda r, q, t: (r, 0))],
-        out_specs=pl.BlockSpec((1, 1, tk, tn), lambda r, q, t: (r, q, t // n_co, t % n_co)),
+                  pl.BlockSpec(op.xp.shape, lambda r, q, t: (0, 0)),
+                  pl.BlockSpec((per_chunk * TM, op.co), lambda r, q, t: (r, 0))],
+        out_specs=pl.BlockSpec((1, 1, op.tk, op.tn), lambda r, q, t: (r, q, t // n_co, t % n_co)),
         interpret=interpret,
         compiler_params=None if interpret else _compiler_params(),
-    )(mask, ts, xp, dyp)
-    return part.sum(0)[:k, :cin, :cout]
+    )(op.mask, op.ts, op.xp, dyp)
+    return part.sum(0)[:op.k, :op.cin, :op.cout]
 
 
 @partial(jax.custom_vjp, nondiff_argnums=(4, 5))
