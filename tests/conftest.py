@@ -1,7 +1,9 @@
 import os
 
 # Tests run on CPU; two virtual devices let the sharding tests compare 1- and 2-device steps.
-os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2")
+# LLVM at -O0: most of a test's time is XLA compiling programs it runs a few steps of (a tiny
+# pretraining run: 62 s -> 38 s); the programs compute the same operations, less optimised.
+os.environ.setdefault("XLA_FLAGS", "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
 import pytest  # noqa: E402

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from largead_jax import ablation
 
@@ -75,33 +76,49 @@ def test_rows_switch_what_they_name_and_share_the_protocol():
     assert cfg.evals("full", "sources", "NK", 0) == cfg.EVALS["sources"]
 
 
-def test_notebook_runs_in_its_smoke_setting(tmp_path):
+def _run_notebook(tmp_path, *flags, timeout=1500):
     env = dict(os.environ, LARGEAD_JAX_CACHE=str(tmp_path / "xla"))
     args = [sys.executable, str(NOTEBOOK), f"--config={RUN_CONFIG}:smoke", f"--config.results={tmp_path / 'results'}",
-            f"--config.scratch={tmp_path / 'scratch'}"]
-    r = subprocess.run(args, env=env, capture_output=True, text=True, timeout=1500)
+            f"--config.scratch={tmp_path / 'scratch'}", *flags]
+    r = subprocess.run(args, env=env, capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
-    out = json.loads((tmp_path / "results" / "ablation.json").read_text())
+    return json.loads((tmp_path / "results" / "ablation.json").read_text())
+
+
+def test_notebook_runs_table_ablation_and_the_sweep_and_resumes_by_seed(tmp_path):
+    """Table "ablation" (a multi-source row with two evaluations) and the sweep that reads (g)'s
+    files; every table at once is the slow test below (CI time)."""
+    out = _run_notebook(tmp_path, "--config.tables=ablation,sweep")
     cfg = _configs()
-    assert set(out["tables"]) == set(cfg.TABLES)
+    assert set(out["tables"]) == {"ablation", "sweep"}
     assert set(out["tables"]["ablation"]) == set(cfg.SETTINGS["smoke"]["rows"]["ablation"])
     assert all(0 <= v["mean"] <= 100 for cols in out["tables"]["ablation"].values() for v in cols.values())
     assert set(out["tables"]["ablation"]["g"]) == {"lp_N", "ft_K"}
     assert out["cpu_s_all_runs"] > 0 and (tmp_path / "results" / "weight_sweep.png").stat().st_size > 1000
     assert "Δ: paired difference" in (tmp_path / "results" / "ablation.md").read_text()
-    assert out["budget"]["chosen"] == 80 and (tmp_path / "results" / "budget_curve.png").stat().st_size > 1000
-    rec = json.loads((tmp_path / "results" / "budget" / "a_80_seed0.json").read_text())["pretrain"]["records"]
-    assert rec and all("vfm_rows" in r and "loss_vfm" in r for r in rec)
+    rec = json.loads((tmp_path / "results" / "ablation" / "g_seed0.json").read_text())["pretrain"]["records"]
+    assert rec and all("vfm_rows" in r and "loss_vfm" in r and "pairs/shared_fraction" in r for r in rec)
     # a sitting restricted to another seed runs nothing of seed 0: neither g's run (removed here)
     # nor any other (their files are untouched), and its tables still hold seed 0's finished runs
     (tmp_path / "results" / "ablation" / "g_seed0.json").unlink()
     before = {p: p.stat().st_mtime_ns for p in (tmp_path / "results").glob("*/*.json")}
-    r = subprocess.run(args + ["--config.seeds=7"], env=env, capture_output=True, text=True, timeout=600)
-    assert r.returncode == 0 and not (tmp_path / "results" / "ablation" / "g_seed0.json").exists()
+    tables = _run_notebook(tmp_path, "--config.tables=ablation,sweep", "--config.seeds=7", timeout=600)["tables"]
+    assert not (tmp_path / "results" / "ablation" / "g_seed0.json").exists()
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "results").glob("*/*.json")} == before
-    tables = json.loads((tmp_path / "results" / "ablation.json").read_text())["tables"]
     assert "g" not in tables["ablation"]
     assert tables["ablation"] == {k: v for k, v in out["tables"]["ablation"].items() if k != "g"}
+
+
+@pytest.mark.slow  # every table of the smoke setting: 250 s on 2 cores
+def test_notebook_runs_every_table_in_its_smoke_setting(tmp_path):
+    out = _run_notebook(tmp_path)
+    cfg = _configs()
+    assert set(out["tables"]) == set(cfg.TABLES)
+    for table, rows in cfg.SETTINGS["smoke"]["rows"].items():
+        assert set(out["tables"][table]) == set(rows), table
+    assert out["budget"]["chosen"] == 80 and (tmp_path / "results" / "budget_curve.png").stat().st_size > 1000
+    rec = json.loads((tmp_path / "results" / "budget" / "a_80_seed0.json").read_text())["pretrain"]["records"]
+    assert rec and all("vfm_rows" in r and "loss_vfm" in r for r in rec)
 
 
 def test_a_run_whose_evaluations_are_on_disk_runs_nothing(tmp_path):

@@ -31,15 +31,16 @@ def test_two_processes_train_like_one_process_with_two_shards(tmp_path):
     c.data.dataset_dir = str(data)
     prepare(c, data, progress=False)  # once, before the processes start
     child = str(HERE / "multiprocess_child.py")
-    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
-    env.update(JAX_PLATFORMS="cpu", PYTHONPATH=str(HERE.parent))
+    # one device per process (not conftest's two); LLVM -O0 as conftest's (compile time)
+    o0 = "--xla_backend_optimization_level=0"
+    env = dict(os.environ, XLA_FLAGS=o0, JAX_PLATFORMS="cpu", PYTHONPATH=str(HERE.parent))
     port = str(_port())
     procs = [subprocess.Popen([sys.executable, child, str(i), "2", port, str(tmp_path / "multi"), str(data)], env=env,
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) for i in range(2)]
     outs = [p.communicate(timeout=600)[0] for p in procs]
     assert all(p.returncode == 0 for p in procs), "\n".join(o[-3000:] for o in outs)
     one = subprocess.run([sys.executable, child, "-1", "1", port, str(tmp_path / "one"), str(data)],
-                         env=dict(env, XLA_FLAGS="--xla_force_host_platform_device_count=2"), capture_output=True,
+                         env=dict(env, XLA_FLAGS=f"--xla_force_host_platform_device_count=2 {o0}"), capture_output=True,
                          text=True, timeout=600)
     assert one.returncode == 0, one.stdout[-2000:] + one.stderr[-3000:]
     p0, p1 = (np.load(tmp_path / "multi" / f"params_{i}.npy") for i in range(2))
