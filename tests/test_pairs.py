@@ -91,3 +91,44 @@ def test_rows_of_a_table_see_the_same_points(two_sources):
         assert x[:2] == y[:2]
         np.testing.assert_array_equal(x[2], y[2])
     assert any(not np.array_equal(x[2], y[2]) for x, y in zip(f[::2], f[1::2]))  # the frames differ
+
+
+def _measure_module():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).parents[1] / "experiments" / "measure_pair_crops.py"
+    spec = importlib.util.spec_from_file_location("measure_pair_crops", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_kept_fraction_of_a_planted_pair_by_hand():
+    """Points at x = 0..99 on a line, segment = x // 10 (world); frame t+n's LiDAR sits 5 m
+    further along x. A 30-point crop around the world origin keeps world x 0..29 of frame t
+    (segments 0-2) and world x 5..34 of frame t+n (segments 0-3): 3 of the 10 shared segments."""
+    from types import SimpleNamespace
+
+    m = _measure_module()
+    x = np.arange(100, dtype=np.float32)
+    pts = np.stack([x, np.zeros(100), np.zeros(100)], 1).astype(np.float32)
+    pose1 = np.eye(4)
+    pose1[0, 3] = 5.0
+    frames = [SimpleNamespace(points=pts, pose=np.eye(4)), SimpleNamespace(points=pts, pose=pose1)]
+    ids = [(x // 10).astype(np.int32), ((x + 5) // 10).astype(np.int32)]  # frame t+n: world x = x + 5
+    ids[1][ids[1] >= 10] = -1  # world x >= 100 is beyond frame t's last segment
+    assert m.kept_fraction(frames, ids, np.zeros(3), 30) == 0.3
+    assert m.kept_fraction(frames, ids, np.zeros(3), 0) == 1.0  # no cap: nothing cropped
+
+
+def test_the_crop_measure_reproduces_the_loaders_shared_fraction(two_sources):
+    """With one pair per step, the measure's 'loader' column is the fraction the loader logs."""
+    m = _measure_module()
+    c = _ablation_like(two_sources)
+    ld = PretrainLoader(c, c.data.dataset_dir)
+    rows = m.measure(ld, 4, [12000], 4, 0)
+    assert all(r["prepared_shared"] > 0 for r in rows)
+    for r in rows:
+        assert r["loader_12000"] == ld.batch(r["step"])[1]["pairs/shared_fraction"]
+        assert r["loader_12000"] <= r["best_12000"] <= 1
