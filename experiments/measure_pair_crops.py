@@ -66,12 +66,7 @@ def measure(loader, steps: int, caps, candidates: int, seed: int) -> list[dict]:
     entry = next(s for s in loader.sources if s.key == "N")
     rows = []
     for step in range(steps):
-        pick = loader._stream(step, entry.key, 0)  # the draw the loader makes for N's first pair
-        anchor = entry.anchors[int(pick.integers(len(entry.anchors)))]
-        ids, partner, pids = entry.data.temporal(anchor)
-        frames = [entry.data[anchor], entry.data[partner]]
-        cams = loader._cameras(frames, pick)
-        centre = loader._crop_centre(frames[0], cams, pick)
+        _, (ids, pids), frames, cams, centre = loader.draw(step, entry, 0)  # N's first pair, as the loader draws it
         f0 = frames[0]
         seen = np.unique(np.concatenate([project_points(f0.points, c.K, c.T_cam_lidar, c.hw)[0]
                                          for c in map(f0.camera, cams)]))

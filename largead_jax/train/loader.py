@@ -211,6 +211,20 @@ class PretrainLoader:
         dropped = len(np.unique(t[over])) if over.any() else 0
         return np.where((t >= 0) & ~over, t + tmp_slot * self.tmax, -1).astype(np.int32), dropped
 
+    def draw(self, step: int, entry: SourceEntry, j: int):
+        """Draw j of a source at `step`: (items, their temporal ids or Nones, frames, camera names,
+        world crop centre); a pair (t, t+n) when scans come in pairs."""
+        pick = self._stream(step, entry.key, j)
+        if self.pairs:
+            anchor = entry.anchors[int(pick.integers(len(entry.anchors)))]
+            ids, partner, pids = entry.data.temporal(anchor)
+            items, tmp = [anchor, partner], [ids, pids]
+        else:
+            items, tmp = [int(pick.integers(len(entry.data)))], [None]
+        frames = [entry.data[i] for i in items]
+        cam_names = self._cameras(frames, pick)
+        return items, tmp, frames, cam_names, self._crop_centre(frames[0], cam_names, pick)
+
     # ------------------------------------------------------------------ one batch
     def batch(self, step: int):
         """(Batch, host stats) of `step`: config.pretrain.num_shards sub-batches stacked on a
@@ -234,16 +248,8 @@ class PretrainLoader:
         for d, s in enumerate(src):
             entry = self.sources[s]
             j = seen[s] = seen.get(s, -1) + 1  # the j-th draw of this source in this step
-            pick = self._stream(step, entry.key, j)
-            if self.pairs:
-                anchor = entry.anchors[int(pick.integers(len(entry.anchors)))]
-                ids, partner, pids = entry.data.temporal(anchor)
-                items, tmp = [anchor, partner], ([ids, pids] if self.temporal else [None, None])
-            else:
-                items, tmp = [int(pick.integers(len(entry.data)))], [None]
-            frames = [entry.data[i] for i in items]
-            cam_names = self._cameras(frames, pick)
-            centre = self._crop_centre(frames[0], cam_names, pick)
+            items, prepared, frames, cam_names, centre = self.draw(step, entry, j)
+            tmp = prepared if self.temporal else [None] * len(items)
             slot = (len(items) * d) % per
             for k, (item, frame, t) in enumerate(zip(items, frames, tmp)):
                 def draw(purpose, k=k):
@@ -252,7 +258,7 @@ class PretrainLoader:
                 scans.append(self._scan(entry, item, frame, slot + k, cam_names, centre, draw, t, slot // 2))
                 scan_src.append(s)
             if self.temporal:
-                shared.append(_shared_segments(ids, pids, scans[-2]["tmp"], scans[-1]["tmp"]))
+                shared.append(_shared_segments(*prepared, scans[-2]["tmp"], scans[-1]["tmp"]))
         groups = [scans[i * per:(i + 1) * per] for i in range(self.shards)]
         buckets = tuple(self.model_cfg.buckets)
         built = [self._collate(g, buckets) for g in groups]
