@@ -32,21 +32,18 @@
 # A killed run resumes: finished evaluations are read back from the results folder.
 
 # %%
-import importlib.util
 import json
 import tempfile
 import time
 from pathlib import Path
 
 from largead_jax import ablation
-from largead_jax.common.cli import notebook_config
+from largead_jax.common.cli import load_module, notebook_config
 from largead_jax.main import enable_compilation_cache
 from largead_jax.viz.curves import plot_budget, plot_sweep
 
 HERE = Path(__file__).resolve().parent if "__file__" in globals() else Path.cwd()
-_spec = importlib.util.spec_from_file_location("ablation_config", HERE.parent / "configs" / "ablation.py")
-configs = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(configs)  # the tables, rows and settings live in the config file
+configs = load_module(HERE.parent / "configs" / "ablation.py", "ablation_config")  # the tables, rows and settings
 
 C = notebook_config(str(HERE.parent / "configs" / "ablation_run.py"))  # --config configs/ablation_run.py:full ...
 SETTING = C.setting

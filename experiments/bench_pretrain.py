@@ -10,7 +10,6 @@ says how many host cores keep an accelerator's step fed. Last line: one JSON obj
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from largead_jax.common.cli import config_from_file
 from largead_jax.models.teachers import build_teacher
 from largead_jax.prepared.prepare import dataset_dir, prepare
 from largead_jax.train.batch import shard
@@ -27,14 +27,6 @@ from largead_jax.train.objective import loss_weights
 from largead_jax.train.step import StepSpec, init_state, train_step
 
 
-def load_config(spec: str):
-    path, _, arg = spec.partition(":")
-    mod_spec = importlib.util.spec_from_file_location("bench_config", path)
-    mod = importlib.util.module_from_spec(mod_spec)
-    mod_spec.loader.exec_module(mod)
-    return mod.get_config(arg or None)
-
-
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--config", default=str(Path(__file__).parents[1] / "configs" / "multisource.py"))
@@ -42,7 +34,7 @@ def main():
     p.add_argument("--steps", type=int, default=8)
     p.add_argument("--workers", type=int, nargs="*", default=[1, 2], help="loader process counts to measure")
     a = p.parse_args()
-    config = load_config(a.config)
+    config = config_from_file(a.config)
     prepare(config, a.workdir, progress=True)
     loader = PretrainLoader(config, dataset_dir(config.data, a.workdir))
     # loader alone

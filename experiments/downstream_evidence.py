@@ -25,7 +25,6 @@
 
 # %%
 import functools
-import importlib.util
 import json
 import os
 import tempfile
@@ -33,7 +32,7 @@ import time
 from pathlib import Path
 
 from largead_jax.ablation import converged_budget, format_table, table_cells
-from largead_jax.common.cli import notebook_config
+from largead_jax.common.cli import config_from_file, notebook_config
 from largead_jax.main import enable_compilation_cache, run
 
 ROOT = Path(__file__).resolve().parents[1] if "__file__" in globals() else Path.cwd().parent
@@ -48,11 +47,7 @@ METRICS = {"detection": ("mAP", "NDS"), "panoptic": ("PQ", "mIoU")}   # the firs
 
 
 def job_config(task: str, seed: int):
-    path, _, arg = str(getattr(C, task)).partition(":")
-    spec = importlib.util.spec_from_file_location(f"{task}_config", ROOT / path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    c = mod.get_config(arg or None)
+    c = config_from_file(getattr(C, task), ROOT)
     c.seed = seed
     c.data.dataset_dir = str(SCRATCH / "data" / task)  # one prepared copy per task, shared by its seeds
     return c

@@ -17,12 +17,12 @@ table and writes its numbers to --out (JSON) when given.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 from pathlib import Path
 
 import numpy as np
 
+from largead_jax.common.cli import config_from_file
 from largead_jax.data.projection import project_points
 from largead_jax.train.augment import crop_indices
 from largead_jax.train.loader import PretrainLoader
@@ -31,10 +31,7 @@ HERE = Path(__file__).parent
 
 
 def _ablation_config(row: str, seed: int):
-    spec = importlib.util.spec_from_file_location("ablation_config", HERE.parent / "configs" / "ablation.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config(f"setting=full,table=ablation,row={row},seed={seed}")
+    return config_from_file(f"configs/ablation.py:setting=full,table=ablation,row={row},seed={seed}", HERE.parent)
 
 
 def _local(frame, centre):

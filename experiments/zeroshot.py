@@ -27,13 +27,12 @@
 # 0,1,2). Finished seeds are read back, not rerun.
 
 # %%
-import importlib.util
 import json
 import shutil
 from pathlib import Path
 
 from largead_jax.ablation import paired_difference
-from largead_jax.common.cli import notebook_config
+from largead_jax.common.cli import config_from_file, notebook_config
 from largead_jax.main import enable_compilation_cache, run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -47,10 +46,7 @@ ROW = "c_sam_800"   # the budget table's row (c) at 800 steps: its run_key names
 
 
 def ablation_config(seed: int):
-    spec = importlib.util.spec_from_file_location("ablation_cfg", ROOT / "configs" / "ablation.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config(f"setting=full,table=ablation,row=c_sam,seed={seed}")
+    return config_from_file(f"configs/ablation.py:setting=full,table=ablation,row=c_sam,seed={seed}", ROOT)
 
 
 def checkpoint(seed: int) -> Path:

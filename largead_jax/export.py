@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .common.cli import config_from_file
 from .models.voxelnet import CHANNELS, OUT
 
 PREFIX = "backbone_3d."
@@ -175,19 +176,6 @@ def export_openpcdet(checkpoint, out, step=None) -> dict:
     return sd
 
 
-def _config(spec: str):
-    """A config file's get_config(arg) from "path[:arg]" (the main command's --config syntax)."""
-    import importlib.util
-
-    path, _, arg = spec.partition(":")
-    mod_spec = importlib.util.spec_from_file_location("_largead_export_config", path)
-    if mod_spec is None or not Path(path).is_file():
-        raise ValueError(f"{path}: no config file")
-    mod = importlib.util.module_from_spec(mod_spec)
-    mod_spec.loader.exec_module(mod)
-    return mod.get_config(arg) if arg else mod.get_config()
-
-
 def import_openpcdet(pth, out_dir, config) -> list:
     """Write OUT_DIR, a checkpoint folder every job takes as downstream.checkpoint, holding the
     VoxelResBackBone8x of an OpenPCDet checkpoint (`{"model_state": ...}` or a bare
@@ -244,7 +232,7 @@ def main(argv=None) -> int:
 
     try:
         if a.source:
-            kept = import_openpcdet(a.checkpoint, a.out, _config(a.config))
+            kept = import_openpcdet(a.checkpoint, a.out, config_from_file(a.config))
             print(f"wrote {a.out}" + (f"; kept from a fresh init: {', '.join(kept)}" if kept else ""))
             return 0
         sd = export_openpcdet(a.checkpoint, a.out, a.step)

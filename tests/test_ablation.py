@@ -1,6 +1,5 @@
 """The ablation notebook runs end to end in its smoke setting (CI executes it here), its rows
 switch what they name (configs/ablation.py), and its table / summary helpers do what they say."""
-import importlib.util
 import json
 import os
 import subprocess
@@ -11,6 +10,7 @@ import numpy as np
 import pytest
 
 from largead_jax import ablation
+from largead_jax.common.cli import load_module
 
 ROOT = Path(__file__).parents[1]
 NOTEBOOK = ROOT / "experiments" / "ablation.py"
@@ -18,10 +18,7 @@ RUN_CONFIG = ROOT / "configs" / "ablation_run.py"
 
 
 def _configs():
-    spec = importlib.util.spec_from_file_location("ablation_config", ROOT / "configs" / "ablation.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_module(ROOT / "configs" / "ablation.py")
 
 
 def test_summary_table_and_paired_interval_by_hand():

@@ -1,16 +1,14 @@
-import importlib.util
 from pathlib import Path
 
 import pytest
+
+from largead_jax.common.cli import load_module
 
 CONFIGS = Path(__file__).parents[1] / "configs"
 
 
 def _load(name):
-    spec = importlib.util.spec_from_file_location(name, CONFIGS / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_module(CONFIGS / f"{name}.py", name)
 
 
 @pytest.mark.parametrize("name", ["multisource", "nuscenes_like", "kitti_like", "waymo_like", "linear_probe",
@@ -248,3 +246,16 @@ def test_notebooks_take_their_settings_through_the_config_channel(monkeypatch):
         notebook_config(default, ["--config.tabels=ablation"])
     with pytest.raises(SystemExit, match="unexpected arguments"):
         notebook_config(default, ["--config.tables=ablation", "extra"])
+
+
+def test_config_files_load_by_path_with_their_argument(tmp_path):
+    from largead_jax.common.cli import config_from_file, load_module
+
+    c = config_from_file("configs/ablation.py:setting=full,table=ablation,row=c_sam,seed=3", CONFIGS.parent)
+    assert c.seed == 3
+    assert config_from_file(str(CONFIGS / "ablation_run.py")).setting == "smoke"   # no argument: the default
+    assert config_from_file(f"{CONFIGS / 'ablation_run.py'}:full").setting == "full"
+    (tmp_path / "m.py").write_text("X = 41 + 1\n")
+    assert load_module(tmp_path / "m.py").X == 42
+    with pytest.raises(ValueError, match="nope.py: no such Python file"):
+        config_from_file(str(tmp_path / "nope.py:x"))

@@ -199,13 +199,11 @@ def test_detection_job_trains_predicts_and_resumes(tmp_path):
 
 
 def _config(arg):
-    import importlib.util
     from pathlib import Path
 
-    spec = importlib.util.spec_from_file_location("detection_config", Path(__file__).parents[1] / "configs" / "detection.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod.get_config(arg)
+    from largead_jax.common.cli import config_from_file
+
+    return config_from_file(f"configs/detection.py:{arg}" if arg else "configs/detection.py", Path(__file__).parents[1])
 
 
 def jax_leaves(tree):
@@ -215,13 +213,11 @@ def jax_leaves(tree):
 
 
 def test_detection_table_pairs_the_two_models_of_each_seed(tmp_path, capsys):
-    import importlib.util
     import json
 
-    path = Path(__file__).parents[1] / "experiments" / "detection_table.py"
-    spec = importlib.util.spec_from_file_location("detection_table", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    from largead_jax.common.cli import load_module
+
+    mod = load_module(Path(__file__).parents[1] / "experiments" / "detection_table.py")
     # seed 0: pretrained 0.30 / random 0.10; seed 1: 0.20 / 0.10 (mAP); NDS all 0.5
     for k, (p, r) in enumerate([(0.30, 0.10), (0.20, 0.10)]):
         d = tmp_path / f"det_{k}"

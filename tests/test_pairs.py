@@ -94,14 +94,11 @@ def test_rows_of_a_table_see_the_same_points(two_sources):
 
 
 def _measure_module():
-    import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).parents[1] / "experiments" / "measure_pair_crops.py"
-    spec = importlib.util.spec_from_file_location("measure_pair_crops", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from largead_jax.common.cli import load_module
+
+    return load_module(Path(__file__).parents[1] / "experiments" / "measure_pair_crops.py")
 
 
 def test_kept_fraction_of_a_planted_pair_by_hand():

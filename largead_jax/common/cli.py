@@ -2,8 +2,10 @@
 `--config.a.b=v` overrides) and `--workdir`, the two flags every command takes."""
 from __future__ import annotations
 
+import importlib.util
 import logging
 import sys
+from pathlib import Path
 
 from absl import app, flags
 from ml_collections import config_flags
@@ -66,3 +68,23 @@ def notebook_config(default: str, argv: list[str] | None = None):
     if len(rest) > 1:
         raise SystemExit(f"error: unexpected arguments {rest[1:]} (the notebook takes --config and --config.key=value)")
     return fv.config
+
+
+def load_module(path, name: str | None = None):
+    """The Python file at `path` as a module (a config file, a notebook read by a test), without
+    putting its folder on sys.path; a missing file is an error that names it."""
+    path = Path(path)
+    spec = importlib.util.spec_from_file_location(name or f"_largead_{path.stem}", path)
+    if spec is None or not path.is_file():
+        raise ValueError(f"{path}: no such Python file")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def config_from_file(spec: str, root=None):
+    """`get_config(arg)` of the config file named by "path[:arg]" (the jobs' --config syntax),
+    the path taken relative to `root` when given."""
+    path, _, arg = str(spec).partition(":")
+    mod = load_module(Path(root) / path if root is not None else path)
+    return mod.get_config(arg) if arg else mod.get_config()
