@@ -135,7 +135,7 @@ def get_config(arg=None):
     c.pretrain.update(steps=s["steps"], batch_size=2 * len(pre), cameras_per_scan=1, image_hw=s["image_hw"],
                       superpixel_kind=sp or "sam", misalignment_percent=mis, max_points_per_scan=s["points"],
                       crop="spatial", temporal_pairs=True, mixing="fixed", log_every=max(1, s["steps"] // 10),
-                      checkpoint_every=max(1, s["steps"]), term_grad_norms=a.setting == "full")
+                      checkpoint_every=max(1, min(100, s["steps"])), term_grad_norms=a.setting == "full")
     c.loss.vfm.enabled = sp is not None
     c.loss.tmp.enabled, c.loss.p2s.enabled, c.loss.cdp.enabled, c.loss.ppkt.enabled = stc, p2s, cdp, ppkt
     if a.table == "sweep":
