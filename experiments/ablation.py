@@ -40,7 +40,7 @@ from pathlib import Path
 from largead_jax import ablation
 from largead_jax.common.cli import load_module, notebook_config
 from largead_jax.main import enable_compilation_cache
-from largead_jax.viz.curves import plot_budget, plot_sweep
+from largead_jax.viz.curves import plot_budget, plot_per_class, plot_sweep
 
 HERE = Path(__file__).resolve().parent if "__file__" in globals() else Path.cwd()
 configs = load_module(HERE.parent / "configs" / "ablation.py", "ablation_config")  # the tables, rows and settings
@@ -117,7 +117,9 @@ for table in TABLES:
     for col in [c for c in COLUMNS[table] if c.startswith("lp_")]:
         pc = ablation.per_class_table(files, col, configs.NAMES)
         if pc:
-            md.append(f"Per-class IoU (%), {col}, mean over seeds:\n\n{pc}\n")
+            png = plot_per_class(*ablation.per_class_means(files, col), RESULTS / f"{table}_{col}_per_class.png",
+                                 f"{table} ({SETTING}): per-class IoU, {col}, mean over seeds", configs.NAMES)
+            md.append(f"Per-class IoU (%), {col}, mean over seeds ([picture]({png.name})):\n\n{pc}\n")
     print("\n".join(md[-2:]))
 
 # %% [markdown]

@@ -246,20 +246,31 @@ def converged_budget(values: dict, within: float = 1.0) -> tuple[int | None, boo
     return (steps[-1] if steps else None), False
 
 
-def per_class_table(results: dict, column: str, names: dict) -> str:
-    """Markdown: per row, the mean over its seeds of each class's IoU (%) in `column` (results:
-    row -> [result file dicts]); shows which classes a row's mIoU comes from."""
+def per_class_means(results: dict, column: str) -> tuple[list, dict]:
+    """Per row, the mean over its seeds of each class's IoU (%) in `column` (results: row ->
+    [result file dicts]): (classes, {row: (seeds, [mean per class, nan where no seed scored it])});
+    rows without per-class scores in `column` are left out."""
     rows = {r: [x["evals"][column]["per_class_iou"] for x in rs if column in x["evals"]
                 and "per_class_iou" in x["evals"][column]] for r, rs in results.items()}
     rows = {r: v for r, v in rows.items() if v}
     if not rows:
-        return ""
+        return [], {}
     classes = list(next(iter(rows.values()))[0])
-    lines = ["| row | n | " + " | ".join(classes) + " |", "|---|---|" + "---|" * len(classes)]
+    out = {}
     for r, v in rows.items():
-        means = [100 * float(np.mean([x[c] for x in v if x.get(c) is not None])) if any(x.get(c) is not None for x in v)
-                 else float("nan") for c in classes]
-        lines.append(f"| {names.get(r, r)} | {len(v)} | " + " | ".join(f"{m:.1f}" for m in means) + " |")
+        out[r] = (len(v), [100 * float(np.mean([x[c] for x in v if x.get(c) is not None]))
+                           if any(x.get(c) is not None for x in v) else float("nan") for c in classes])
+    return classes, out
+
+
+def per_class_table(results: dict, column: str, names: dict) -> str:
+    """Markdown of per_class_means: shows which classes a row's mIoU comes from."""
+    classes, rows = per_class_means(results, column)
+    if not rows:
+        return ""
+    lines = ["| row | n | " + " | ".join(classes) + " |", "|---|---|" + "---|" * len(classes)]
+    for r, (n, means) in rows.items():
+        lines.append(f"| {names.get(r, r)} | {n} | " + " | ".join(f"{m:.1f}" for m in means) + " |")
     return "\n".join(lines)
 
 

@@ -177,3 +177,20 @@ def test_per_class_table_averages_each_class_over_seeds():
     assert text.splitlines()[0] == "| row | n | road | car |"
     assert text.splitlines()[2] == "| (a) SLIC | 2 | 60.0 | 20.0 |"  # car: its one seed with a value
     assert len(text.splitlines()) == 3
+
+
+def test_per_class_heat_map_draws_the_per_class_means(tmp_path):
+    import math
+
+    from largead_jax.viz.curves import plot_per_class
+
+    files = {"a": [{"evals": {"lp_N": {"per_class_iou": {"road": 0.5, "car": None}}}}],
+             "b": [{"evals": {"lp_N": {"per_class_iou": {"road": 0.25, "car": 0.75}}}},
+                   {"evals": {"lp_N": {"per_class_iou": {"road": 0.75, "car": 0.25}}}}]}
+    classes, rows = ablation.per_class_means(files, "lp_N")
+    assert classes == ["road", "car"] and rows["b"] == (2, [50.0, 50.0])
+    assert rows["a"][0] == 1 and rows["a"][1][0] == 50.0 and math.isnan(rows["a"][1][1])  # no seed scored car
+    out = plot_per_class(classes, rows, tmp_path / "pc.png", "t", {"a": "(a) SLIC"})
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="no per-class scores"):
+        plot_per_class([], {}, tmp_path / "x.png", "t")

@@ -110,3 +110,27 @@ def plot_budget(curves: dict, path, title: str, reference: tuple | None = None) 
     bottom.set_xticks(ticks, [str(n) for n in ticks])
     bottom.legend(fontsize=8)
     return _save(fig, path, 110)
+
+
+def plot_per_class(classes: list, rows: dict, path, title: str, names: dict | None = None) -> Path:
+    """A row x class heat map of IoU (%) with each cell's value written in it (rows: row ->
+    (seeds, [IoU per class]), ablation.per_class_means); blank where no seed scored the class.
+    Shows at a glance which classes a row's mIoU comes from."""
+    import numpy as np
+
+    plt = _pyplot()
+    if not rows:
+        raise ValueError("no per-class scores to plot")
+    names = names or {}
+    m = np.array([v for _, v in rows.values()], dtype=float)
+    fig, ax = plt.subplots(figsize=(1.0 + 0.62 * len(classes), 1.4 + 0.42 * len(rows)))
+    im = ax.imshow(np.ma.masked_invalid(m), cmap="viridis", vmin=0, vmax=100, aspect="auto")
+    for i, j in np.ndindex(m.shape):
+        if np.isfinite(m[i, j]):
+            ax.text(j, i, f"{m[i, j]:.0f}", ha="center", va="center", fontsize=7,
+                    color="white" if m[i, j] < 60 else "black")
+    ax.set_xticks(range(len(classes)), classes, rotation=45, ha="right", fontsize=8)
+    ax.set_yticks(range(len(rows)), [f"{names.get(r, r)} (n={n})" for r, (n, _) in rows.items()], fontsize=8)
+    ax.set_title(title, fontsize=9)
+    fig.colorbar(im, ax=ax, label="IoU (%)", fraction=0.03)
+    return _save(fig, path, 110)
