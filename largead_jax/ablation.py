@@ -9,7 +9,6 @@ committed) while the scratch folder of checkpoints is thrown away. Used by exper
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ import numpy as np
 from scipy import stats as sps
 
 from .common.files import atomic_write_bytes
+from .common.fingerprint import fingerprint, flatten
 from .downstream.features import random_backbone, reestimate_batch_stats
 from .downstream.finetune import SegPredictor, finetune
 from .downstream.label_fraction import fraction_subset
@@ -39,13 +39,17 @@ def prepare_data(config, dataset, progress: bool = True):
     return prepare(c, dataset, progress=progress)
 
 
+# keys that name neither the run nor its evaluations: the downstream target (one run serves every
+# target), where the data lie, and bookkeeping (a row resumed with another checkpoint interval or
+# number of workers is the same run, as its checkpoints' fingerprints already say)
+_NOT_RUN = ("probe.source", "downstream.fraction_mode", "data.dataset_dir", "data.prepare_workers",
+            "pretrain.checkpoint_every", "pretrain.keep_checkpoints", "pretrain.prefetch", "pretrain.loader_workers",
+            "finetune.checkpoint_every")
+
+
 def run_key(config) -> str:
-    """What makes two runs the same pretraining: the config without its downstream target."""
-    c = config.to_dict()
-    c["probe"] = {k: v for k, v in c["probe"].items() if k != "source"}
-    c["downstream"] = {k: v for k, v in c["downstream"].items() if k != "fraction_mode"}
-    c["data"] = {k: v for k, v in c["data"].items() if k != "dataset_dir"}
-    return hashlib.sha256(json.dumps(c, sort_keys=True, default=str).encode()).hexdigest()[:16]
+    """What makes two runs the same pretraining and evaluations: the config without _NOT_RUN."""
+    return fingerprint({k: v for k, v in flatten(config).items() if k not in _NOT_RUN})
 
 
 def _target(config, target: str, fraction_mode: str):

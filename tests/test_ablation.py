@@ -58,6 +58,16 @@ def test_rows_switch_what_they_name_and_share_the_protocol():
     # rows that are the same pretraining share one run
     assert ablation.run_key(f) != ablation.run_key(cfg.get_config("setting=full,table=ablation,row=f,seed=2"))
     assert ablation.run_key(cfg.get_config("setting=full,table=sources,row=N,seed=3")) == ablation.run_key(f)
+    # bookkeeping and the downstream target do not make another run; what is trained or evaluated does
+    for key, value in (("pretrain.checkpoint_every", 7), ("finetune.checkpoint_every", 3), ("probe.source", "K"),
+                       ("pretrain.loader_workers", 2), ("data.dataset_dir", "/elsewhere")):
+        other = f.copy_and_resolve_references()
+        other.update_from_flattened_dict({key: value})
+        assert ablation.run_key(other) == ablation.run_key(f), key
+    for key, value in (("loss.tmp.weight", 0.5), ("finetune.steps", 7), ("probe.steps", 9), ("pretrain.steps", 10)):
+        other = f.copy_and_resolve_references()
+        other.update_from_flattened_dict({key: value})
+        assert ablation.run_key(other) != ablation.run_key(f), key
     # the L_cdp controls: (g)'s sources and batch without the term, one run for both tables
     g, ctl = cfg.get_config("setting=full,table=ablation,row=g"), cfg.get_config("setting=full,table=ablation,row=f_nkw")
     assert g.loss.cdp.enabled and not ctl.loss.cdp.enabled and ctl.pretrain.batch_size == g.pretrain.batch_size == 6
