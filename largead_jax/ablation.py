@@ -185,6 +185,39 @@ def table_cells(per_seed: dict, ref_row: str | None) -> dict:
     return out
 
 
+def orderings(per_seed: dict, pairs, column: str) -> list[dict]:
+    """Each (low, high, paper) of `pairs` checked on the runs (per_seed: row -> column -> {seed:
+    mIoU}): the paired difference high - low over the seeds both have, and its verdict:
+    "reproduced" (the 95% interval above 0), "reversed" (below 0), "undecided" (it spans 0),
+    "one seed" (no interval yet) or "not run"."""
+    out = []
+    for low, high, paper in pairs:
+        lo_runs, hi_runs = (per_seed.get(r, {}).get(column, {}) for r in (low, high))
+        common = sorted(set(lo_runs) & set(hi_runs))
+        d = paired_difference(hi_runs, lo_runs)
+        if d is not None:
+            verdict = "reproduced" if d["lo"] > 0 else "reversed" if d["hi"] < 0 else "undecided"
+        else:
+            verdict = "one seed" if common else "not run"
+        single = hi_runs[common[0]] - lo_runs[common[0]] if len(common) == 1 else None
+        out.append({"low": low, "high": high, "paper": paper, "diff": d, "single": single, "verdict": verdict})
+    return out
+
+
+def format_orderings(checks: list[dict], names: dict, column: str) -> str:
+    """Markdown of `orderings`: one line per ordering of the paper, its difference there and here."""
+    lines = [f"| ordering | paper's Δ | Δ here, {column} [95%] | seeds | verdict |", "|---|---|---|---|---|"]
+    for c in checks:
+        d = c["diff"]
+        here = (f"{d['mean']:+.2f} [{d['lo']:+.2f}, {d['hi']:+.2f}]" if d else
+                f"{c['single']:+.2f}" if c["single"] is not None else "")
+        n = d["n"] if d else (1 if c["single"] is not None else 0)
+        paper = f"{c['paper']:+.2f}" if c["paper"] is not None else "-"
+        lines.append(f"| {names.get(c['low'], c['low'])} < {names.get(c['high'], c['high'])} | {paper} | {here} | {n} "
+                     f"| {c['verdict']} |")
+    return "\n".join(lines)
+
+
 def format_table(cells: dict, columns: list, names: dict, ref_name: str | None = None) -> str:
     """Markdown: per row and column `mean ± std (n)` (`value (n=1)` for one seed), and the paired
     difference to the reference row with its 95% interval."""

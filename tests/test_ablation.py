@@ -37,6 +37,30 @@ def test_summary_table_and_paired_interval_by_hand():
     assert ablation.format_table(one, ["lp_N"], {}).splitlines()[2] == "| a | 10.00 (n=1) |"
 
 
+def test_orderings_pair_by_seed_and_give_a_verdict_by_hand():
+    runs = {"a": {"lp_N": {0: 10.0, 1: 10.0, 2: 10.0}}, "b": {"lp_N": {0: 11.0, 1: 12.0, 2: 13.0}},
+            "c": {"lp_N": {0: 9.0, 1: 8.0, 2: 7.0}}, "d": {"lp_N": {0: 12.0, 1: 7.0, 2: 11.0}},
+            "e": {"lp_N": {1: 15.0}}}
+    pairs = (("a", "b", 1.0), ("a", "c", 2.0), ("a", "d", None), ("a", "e", 0.5), ("a", "g", 3.0))
+    checks = ablation.orderings(runs, pairs, "lp_N")
+    # b - a = 1, 2, 3: mean 2, interval 2 +- 2.484 -> [-0.48, 4.48] spans 0; c - a = -1, -2, -3: the same
+    # mirrored; d - a = 2, -3, 1: mean 0; e: one common seed (difference 5); g: never run
+    assert [c["verdict"] for c in checks] == ["undecided", "undecided", "undecided", "one seed", "not run"]
+    assert abs(checks[0]["diff"]["mean"] - 2.0) < 1e-12 and abs(checks[1]["diff"]["hi"] + 2.0 - 2.48414) < 1e-4
+    assert checks[3]["single"] == 5.0 and checks[3]["diff"] is None
+    # differences 2, 2.1, 1.9: the interval 2 +- 0.248 lies above 0 (and below 0 when mirrored)
+    tight = {"a": {"lp_N": {0: 0.0, 1: 0.0, 2: 0.0}}, "b": {"lp_N": {0: 2.0, 1: 2.1, 2: 1.9}}}
+    up, down = ablation.orderings(tight, (("a", "b", 1.0), ("b", "a", -1.0)), "lp_N")
+    assert (up["verdict"], down["verdict"]) == ("reproduced", "reversed")
+    text = ablation.format_orderings(checks, {"a": "(a) SLIC"}, "lp_N").splitlines()
+    assert text[2] == "| (a) SLIC < b | +1.00 | +2.00 [-0.48, +4.48] | 3 | undecided |"
+    assert text[4].startswith("| (a) SLIC < d | - |") and text[5] == "| (a) SLIC < e | +0.50 | +5.00 | 1 | one seed |"
+    assert text[6] == "| (a) SLIC < g | +3.00 |  | 0 | not run |"
+    # the config's orderings name rows of its table
+    cfg = _configs()
+    assert all(lo in cfg.TABLES["ablation"] and hi in cfg.TABLES["ablation"] for lo, hi, _ in cfg.ORDERINGS["ablation"])
+
+
 def test_rows_switch_what_they_name_and_share_the_protocol():
     cfg = _configs()
     g = cfg.get_config("setting=full,table=ablation,row=g")
@@ -102,7 +126,8 @@ def test_notebook_runs_table_ablation_and_the_sweep_and_resumes_by_seed(tmp_path
     assert all(0 <= v["mean"] <= 100 for cols in out["tables"]["ablation"].values() for v in cols.values())
     assert set(out["tables"]["ablation"]["g"]) == {"lp_N", "ft_K"}
     assert out["cpu_s_all_runs"] > 0 and (tmp_path / "results" / "weight_sweep.png").stat().st_size > 1000
-    assert "Δ: paired difference" in (tmp_path / "results" / "ablation.md").read_text()
+    md = (tmp_path / "results" / "ablation.md").read_text()
+    assert "Δ: paired difference" in md and "| (f) VFM+STC+P2S < (g) all+CDP | +1.18 |  | 0 | not run |" in md
     rec = json.loads((tmp_path / "results" / "ablation" / "g_seed0.json").read_text())["pretrain"]["records"]
     assert rec and all("vfm_rows" in r and "loss_vfm" in r and "pairs/shared_fraction" in r for r in rec)
     # a sitting restricted to another seed runs nothing of seed 0: neither g's run (removed here)
