@@ -69,15 +69,25 @@ NAMES = {"random": "random init", "random_bn": "random init, BN re-estimated", "
          "c_sam": "(c) VFM (SAM)", "c_seem": "(c) VFM (SEEM)", "d": "(d) VFM+STC", "e": "(e) VFM+P2S",
          "f": "(f) VFM+STC+P2S", "g": "(g) all+CDP",
          "f_nkw": "(f) on N+K+W, no CDP", "NKW_nocdp": "N+K+W, no CDP"}
-# The paper's orderings of Table "ablation" on nuScenes LP: (lower row, higher row, the paper's
-# difference in mIoU). The paper's rows (a)-(g) from its Table "ablation"; its (c) and (d)-(g) use
-# SEEM, ours SAM (and SEEM as a second (c)), so the SAM / SEEM steps from (a) take the paper's
-# Table "foundation_models" (SLidR's framework: SLIC 38.80, SAM 41.49, SEEM 43.00; random 8.10).
-# The L_cdp control splits (f) -> (g) into more data and the term (no paper value).
-ORDERINGS = {"ablation": (("random", "a", 30.70), ("a", "b", 1.65), ("a", "c_sam", 2.69), ("a", "c_seem", 4.20),
+# The paper's orderings, per table and column: (lower row, higher row, the paper's difference in
+# mIoU). Table "ablation" (nuScenes LP): the paper's rows (a)-(g) from its Table "ablation"; its (c)
+# and (d)-(g) use SEEM, ours SAM (and SEEM as a second (c)), so the SAM / SEEM steps from (a) take
+# its Table "foundation_models" (SLidR's framework: SLIC 38.80, SAM 41.49, SEEM 43.00; random
+# 8.10). Table "sources" (LP on each target): each single source below its pairs that add one, and
+# each pair below N+K+W, from the paper's Table "sources". A None is a control of L_cdp (no paper
+# value): (f) -> (g) split into more data and the term.
+ORDERINGS = {
+    "ablation": {"lp_N": (("random", "a", 30.70), ("a", "b", 1.65), ("a", "c_sam", 2.69), ("a", "c_seem", 4.20),
                           ("c_sam", "c_seem", 1.51), ("b", "d", 3.56), ("c_sam", "d", 1.01), ("c_sam", "e", 0.35),
                           ("d", "f", 0.94), ("e", "f", 1.60), ("f", "g", 1.18),
-                          ("f", "f_nkw", None), ("f_nkw", "g", None))}
+                          ("f", "f_nkw", None), ("f_nkw", "g", None))},
+    "sources": {"lp_N": (("N", "NK", 0.60), ("N", "NW", 0.83), ("NK", "NKW", 0.65), ("NW", "NKW", 0.42),
+                         ("NKW_nocdp", "NKW", None)),
+                "lp_K": (("K", "NK", 0.63), ("K", "KW", 1.21), ("NK", "NKW", 1.68), ("KW", "NKW", 1.10),
+                         ("NKW_nocdp", "NKW", None)),
+                "lp_W": (("W", "NW", 1.19), ("W", "KW", 0.84), ("NW", "NKW", 0.28), ("KW", "NKW", 0.63),
+                         ("NKW_nocdp", "NKW", None))},
+}
 # evaluations per table: (kind, target source)
 EVALS = {"ablation": (("lp", "N"), ("ft", "N")),
          "sources": tuple((k, s) for s in "NKW" for k in ("lp", "ft")),

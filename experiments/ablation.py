@@ -112,11 +112,10 @@ for table in TABLES:
                                  configs.NAMES.get(ref, ref) if ref else ("the same method at 0%" if table == "sensors"
                                                                           else None))
     md.append(f"### {table}\n\n{text}\n")
-    if table in configs.ORDERINGS:
-        col = COLUMNS[table][0]
+    for col, pairs in configs.ORDERINGS.get(table, {}).items():
         md.append(f"The paper's orderings (paper's Δ '-': a control, not in the paper), paired by seed ({col}); "
                   "verdict from the 95% interval of the paired difference:\n\n" + ablation.format_orderings(
-            ablation.orderings(per_seed.get(table, {}), configs.ORDERINGS[table], col), configs.NAMES, col) + "\n")
+            ablation.orderings(per_seed.get(table, {}), pairs, col), configs.NAMES, col) + "\n")
     files = {r: [json.loads(p.read_text()) for p in sorted((RESULTS / table).glob(f"{r}_seed*.json"))]
              for r in per_seed.get(table, {})}
     for col in [c for c in COLUMNS[table] if c.startswith("lp_")]:

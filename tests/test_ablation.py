@@ -58,7 +58,9 @@ def test_orderings_pair_by_seed_and_give_a_verdict_by_hand():
     assert text[6] == "| (a) SLIC < g | +3.00 |  | 0 | not run |"
     # the config's orderings name rows of its table
     cfg = _configs()
-    assert all(lo in cfg.TABLES["ablation"] and hi in cfg.TABLES["ablation"] for lo, hi, _ in cfg.ORDERINGS["ablation"])
+    for table, by_col in cfg.ORDERINGS.items():
+        assert set(by_col) <= set(f"{k}_{t}" for k, t in cfg.EVALS[table])
+        assert all(lo in cfg.TABLES[table] and hi in cfg.TABLES[table] for pairs in by_col.values() for lo, hi, _ in pairs)
 
 
 def test_rows_switch_what_they_name_and_share_the_protocol():
