@@ -106,7 +106,9 @@ SETTINGS = {
                   evals={"ablation": (("lp", "N"), ("ft", "K")), "sources": (("lp", "K"),), "sensors": (("lp", "N"),),
                          "sweep": (("lp", "N"),), "budget": (("lp", "N"),)}),
     # the tables of docs/results/ablation.md: 5 seeds for "ablation", 3 for the others
-    "full": dict(seeds={"ablation": (0, 1, 2, 3, 4), "sources": (0, 1, 2), "sensors": (0, 1, 2), "sweep": (0,),
+    # (sensors: no seed at the 800-step protocol, dropped by the issue's ~40 CPU-hour rule before any
+    # of its runs, docs/results/ablation.md; (0, 1, 2) here runs it)
+    "full": dict(seeds={"ablation": (0, 1, 2, 3, 4), "sources": (0, 1, 2), "sensors": (), "sweep": (0,),
                         "budget": (0, 1, 2)},
                  rows=None, steps=800, arch="minkunet18", width=0.25, scenes=(10, 5, 6), points=12000,
                  image_hw=(192, 320), buckets=(16384, 32768, 65536, 131072), finetune_steps=100, probe_steps=20000,
