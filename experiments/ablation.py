@@ -124,6 +124,12 @@ for table in TABLES:
             png = plot_per_class(*ablation.per_class_means(files, col), RESULTS / f"{table}_{col}_per_class.png",
                                  f"{table} ({SETTING}): per-class IoU, {col}, mean over seeds", configs.NAMES)
             md.append(f"Per-class IoU (%), {col}, mean over seeds ([picture]({png.name})):\n\n{pc}\n")
+    balance = ablation.term_balance(files)
+    if balance:
+        md.append("Balance of the terms over the logged pretraining steps and seeds: each term's mean backbone "
+                  "gradient norm before clipping, L_vfm's mean share of their sum, L_vfm's gap below chance "
+                  "(ln rows - L_vfm) at the end, L_vfm's rows per step:\n\n"
+                  + ablation.term_balance_table(balance, configs.NAMES) + "\n")
     print("\n".join(md[-2:]))
 
 # %% [markdown]

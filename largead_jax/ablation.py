@@ -300,6 +300,48 @@ def per_class_means(results: dict, column: str) -> tuple[list, dict]:
     return classes, out
 
 
+TERMS = ("vfm", "tmp", "p2s", "cdp", "ppkt")
+
+
+def term_balance(results: dict) -> dict:
+    """Per pretrained row (results: row -> [result file dicts]), the balance of Eq. 12's terms over
+    its logged steps and seeds: each term's mean backbone gradient norm (before clipping), L_vfm's
+    mean share of their sum (how much of an update is L_vfm's), the L_vfm gap below chance at the
+    end (vfm_gap, mean over seeds) and L_vfm's mean rows per step. Rows without records are left out."""
+    out = {}
+    for row, files in results.items():
+        recs = [f["pretrain"]["records"] for f in files if f.get("pretrain", {}).get("records")]
+        if not recs:
+            continue
+        flat = [r for rs in recs for r in rs]
+        norms = {t: float(np.mean([r[f"grad_norm/{t}"] for r in flat if f"grad_norm/{t}" in r]))
+                 for t in TERMS if any(f"grad_norm/{t}" in r for r in flat)}
+        shares = [r["grad_norm/vfm"] / total for r in flat if "grad_norm/vfm" in r
+                  for total in [sum(r.get(f"grad_norm/{t}", 0.0) for t in TERMS)] if total > 0]
+        gaps = [g for g in (vfm_gap(rs) for rs in recs) if g is not None]
+        rows = [r["vfm_rows"] for r in flat if r.get("vfm_rows")]
+        out[row] = {"seeds": len(recs), "grad_norm": norms, "vfm_share": float(np.mean(shares)) if shares else None,
+                    "vfm_gap": float(np.mean(gaps)) if gaps else None, "vfm_rows": float(np.mean(rows)) if rows else None}
+    return out
+
+
+def term_balance_table(balance: dict, names: dict) -> str:
+    """Markdown of term_balance."""
+    if not balance:
+        return ""
+    terms = [t for t in TERMS if any(t in b["grad_norm"] for b in balance.values())]
+    lines = ["| row | seeds | " + " | ".join(f"\\|g_{t}\\|" for t in terms) + " | L_vfm's share | L_vfm gap (nats) | "
+             "L_vfm rows |", "|---|---|" + "---|" * (len(terms) + 3)]
+    def fmt(v, spec):
+        return "" if v is None else format(v, spec)
+
+    for row, b in balance.items():
+        cells = [fmt(b["grad_norm"].get(t), ".2f") for t in terms]
+        lines.append(f"| {names.get(row, row)} | {b['seeds']} | " + " | ".join(cells) +
+                     f" | {fmt(b['vfm_share'], '.2f')} | {fmt(b['vfm_gap'], '.2f')} | {fmt(b['vfm_rows'], '.0f')} |")
+    return "\n".join(lines)
+
+
 def per_class_table(results: dict, column: str, names: dict) -> str:
     """Markdown of per_class_means: shows which classes a row's mIoU comes from."""
     classes, rows = per_class_means(results, column)

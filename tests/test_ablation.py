@@ -63,6 +63,24 @@ def test_orderings_pair_by_seed_and_give_a_verdict_by_hand():
         assert all(lo in cfg.TABLES[table] and hi in cfg.TABLES[table] for pairs in by_col.values() for lo, hi, _ in pairs)
 
 
+def test_term_balance_averages_norms_shares_and_gaps_by_hand():
+    def rec(step, v, t, rows, loss):
+        return {"step": step, "grad_norm/vfm": v, "grad_norm/tmp": t, "vfm_rows": rows, "loss_vfm": loss}
+
+    files = {"b": [{"pretrain": {"records": [rec(10, 1.0, 3.0, 100.0, 4.0), rec(20, 2.0, 2.0, 100.0, 3.0)]}},
+                   {"pretrain": {"records": [rec(10, 3.0, 1.0, 50.0, 2.0)]}}],
+             "random": [{"evals": {}}]}
+    b = ablation.term_balance(files)
+    assert set(b) == {"b"} and b["b"]["seeds"] == 2
+    assert b["b"]["grad_norm"] == {"vfm": 2.0, "tmp": 2.0}
+    assert abs(b["b"]["vfm_share"] - (0.25 + 0.5 + 0.75) / 3) < 1e-12
+    # gap per seed from the run's last 20%: seed 0 keeps step 20 (ln 100 - 3), seed 1 its one step (ln 50 - 2)
+    assert abs(b["b"]["vfm_gap"] - ((np.log(100) - 3) + (np.log(50) - 2)) / 2) < 1e-12
+    assert abs(b["b"]["vfm_rows"] - 250 / 3) < 1e-12
+    t = ablation.term_balance_table(b, {"b": "(b)"}).splitlines()
+    assert t[0].startswith("| row | seeds | \\|g_vfm\\| | \\|g_tmp\\| |") and t[2].startswith("| (b) | 2 | 2.00 | 2.00 | 0.50 |")
+
+
 def test_rows_switch_what_they_name_and_share_the_protocol():
     cfg = _configs()
     g = cfg.get_config("setting=full,table=ablation,row=g")
