@@ -28,4 +28,8 @@ def get_config(arg: str = "smoke") -> ConfigDict:
     c.results = ""                  # "" = docs/evidence/<setting> (full) or a temporary folder (smoke)
     c.scratch = ""                  # prepared data, checkpoints, workdirs; "" = /tmp/largead_evidence_<setting>
     c.run = True                    # False: tables from the result files there are
+    # > 0: no fine-tuning rung starts this many seconds into the sitting or later, nor one whose
+    # estimate (the rung below's wall time, scaled by the steps) would end after it; what is left
+    # waits for the next sitting (result files are per rung). 0: no limit
+    c.stop_by_s = 0.0
     return c

@@ -63,12 +63,33 @@ def pretrained(task: str, seed: int) -> Path:
     return work / "checkpoints"
 
 
+T0 = time.perf_counter()
+
+
+def fits(task: str, seed: int, steps: int) -> bool:
+    """Whether a rung may start under C.stop_by_s: its estimate is the wall time of the seed's
+    largest smaller rung on disk, scaled by the steps (none on disk: only the limit itself)."""
+    if not C.stop_by_s:
+        return True
+    below = [b for b in BUDGETS if b < steps and (RESULTS / task / f"seed{seed}_steps{b}.json").exists()]
+    est = 0.0
+    if below:
+        prev = json.loads((RESULTS / task / f"seed{seed}_steps{below[-1]}.json").read_text())
+        est = float(prev.get("wall_s", 0.0)) * steps / below[-1]
+    left = C.stop_by_s - (time.perf_counter() - T0)
+    if est < left:
+        return True
+    print(f"{task} seed {seed}: the {steps}-step rung (estimated {est:.0f} s) does not fit in the {max(left, 0):.0f} s "
+          "left before stop_by_s; left for the next sitting", flush=True)
+    return False
+
+
 def finetuned(task: str, seed: int, steps: int) -> dict:
     """The job's eval.json at a fine-tuning budget, read back when an earlier sitting left it."""
     out = RESULTS / task / f"seed{seed}_steps{steps}.json"
     if out.exists():
         return json.loads(out.read_text())
-    if not C.run:
+    if not C.run or not fits(task, seed, steps):
         return {}
     ckpt = pretrained(task, seed)
     c = job_config(task, seed)

@@ -36,3 +36,19 @@ def test_evidence_tables_use_each_runs_converged_budget_paired_by_seed(tmp_path)
     assert abs(out["cells"]["random_init"]["NDS @ 25%"]["mean"] - 6.75) < 1e-9  # read at the same budgets
     assert "(not converged)" in (tmp_path / "results" / "evidence.md").read_text()
     assert not (tmp_path / "scratch").exists()  # nothing ran
+
+
+def test_a_rung_that_cannot_finish_before_stop_by_is_not_started(tmp_path):
+    res = tmp_path / "results" / "detection"
+    res.mkdir(parents=True)
+    # the first rung took 1000 s and has not converged: the next (4 steps) would take ~2000 s
+    (res / "seed0_steps2.json").write_text(json.dumps({**_res(20.0, 10.0), "wall_s": 1000.0}))
+    args = [sys.executable, str(ROOT / "experiments" / "downstream_evidence.py"), "--config.tasks=detection",
+            "--config.seeds=0", "--config.budgets=2,4", "--config.stop_by_s=600", f"--config.results={tmp_path / 'results'}",
+            f"--config.scratch={tmp_path / 'scratch'}"]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "the 4-step rung (estimated 2000 s) does not fit" in r.stdout
+    assert not (tmp_path / "scratch").exists() and not (res / "seed0_steps4.json").exists()  # nothing ran
+    out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]
+    assert out["chosen_budget"]["pretrained@25%"] == {"0": {"steps": 2, "converged": False}}
