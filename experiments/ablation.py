@@ -40,7 +40,7 @@ from pathlib import Path
 from largead_jax import ablation
 from largead_jax.common.cli import load_module, notebook_config
 from largead_jax.main import enable_compilation_cache
-from largead_jax.viz.curves import plot_budget, plot_per_class, plot_sweep
+from largead_jax.viz.curves import plot_budget, plot_orderings, plot_per_class, plot_sweep
 
 HERE = Path(__file__).resolve().parent if "__file__" in globals() else Path.cwd()
 configs = load_module(HERE.parent / "configs" / "ablation.py", "ablation_config")  # the tables, rows and settings
@@ -113,9 +113,15 @@ for table in TABLES:
                                                                           else None))
     md.append(f"### {table}\n\n{text}\n")
     for col, pairs in configs.ORDERINGS.get(table, {}).items():
-        md.append(f"The paper's orderings (paper's Δ '-': a control, not in the paper), paired by seed ({col}); "
-                  "verdict from the 95% interval of the paired difference:\n\n" + ablation.format_orderings(
-            ablation.orderings(per_seed.get(table, {}), pairs, col), configs.NAMES, col) + "\n")
+        checks = ablation.orderings(per_seed.get(table, {}), pairs, col)
+        picture = ""
+        if any(c["diff"] is not None or c["single"] is not None for c in checks):
+            png = plot_orderings(checks, RESULTS / f"{table}_{col}_orderings.png",
+                                 f"{table} ({SETTING}): the paper's orderings, {col}", configs.NAMES)
+            picture = f" ([picture]({png.name}))"
+        md.append(f"The paper's orderings{picture} (paper's Δ '-': a control, not in the paper), paired by seed ({col}); "
+                  "verdict from the 95% interval of the paired difference:\n\n"
+                  + ablation.format_orderings(checks, configs.NAMES, col) + "\n")
     files = {r: [json.loads(p.read_text()) for p in sorted((RESULTS / table).glob(f"{r}_seed*.json"))]
              for r in per_seed.get(table, {})}
     for col in [c for c in COLUMNS[table] if c.startswith("lp_")]:

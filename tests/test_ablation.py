@@ -249,3 +249,14 @@ def test_per_class_heat_map_draws_the_per_class_means(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="no per-class scores"):
         plot_per_class([], {}, tmp_path / "x.png", "t")
+
+
+def test_orderings_picture_draws_what_has_runs(tmp_path):
+    from largead_jax.viz.curves import plot_orderings
+
+    runs = {"a": {"lp_N": {0: 10.0, 1: 11.0}}, "b": {"lp_N": {0: 12.0, 1: 14.0}}}
+    checks = ablation.orderings(runs, (("a", "b", 1.0), ("a", "z", 2.0)), "lp_N")
+    out = plot_orderings(checks, tmp_path / "o.png", "t")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="no ordering has a run"):
+        plot_orderings(checks[1:], tmp_path / "x.png", "t")

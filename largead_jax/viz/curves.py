@@ -134,3 +134,33 @@ def plot_per_class(classes: list, rows: dict, path, title: str, names: dict | No
     ax.set_title(title, fontsize=9)
     fig.colorbar(im, ax=ax, label="IoU (%)", fraction=0.03)
     return _save(fig, path, 110)
+
+
+def plot_orderings(checks: list[dict], path, title: str, names: dict | None = None) -> Path:
+    """The paper's orderings as a forest plot (checks: ablation.orderings): per ordering, the
+    paired difference here with its 95% interval (a dot alone for one seed), the paper's
+    difference as a cross, and the zero line an ordering must clear to be reproduced."""
+    plt = _pyplot()
+    names = names or {}
+    shown = [c for c in checks if c["diff"] is not None or c["single"] is not None]
+    if not shown:
+        raise ValueError("no ordering has a run on both sides yet")
+    fig, ax = plt.subplots(figsize=(10.0, 1.0 + 0.38 * len(shown)))
+    colour = {"reproduced": "tab:green", "reversed": "tab:red", "undecided": "tab:gray", "one seed": "tab:blue"}
+    for i, c in enumerate(shown):
+        d = c["diff"]
+        if d is not None:
+            ax.plot([d["lo"], d["hi"]], [i, i], color=colour[c["verdict"]], lw=2)
+            ax.plot(d["mean"], i, "o", color=colour[c["verdict"]])
+        else:
+            ax.plot(c["single"], i, "o", mfc="none", color=colour[c["verdict"]])
+        if c["paper"] is not None:
+            ax.plot(c["paper"], i, "x", color="black")
+    ax.axvline(0.0, color="black", lw=0.8)
+    n = [c["diff"]["n"] if c["diff"] else 1 for c in shown]
+    ax.set_yticks(range(len(shown)), [f"{names.get(c['low'], c['low'])} < {names.get(c['high'], c['high'])} (n={k}): "
+                                      f"{c['verdict']}" for c, k in zip(shown, n)], fontsize=7)
+    ax.invert_yaxis()
+    ax.set_xlabel("higher row - lower row, mIoU (here: dot, 95% interval; x: the paper)")
+    ax.set_title(title, fontsize=9)
+    return _save(fig, path, 110)
