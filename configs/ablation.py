@@ -80,7 +80,10 @@ ORDERINGS = {
     "ablation": {"lp_N": (("random", "a", 30.70), ("a", "b", 1.65), ("a", "c_sam", 2.69), ("a", "c_seem", 4.20),
                           ("c_sam", "c_seem", 1.51), ("b", "d", 3.56), ("c_sam", "d", 1.01), ("c_sam", "e", 0.35),
                           ("d", "f", 0.94), ("e", "f", 1.60), ("f", "g", 1.18),
-                          ("f", "f_nkw", None), ("f_nkw", "g", None))},
+                          ("f", "f_nkw", None), ("f_nkw", "g", None)),
+                 # few-shot fine-tuning at 10% (the paper's nuScenes 10% column; random 56.15, SLIC 59.84,
+                 # SAM 61.74 from Table "foundation_models", (f) 62.97 and (g) 63.74 from Table "ablation")
+                 "ft_N": (("random", "a", 3.69), ("a", "c_sam", 1.90), ("c_sam", "f", 1.23), ("f", "g", 0.77))},
     "sources": {"lp_N": (("N", "NK", 0.60), ("N", "NW", 0.83), ("NK", "NKW", 0.65), ("NW", "NKW", 0.42),
                          ("NKW_nocdp", "NKW", None)),
                 "lp_K": (("K", "NK", 0.63), ("K", "KW", 1.21), ("NK", "NKW", 1.68), ("KW", "NKW", 1.10),
