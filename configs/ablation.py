@@ -9,14 +9,14 @@ Tables (the paper's, on the three embedded sources N = nuscenes_like, K = kitti_
   on N; (g) = (f) + CDP, pretrained on N, K and W. Columns: LP on N (every row, 5 seeds) and
   few-shot fine-tuning on N (random init, (a), (c) SAM, (f), (g), 3 seeds).
 - "sources": the full model pretrained on N, K, W, N+K, N+W, K+W, N+K+W (L_cdp when two sources
-  meet), LP and few-shot fine-tuning on each of the three.
+  meet), LP on each of the three (the 80-step protocol also fine-tuned few-shot on each).
 - Controls of L_cdp: "(f) on N+K+W, no CDP" (Table "ablation") and "N+K+W, no CDP" (Table
   "sources"): the scans of (g) / N+K+W without the term. L_cdp pools superpoints by the simulated
   SEEM's classes, which are the renderer's ground-truth classes passed through a confusion table
   (superpixels/simulated_vfm.py): a gain from it may be label signal, which these rows separate
   from the gain of more sources and scans.
-- "sensors": (f) and PPKT (point-wise) under 0 / 1 / 5 / 10% camera-LiDAR misalignment, LP and
-  few-shot fine-tuning on N.
+- "sensors": (f) and PPKT (point-wise) under 0 / 1 / 5 / 10% camera-LiDAR misalignment, LP on N
+  (the 80-step protocol also fine-tuned few-shot on N).
 - "sweep": each loss weight of (g) at 0.25 and 4 (the others at 1), LP on N, one seed.
 - "budget": how long pretraining must run: random init, (a) SLIC and (c) SAM at 80, 200, 400
   and 800 pretraining steps (rows a_<steps>, c_sam_<steps>), LP on N, 3 seeds. The result
@@ -92,9 +92,11 @@ ORDERINGS = {
                          ("NKW_nocdp", "NKW", None))},
 }
 # evaluations per table: (kind, target source)
+# ("sources" and "sensors": LP only at the 800-step protocol, as the plan says; the 80-step
+# protocol also fine-tuned, docs/ablation/full_80step_protocol)
 EVALS = {"ablation": (("lp", "N"), ("ft", "N")),
-         "sources": tuple((k, s) for s in "NKW" for k in ("lp", "ft")),
-         "sensors": (("lp", "N"), ("ft", "N")),
+         "sources": tuple(("lp", s) for s in "NKW"),
+         "sensors": (("lp", "N"),),
          "sweep": (("lp", "N"),), "budget": (("lp", "N"),)}
 FRACTION_MODE = {"N": "scenes", "K": "scans", "W": "scenes"}  # nuScenes / SemanticKITTI / Waymo protocols
 
@@ -109,9 +111,7 @@ SETTINGS = {
                   evals={"ablation": (("lp", "N"), ("ft", "K")), "sources": (("lp", "K"),), "sensors": (("lp", "N"),),
                          "sweep": (("lp", "N"),), "budget": (("lp", "N"),)}),
     # the tables of docs/results/ablation.md: 5 seeds for "ablation", 3 for the others
-    # (sensors: no seed at the 800-step protocol, dropped by the issue's ~40 CPU-hour rule before any
-    # of its runs, docs/results/ablation.md; (0, 1, 2) here runs it)
-    "full": dict(seeds={"ablation": (0, 1, 2, 3, 4), "sources": (0, 1, 2), "sensors": (), "sweep": (0,),
+    "full": dict(seeds={"ablation": (0, 1, 2, 3, 4), "sources": (0, 1, 2), "sensors": (0, 1, 2), "sweep": (0,),
                         "budget": (0, 1, 2)},
                  rows=None, steps=800, arch="minkunet18", width=0.25, scenes=(10, 5, 6), points=12000,
                  image_hw=(192, 320), buckets=(16384, 32768, 65536, 131072), finetune_steps=100, probe_steps=20000,
