@@ -306,7 +306,7 @@ TERMS = ("vfm", "tmp", "p2s", "cdp", "ppkt")
 def term_balance(results: dict) -> dict:
     """Per pretrained row (results: row -> [result file dicts]), the balance of Eq. 12's terms over
     its logged steps and seeds: each term's mean backbone gradient norm (before clipping), L_vfm's
-    mean share of their sum (how much of an update is L_vfm's), the L_vfm gap below chance at the
+    mean share of the summed norms (not of the update: the terms' gradients are not parallel), the L_vfm gap below chance at the
     end (vfm_gap, mean over seeds) and L_vfm's mean rows per step. Rows without records are left out."""
     out = {}
     for row, files in results.items():
@@ -332,6 +332,7 @@ def term_balance_table(balance: dict, names: dict) -> str:
     terms = [t for t in TERMS if any(t in b["grad_norm"] for b in balance.values())]
     lines = ["| row | seeds | " + " | ".join(f"\\|g_{t}\\|" for t in terms) + " | L_vfm's share | L_vfm gap (nats) | "
              "L_vfm rows |", "|---|---|" + "---|" * (len(terms) + 3)]
+
     def fmt(v, spec):
         return "" if v is None else format(v, spec)
 
