@@ -183,8 +183,9 @@ cpu = sum(json.loads(p.read_text())["cpu_s"] for p in RESULTS.glob("*/*.json"))
 wall = sum(json.loads(p.read_text())["wall_s"] for p in RESULTS.glob("*/*.json"))
 out = {"setting": SETTING, "seeds": {t: list(v) for t, v in S["seeds"].items()}, "tables": summary,
        "sweep": {t: {str(w): v for w, v in p.items()} for t, p in sweep.items()}, "budget": budget,
-       "cpu_s_all_runs": cpu, "wall_s_all_runs": wall, "seconds_this_sitting": time.perf_counter() - t0}
+       "cpu_s_all_runs": cpu, "wall_s_all_runs": wall}  # no sitting time: the file changes only with the results
 RESULTS.mkdir(parents=True, exist_ok=True)
 (RESULTS / "ablation.json").write_text(json.dumps(out, indent=1))
 (RESULTS / "ablation.md").write_text("\n".join(md))
-print(f"all runs: {cpu / 3600:.2f} CPU-hours, {wall / 3600:.2f} h wall; tables {RESULTS / 'ablation.md'}")
+print(f"all runs: {cpu / 3600:.2f} CPU-hours, {wall / 3600:.2f} h wall; this sitting {time.perf_counter() - t0:.0f} s; "
+      f"tables {RESULTS / 'ablation.md'}")
