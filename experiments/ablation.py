@@ -112,6 +112,10 @@ for table in TABLES:
                                  configs.NAMES.get(ref, ref) if ref else ("the same method at 0%" if table == "sensors"
                                                                           else None))
     md.append(f"### {table}\n\n{text}\n")
+    for col in COLUMNS[table]:
+        runs = ablation.per_seed_table(per_seed.get(table, {}), col, configs.NAMES)
+        if runs:
+            md.append(f"Every run, {col}:\n\n{runs}\n")
     for col, pairs in configs.ORDERINGS.get(table, {}).items():
         checks = ablation.orderings(per_seed.get(table, {}), pairs, col)
         picture = ""

@@ -243,6 +243,21 @@ def format_table(cells: dict, columns: list, names: dict, ref_name: str | None =
     return "\n".join(lines)
 
 
+def per_seed_table(per_seed: dict, column: str, names: dict) -> str:
+    """Markdown: each row's run per seed in `column` (per_seed: row -> column -> {seed: mIoU}), an
+    empty cell where a seed has not run, so a reader can see every number the means come from."""
+    seeds = sorted({k for cols in per_seed.values() for k in cols.get(column, {})})
+    if not seeds:
+        return ""
+    lines = ["| row | " + " | ".join(f"seed {k}" for k in seeds) + " |", "|---|" + "---|" * len(seeds)]
+    for row, cols in per_seed.items():
+        runs = cols.get(column, {})
+        if runs:
+            lines.append(f"| {names.get(row, row)} | " + " | ".join(f"{runs[k]:.2f}" if k in runs else "" for k in seeds)
+                         + " |")
+    return "\n".join(lines)
+
+
 def budget_curves(per_seed: dict, gaps: dict, column: str = "lp_N") -> dict:
     """The budget table's curves: base row -> {steps: {"lp": summary, "gap": summary}} from its
     rows "<base>_<steps>" (per_seed: row -> column -> {seed: mIoU}; gaps: row -> {seed: L_vfm gap});

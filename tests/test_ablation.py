@@ -37,6 +37,14 @@ def test_summary_table_and_paired_interval_by_hand():
     assert ablation.format_table(one, ["lp_N"], {}).splitlines()[2] == "| a | 10.00 (n=1) |"
 
 
+def test_per_seed_table_lists_every_run_with_gaps_where_a_seed_has_not_run():
+    runs = {"a": {"lp_N": {0: 35.621, 2: 34.37}, "ft_N": {0: 38.25}}, "b": {"lp_N": {1: 50.666}}, "r": {"ft_N": {0: 1.0}}}
+    t = ablation.per_seed_table(runs, "lp_N", {"a": "(a) SLIC"}).splitlines()
+    assert t == ["| row | seed 0 | seed 1 | seed 2 |", "|---|---|---|---|",
+                 "| (a) SLIC | 35.62 |  | 34.37 |", "| b |  | 50.67 |  |"]  # r has no lp_N: no line
+    assert ablation.per_seed_table(runs, "lp_K", {}) == ""
+
+
 def test_orderings_pair_by_seed_and_give_a_verdict_by_hand():
     runs = {"a": {"lp_N": {0: 10.0, 1: 10.0, 2: 10.0}}, "b": {"lp_N": {0: 11.0, 1: 12.0, 2: 13.0}},
             "c": {"lp_N": {0: 9.0, 1: 8.0, 2: 7.0}}, "d": {"lp_N": {0: 12.0, 1: 7.0, 2: 11.0}},
