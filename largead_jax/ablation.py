@@ -321,8 +321,9 @@ TERMS = ("vfm", "tmp", "p2s", "cdp", "ppkt")
 def term_balance(results: dict) -> dict:
     """Per pretrained row (results: row -> [result file dicts]), the balance of Eq. 12's terms over
     its logged steps and seeds: each term's mean backbone gradient norm (before clipping), L_vfm's
-    mean share of the summed norms (not of the update: the terms' gradients are not parallel), the L_vfm gap below chance at the
-    end (vfm_gap, mean over seeds) and L_vfm's mean rows per step. Rows without records are left out."""
+    mean share of the summed norms (not of the update: the terms' gradients are not parallel), the
+    L_vfm gap below chance at the end (vfm_gap, mean over seeds) and L_vfm's mean rows per step.
+    Rows without records are left out."""
     out = {}
     for row, files in results.items():
         recs = [f["pretrain"]["records"] for f in files if f.get("pretrain", {}).get("records")]
