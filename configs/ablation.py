@@ -75,7 +75,10 @@ NAMES = {"random": "random init", "random_bn": "random init, BN re-estimated", "
 # its Table "foundation_models" (SLidR's framework: SLIC 38.80, SAM 41.49, SEEM 43.00; random
 # 8.10). Table "sources" (LP on each target): each single source below its pairs that add one, and
 # each pair below N+K+W, from the paper's Table "sources". A None is a control of L_cdp (no paper
-# value): (f) -> (g) split into more data and the term.
+# value): (f) -> (g) split into more data and the term. Table "sensors": each method's drop at p%
+# misalignment below itself at 0% (DROPS), PPKT's larger than (f)'s: the paper says so in words
+# (Sec. "Robustness to Sensor Misalignment"); its table has no 0% run and its LP ("CL") column is the
+# unperturbed one at every level, so no paper value (None).
 ORDERINGS = {
     "ablation": {"lp_N": (("random", "a", 30.70), ("a", "b", 1.65), ("a", "c_sam", 2.69), ("a", "c_seem", 4.20),
                           ("c_sam", "c_seem", 1.51), ("b", "d", 3.56), ("c_sam", "d", 1.01), ("c_sam", "e", 0.35),
@@ -90,7 +93,12 @@ ORDERINGS = {
                          ("NKW_nocdp", "NKW", None)),
                 "lp_W": (("W", "NW", 1.19), ("W", "KW", 0.84), ("NW", "NKW", 0.28), ("KW", "NKW", 0.63),
                          ("NKW_nocdp", "NKW", None))},
+    "sensors": {"lp_N": tuple((f"drop_f_{p}", f"drop_ppkt_{p}", None) for p in (1, 5, 10))},
 }
+# derived rows per table (ablation.drops): row -> the row it falls from
+DROPS = {"sensors": {f"{m}_{p}": f"{m}_0" for m in ("f", "ppkt") for p in (1, 5, 10)}}
+NAMES.update({f"drop_{m}_{p}": f"{name}'s drop at {p}%" for m, name in (("f", "(f)"), ("ppkt", "PPKT"))
+              for p in (1, 5, 10)})
 # evaluations per table: (kind, target source)
 # ("sources" and "sensors": LP only at the 800-step protocol, as the issue's plan says; the 80-step
 # protocol also fine-tuned, docs/ablation/full_80step_protocol)

@@ -116,15 +116,18 @@ for table in TABLES:
         runs = ablation.per_seed_table(per_seed.get(table, {}), col, configs.NAMES)
         if runs:
             md.append(f"Every run, {col}:\n\n{runs}\n")
+    here = per_seed.get(table, {})
+    runs_and_drops = {**here, **ablation.drops(here, configs.DROPS.get(table, {}))}  # "sensors" compares drops
     for col, pairs in configs.ORDERINGS.get(table, {}).items():
-        checks = ablation.orderings(per_seed.get(table, {}), pairs, col)
+        checks = ablation.orderings(runs_and_drops, pairs, col)
         picture = ""
         if any(c["diff"] is not None or c["single"] is not None for c in checks):
             png = plot_orderings(checks, RESULTS / f"{table}_{col}_orderings.png",
                                  f"{table} ({SETTING}): the paper's orderings, {col}", configs.NAMES)
             picture = f" ([picture]({png.name}))"
-        md.append(f"The paper's orderings{picture} (paper's Δ '-': a control, not in the paper), paired by seed ({col}); "
-                  "verdict from the 95% interval of the paired difference:\n\n"
+        md.append(f"The paper's orderings{picture} (paper's Δ '-': no number in the paper: a control, or an ordering "
+                  f"it states in words), paired by seed ({col}); verdict from the 95% interval of the paired "
+                  "difference:\n\n"
                   + ablation.format_orderings(checks, configs.NAMES, col) + "\n")
     files = {r: [json.loads(p.read_text()) for p in sorted((RESULTS / table).glob(f"{r}_seed*.json"))]
              for r in per_seed.get(table, {})}

@@ -185,6 +185,24 @@ def table_cells(per_seed: dict, ref_row: str | None) -> dict:
     return out
 
 
+def drops(per_seed: dict, references: dict) -> dict:
+    """How far each row falls below its reference, per column and seed (references: row ->
+    reference row; per_seed: row -> column -> {seed: mIoU}) as rows "drop_<row>" of the same
+    shape, over the seeds both have: orderings of drops compare two methods' losses paired by
+    seed (Table "sensors": each method at p% misalignment against itself at 0%)."""
+    out = {}
+    for row, ref in references.items():
+        cols = {}
+        for col, runs in per_seed.get(row, {}).items():
+            base = per_seed.get(ref, {}).get(col, {})
+            common = sorted(set(runs) & set(base))
+            if common:
+                cols[col] = {s: base[s] - runs[s] for s in common}
+        if cols:
+            out[f"drop_{row}"] = cols
+    return out
+
+
 def orderings(per_seed: dict, pairs, column: str) -> list[dict]:
     """Each (low, high, paper) of `pairs` checked on the runs (per_seed: row -> column -> {seed:
     mIoU}): the paired difference high - low over the seeds both have, and its verdict:

@@ -68,7 +68,23 @@ def test_orderings_pair_by_seed_and_give_a_verdict_by_hand():
     cfg = _configs()
     for table, by_col in cfg.ORDERINGS.items():
         assert set(by_col) <= set(f"{k}_{t}" for k, t in cfg.EVALS[table])
-        assert all(lo in cfg.TABLES[table] and hi in cfg.TABLES[table] for pairs in by_col.values() for lo, hi, _ in pairs)
+        derived = cfg.DROPS.get(table, {})
+        assert all(r in cfg.TABLES[table] for pair in derived.items() for r in pair)
+        known = set(cfg.TABLES[table]) | {f"drop_{r}" for r in derived}
+        assert all(lo in known and hi in known for pairs in by_col.values() for lo, hi, _ in pairs)
+
+
+def test_drops_are_each_rows_loss_below_its_reference_per_seed_by_hand():
+    runs = {"f_0": {"lp_N": {0: 50.0, 1: 52.0, 2: 48.0}}, "f_10": {"lp_N": {0: 49.0, 1: 50.5}},
+            "p_0": {"lp_N": {0: 30.0, 1: 31.0, 2: 29.0}}, "p_10": {"lp_N": {0: 27.0, 1: 28.0, 2: 26.5}},
+            "q_10": {"lp_N": {3: 1.0}}}
+    d = ablation.drops(runs, {"f_10": "f_0", "p_10": "p_0", "q_10": "q_0", "z_1": "f_0"})
+    # f: 50 - 49, 52 - 50.5 (seed 2 has no f_10); p: 3, 3, 2.5; q_10's reference never ran, z_1 never ran
+    assert d == {"drop_f_10": {"lp_N": {0: 1.0, 1: 1.5}}, "drop_p_10": {"lp_N": {0: 3.0, 1: 3.0, 2: 2.5}}}
+    # PPKT-like p falls 2 and 1.5 more than f on the two seeds both have: mean 1.75, interval 1.75 +- 3.177
+    (check,) = ablation.orderings(d, (("drop_f_10", "drop_p_10", None),), "lp_N")
+    assert check["diff"]["n"] == 2 and abs(check["diff"]["mean"] - 1.75) < 1e-12
+    assert abs(check["diff"]["hi"] - (1.75 + 12.7062 * 0.25)) < 1e-3 and check["verdict"] == "undecided"
 
 
 def test_term_balance_averages_norms_shares_and_gaps_by_hand():
