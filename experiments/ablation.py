@@ -39,6 +39,7 @@ from pathlib import Path
 
 from largead_jax import ablation
 from largead_jax.common.cli import load_module, notebook_config
+from largead_jax.common.lock import WorkdirBusy
 from largead_jax.main import enable_compilation_cache
 from largead_jax.viz.curves import plot_budget, plot_orderings, plot_per_class, plot_sweep
 
@@ -54,6 +55,10 @@ SCRATCH = Path(C.scratch or f"/tmp/largead_ablation_{SETTING}")
 TABLES = [t for t in (C.tables or ",".join(configs.TABLES)).split(",") if t]
 RUN = bool(C.run)
 SEEDS = [int(s) for s in str(C.seeds).split(",") if s] or None
+ROWS = [r for r in str(C.rows).split(",") if r] or None
+if ROWS is not None and not set(ROWS) <= {r for t in TABLES for r in configs.rows(SETTING, t)}:
+    raise SystemExit(f"--config.rows={C.rows}: not rows of the tables {TABLES} in setting {SETTING!r} "
+                     f"({ {t: configs.rows(SETTING, t) for t in TABLES} })")
 DATA = SCRATCH / "data"
 
 
@@ -74,18 +79,26 @@ print(f"setting {SETTING}; results {RESULTS}; scratch {SCRATCH}; tables {TABLES}
 # %%
 t0 = time.perf_counter()
 per_seed = {}   # table -> row -> column -> {seed: mIoU}
+busy = []       # (table, row, seed) that another sitting held
 order = [(seed, table) for seed in sorted({s for t in TABLES for s in S["seeds"][t]}) for table in TABLES
          if seed in S["seeds"][table]]  # seed 0 of every table first: complete pairs across tables early
 for seed, table in order:
     for row in configs.rows(SETTING, table):
         path = RESULTS / table / f"{row}_seed{seed}.json"
-        if not RUN or (SEEDS is not None and seed not in SEEDS):  # tables still get every finished run
-            if not path.exists():
+        if not RUN or (SEEDS is not None and seed not in SEEDS) or (ROWS is not None and row not in ROWS):
+            if not path.exists():  # tables still get every finished run
                 continue
             r = json.loads(path.read_text())
         else:
-            r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.evals(SETTING, table, row, seed), path,
-                                 configs.FRACTION_MODE, bn_reestimate=row == "random_bn")
+            try:
+                r = ablation.run_row(config(table, row, seed), SCRATCH, DATA, configs.evals(SETTING, table, row, seed),
+                                     path, configs.FRACTION_MODE, bn_reestimate=row == "random_bn")
+            except WorkdirBusy as e:  # another sitting runs it: go on with the next run
+                busy.append((table, row, seed))
+                print(f"{table:<9} {row:<10} seed {seed}: skipped, {e}")
+                if not path.exists():
+                    continue
+                r = json.loads(path.read_text())
         for col, ev in r["evals"].items():
             per_seed.setdefault(table, {}).setdefault(row, {}).setdefault(col, {})[seed] = ev["miou"]
         cols = ", ".join(f"{c} {ev['miou']:.2f}" for c, ev in r["evals"].items())
@@ -196,3 +209,5 @@ RESULTS.mkdir(parents=True, exist_ok=True)
 (RESULTS / "ablation.md").write_text("\n".join(md))
 print(f"all runs: {cpu / 3600:.2f} CPU-hours, {wall / 3600:.2f} h wall; this sitting {time.perf_counter() - t0:.0f} s; "
       f"tables {RESULTS / 'ablation.md'}")
+if busy:  # not lost: the sitting that holds them writes their results; a later sitting's tables have them
+    print(f"skipped, held by another sitting ({len(busy)}): " + ", ".join(f"{t}/{r}/seed {s}" for t, r, s in busy))

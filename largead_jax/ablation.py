@@ -18,6 +18,7 @@ import numpy as np
 from scipy import stats as sps
 
 from .common.files import atomic_write_bytes
+from .common.lock import hold
 from .common.fingerprint import fingerprint, flatten
 from .downstream.features import random_backbone, reestimate_batch_stats
 from .downstream.finetune import SegPredictor, finetune
@@ -85,21 +86,35 @@ def evaluate(config, root, backbone, kind: str, target: str, fraction_mode: str,
     raise ValueError(f"unknown evaluation {kind!r}: 'lp' or 'ft'")
 
 
+def _result(path: Path, evals) -> tuple[dict, list]:
+    """A run's result file (or a new one) and the evaluations it still lacks."""
+    res = json.loads(path.read_text()) if path.exists() else {"evals": {}, "cpu_s": 0.0, "wall_s": 0.0}
+    return res, [(k, t) for k, t in evals if f"{k}_{t}" not in res["evals"]]
+
+
 def run_row(config, scratch, dataset, evals, result_path, fraction_modes: dict, bn_reestimate: bool = False,
             progress: bool = False) -> dict:
     """Pretrain (unless the config enables no loss: a random-init row) and run `evals`
-    ((kind, target) pairs), resuming; the result file gains each evaluation as it finishes."""
+    ((kind, target) pairs), resuming; the result file gains each evaluation as it finishes.
+    The run's scratch folder is held for the whole run (pretraining and evaluations), so a second
+    sitting that reaches a run another one is doing gets WorkdirBusy at once and can skip it."""
     result_path = Path(result_path)
-    res = json.loads(result_path.read_text()) if result_path.exists() else {"evals": {}, "cpu_s": 0.0, "wall_s": 0.0}
-    todo = [(k, t) for k, t in evals if f"{k}_{t}" not in res["evals"]]
+    res, todo = _result(result_path, evals)
     if not todo:
         return res
     config = config.copy_and_resolve_references()
     config.data.dataset_dir = str(dataset)
     key = run_key(config)
     work = Path(scratch) / "runs" / key
-    res["run_key"] = key
+    with hold(work, what="another sitting runs this pretraining; skip it here or wait"):
+        res, todo = _result(result_path, evals)  # read again: the sitting that held it may have finished it
+        if todo:
+            res["run_key"] = key
+            _run(config, work, res, todo, result_path, fraction_modes, bn_reestimate, progress)
+    return res
 
+
+def _run(config, work, res, todo, result_path, fraction_modes, bn_reestimate, progress):
     def save():
         atomic_write_bytes(result_path, json.dumps(res, indent=1).encode())
 
@@ -130,7 +145,6 @@ def run_row(config, scratch, dataset, evals, result_path, fraction_modes: dict, 
         res["cpu_s"] += time.process_time() - c0
         res["wall_s"] += time.perf_counter() - t0
         save()
-    return res
 
 
 _KEPT = ("step", "loss", "grad_norm", "vfm_rows")

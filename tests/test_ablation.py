@@ -151,11 +151,15 @@ def test_rows_switch_what_they_name_and_share_the_protocol():
     assert cfg.evals("full", "sources", "NK", 0) == cfg.EVALS["sources"]
 
 
-def _run_notebook(tmp_path, *flags, timeout=1500):
+def _notebook(tmp_path, *flags, timeout=1500):
     env = dict(os.environ, LARGEAD_JAX_CACHE=str(tmp_path / "xla"))
     args = [sys.executable, str(NOTEBOOK), f"--config={RUN_CONFIG}:smoke", f"--config.results={tmp_path / 'results'}",
             f"--config.scratch={tmp_path / 'scratch'}", *flags]
-    r = subprocess.run(args, env=env, capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(args, env=env, capture_output=True, text=True, timeout=timeout)
+
+
+def _run_notebook(tmp_path, *flags, timeout=1500):
+    r = _notebook(tmp_path, *flags, timeout=timeout)
     assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
     return json.loads((tmp_path / "results" / "ablation.json").read_text())
 
@@ -183,6 +187,27 @@ def test_notebook_runs_table_ablation_and_the_sweep_and_resumes_by_seed(tmp_path
     assert {p: p.stat().st_mtime_ns for p in (tmp_path / "results").glob("*/*.json")} == before
     assert "g" not in tables["ablation"]
     assert tables["ablation"] == {k: v for k, v in out["tables"]["ablation"].items() if k != "g"}
+    # a sitting restricted to g while another process holds g's run folder: g is skipped (named,
+    # counted, no file written), nothing else runs, and the sitting ends normally
+    c = _configs().get_config("setting=smoke,table=ablation,row=g,seed=0")
+    c.data.dataset_dir = str(tmp_path / "scratch" / "data")
+    work = tmp_path / "scratch" / "runs" / ablation.run_key(c)
+    with subprocess.Popen([sys.executable, "-c", "import time\nfrom largead_jax.common.lock import hold\n"
+                           f"with hold({str(work)!r}):\n    print('held', flush=True); time.sleep(600)"],
+                          stdout=subprocess.PIPE, text=True) as holder:
+        try:
+            assert holder.stdout.readline().strip() == "held"
+            r = _notebook(tmp_path, "--config.tables=ablation", "--config.rows=g", timeout=600)
+        finally:
+            holder.kill()
+    assert r.returncode == 0, r.stdout[-3000:] + r.stderr[-3000:]
+    assert "g          seed 0: skipped, " in r.stdout
+    assert "skipped, held by another sitting (1): ablation/g/seed 0" in r.stdout
+    assert not (tmp_path / "results" / "ablation" / "g_seed0.json").exists()
+    assert {p: p.stat().st_mtime_ns for p in (tmp_path / "results").glob("*/*.json")} == before
+    # a row no selected table has: refused before anything runs
+    r = _notebook(tmp_path, "--config.tables=ablation", "--config.rows=g,zz", timeout=300)
+    assert r.returncode != 0 and "--config.rows=g,zz: not rows of the tables ['ablation']" in r.stderr
 
 
 @pytest.mark.slow  # every table of the smoke setting: 250 s on 2 cores
