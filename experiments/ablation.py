@@ -156,6 +156,11 @@ for table in TABLES:
                   "gradient norm before clipping, L_vfm's mean share of their sum, L_vfm's gap below chance "
                   "(ln rows - L_vfm) at the end, L_vfm's rows per step:\n\n"
                   + ablation.term_balance_table(balance, configs.NAMES) + "\n")
+    by_machine = ablation.runs_by_machine({f"{p.stem.rsplit('_seed', 1)[0]} seed {p.stem.rsplit('_seed', 1)[1]}":
+                                           json.loads(p.read_text()) for p in sorted((RESULTS / table).glob("*_seed*.json"))})
+    if by_machine:  # XLA's CPU code depends on the CPU: runs paired by seed across machines differ by more than the seed
+        md.append("Machines (the one that finished each pretraining):\n\n"
+                  + "\n".join(f"- {m}: {', '.join(names)}" for m, names in by_machine.items()) + "\n")
     print("\n".join(md[-2:]))
 
 # %% [markdown]

@@ -19,6 +19,7 @@ from scipy import stats as sps
 
 from .common.files import atomic_write_bytes
 from .common.lock import hold
+from .common.machine import describe, machine
 from .common.fingerprint import fingerprint, flatten
 from .downstream.features import random_backbone, reestimate_batch_stats
 from .downstream.finetune import SegPredictor, finetune
@@ -126,7 +127,8 @@ def _run(config, work, res, todo, result_path, fraction_modes, bn_reestimate, pr
         backbone = state.backbone
         res.setdefault("pretrain", {"final_loss": last.get("loss"),
                                     "terms": {k: v for k, v in last.items() if k.startswith("loss_")},
-                                    "records": [_kept(r) for r in read_metrics(work / "metrics.jsonl")]})
+                                    "records": [_kept(r) for r in read_metrics(work / "metrics.jsonl")],
+                                    "machine": machine()})  # the one that finished it
     else:
         backbone = None
     res["cpu_s"] += time.process_time() - c0
@@ -140,11 +142,22 @@ def _run(config, work, res, todo, result_path, fraction_modes, bn_reestimate, pr
             bb = random_backbone(spec)
             if bn_reestimate:
                 bb = reestimate_batch_stats(spec, *bb)
-        res["evals"][f"{kind}_{target}"] = evaluate(config, root, bb, kind, target, fraction_modes[target], work,
-                                                    progress)
+        res["evals"][f"{kind}_{target}"] = {**evaluate(config, root, bb, kind, target, fraction_modes[target], work,
+                                                       progress), "machine": machine()}
         res["cpu_s"] += time.process_time() - c0
         res["wall_s"] += time.perf_counter() - t0
         save()
+
+
+def runs_by_machine(results: dict) -> dict:
+    """{machine line: [run names]} from {run name: result file}: the machine that finished the
+    pretraining, or (random init) the first evaluation's; "not recorded" for older files."""
+    out = {}
+    for name, r in results.items():
+        m = r.get("pretrain", {}).get("machine") or next((e["machine"] for e in r.get("evals", {}).values()
+                                                          if "machine" in e), None)
+        out.setdefault(describe(m), []).append(name)
+    return out
 
 
 _KEPT = ("step", "loss", "grad_norm", "vfm_rows")

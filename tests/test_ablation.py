@@ -176,8 +176,13 @@ def test_notebook_runs_table_ablation_and_the_sweep_and_resumes_by_seed(tmp_path
     assert out["cpu_s_all_runs"] > 0 and (tmp_path / "results" / "weight_sweep.png").stat().st_size > 1000
     md = (tmp_path / "results" / "ablation.md").read_text()
     assert "Δ: paired difference" in md and "| (f) VFM+STC+P2S < (g) all+CDP | +1.18 |  | 0 | not run |" in md
-    rec = json.loads((tmp_path / "results" / "ablation" / "g_seed0.json").read_text())["pretrain"]["records"]
+    g = json.loads((tmp_path / "results" / "ablation" / "g_seed0.json").read_text())
+    rec = g["pretrain"]["records"]
     assert rec and all("vfm_rows" in r and "loss_vfm" in r and "pairs/shared_fraction" in r for r in rec)
+    from largead_jax.common.machine import describe, machine
+    here = describe(machine())  # every run of this sitting names this machine, pretraining and evaluations
+    assert describe(g["pretrain"]["machine"]) == here and all(describe(e["machine"]) == here for e in g["evals"].values())
+    assert f"Machines (the one that finished each pretraining):\n\n- {here}: " in md
     # a sitting restricted to another seed runs nothing of seed 0: neither g's run (removed here)
     # nor any other (their files are untouched), and its tables still hold seed 0's finished runs
     (tmp_path / "results" / "ablation" / "g_seed0.json").unlink()
@@ -309,3 +314,25 @@ def test_orderings_picture_draws_what_has_runs(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="no ordering has a run"):
         plot_orderings(checks[1:], tmp_path / "x.png", "t")
+
+
+def test_machine_record_reads_cpuinfo_and_the_isa_cap_and_groups_runs_by_hand():
+    from largead_jax.common.machine import cpu_info, describe, isa_cap, machine
+
+    text = "processor\t: 0\nmodel name\t: Intel(R) Xeon(R) Processor @ 2.60GHz\nflags\t\t: fpu sse4_2 avx avx2 fma\n"
+    assert cpu_info(text) == ("Intel(R) Xeon(R) Processor @ 2.60GHz", "avx2")
+    assert cpu_info(text.replace(" avx2", " avx2 avx512f")) == ("Intel(R) Xeon(R) Processor @ 2.60GHz", "avx512f")
+    assert cpu_info("") == ("", "")
+    assert isa_cap("--xla_force_host_platform_device_count=2 --xla_cpu_max_isa=AVX2") == "AVX2" and isa_cap("") == ""
+    m = machine()
+    assert set(m) == {"cpu", "isa", "isa_cap", "backend", "jax", "jaxlib"} and m["backend"] == "cpu" and m["jax"]
+    a = {"cpu": "A", "isa": "avx2", "isa_cap": "", "backend": "cpu", "jax": "1", "jaxlib": "1"}
+    b = {**a, "isa_cap": "AVX"}
+    runs = {"N seed 0": {"pretrain": {"machine": a}, "evals": {"lp_N": {"machine": b}}},  # the pretraining's machine
+            "K seed 0": {"pretrain": {"machine": b}, "evals": {}},
+            "random seed 0": {"evals": {"lp_N": {"miou": 1.0, "machine": a}}},  # no pretraining: its evaluation's
+            "W seed 0": {"pretrain": {}, "evals": {"lp_N": {"miou": 1.0}}}}  # before the record
+    assert ablation.runs_by_machine(runs) == {"A (avx2; cpu, jax 1, jaxlib 1)": ["N seed 0", "random seed 0"],
+                                              "A (avx2, XLA capped at AVX; cpu, jax 1, jaxlib 1)": ["K seed 0"],
+                                              "not recorded": ["W seed 0"]}
+    assert describe(None) == "not recorded"
