@@ -142,8 +142,9 @@ for table in TABLES:
                   f"it states in words), paired by seed ({col}); verdict from the 95% interval of the paired "
                   "difference:\n\n"
                   + ablation.format_orderings(checks, configs.NAMES, col) + "\n")
-    files = {r: [json.loads(p.read_text()) for p in sorted((RESULTS / table).glob(f"{r}_seed*.json"))]
-             for r in per_seed.get(table, {})}
+    runs = {tuple(p.stem.rsplit("_seed", 1)): json.loads(p.read_text())  # (row, seed) -> result file, read once
+            for p in sorted((RESULTS / table).glob("*_seed*.json"))}
+    files = {r: [v for (row, _), v in runs.items() if row == r] for r in per_seed.get(table, {})}
     for col in [c for c in COLUMNS[table] if c.startswith("lp_")]:
         pc = ablation.per_class_table(files, col, configs.NAMES)
         if pc:
@@ -156,9 +157,8 @@ for table in TABLES:
                   "gradient norm before clipping, L_vfm's mean share of their sum, L_vfm's gap below chance "
                   "(ln rows - L_vfm) at the end, L_vfm's rows per step:\n\n"
                   + ablation.term_balance_table(balance, configs.NAMES) + "\n")
-    by_machine = ablation.runs_by_machine({f"{p.stem.rsplit('_seed', 1)[0]} seed {p.stem.rsplit('_seed', 1)[1]}":
-                                           json.loads(p.read_text()) for p in sorted((RESULTS / table).glob("*_seed*.json"))})
-    if by_machine:  # XLA's CPU code depends on the CPU: runs paired by seed across machines differ by more than the seed
+    by_machine = ablation.runs_by_machine({f"{row} seed {seed}": v for (row, seed), v in runs.items()})
+    if by_machine:  # XLA's code depends on the CPU: runs paired by seed across machines differ by more than the seed
         md.append("Machines (the one that finished each pretraining):\n\n"
                   + "\n".join(f"- {m}: {', '.join(names)}" for m, names in by_machine.items()) + "\n")
     print("\n".join(md[-2:]))
