@@ -6,8 +6,9 @@ random-init model at a ladder of step budgets until the stopping rule says each 
 
 The stopping rule, fixed before the first run: for each model, label fraction and seed, the
 budget used is the smallest whose primary score (detection mAP, panoptic PQ, in %) the next
-budget's beats by less than `within` points; the ladder of a seed stops once every model and
-fraction has such a budget, or at its last rung (then reported as not converged).
+budget's beats by less than `within` points; a fraction (both models fine-tuned as one unit)
+stops climbing once both its models have such a budget, or at the last rung (then reported as not
+converged). Running past a converged budget would not change it: the rule takes the first such.
 Argument: smoke (CI: the notebook runs; its numbers mean nothing) | full.
 """
 from ml_collections import ConfigDict
@@ -25,11 +26,13 @@ def get_config(arg: str = "smoke") -> ConfigDict:
     c.panoptic = "configs/panoptic.py" if full else "configs/panoptic.py:smoke"
     c.budgets = "100,200,400,800,1600" if full else "2,4"
     c.within = 1.0                  # points of mAP / PQ
+    c.fractions = ""                # label fractions (%) to fine-tune at, "5,20"; "" = the task job's
     c.results = ""                  # "" = docs/evidence/<setting> (full) or a temporary folder (smoke)
     c.scratch = ""                  # prepared data, checkpoints, workdirs; "" = /tmp/largead_evidence_<setting>
     c.run = True                    # False: tables from the result files there are
-    # > 0: no fine-tuning rung starts this many seconds into the sitting or later, nor one whose
-    # estimate (the rung below's wall time, scaled by the steps) would end after it; what is left
-    # waits for the next sitting (result files are per rung). 0: no limit
+    # > 0: no fine-tuning unit (one seed, budget and fraction) starts this many seconds into the
+    # sitting or later, nor one whose estimate (the budget below's wall time at that fraction,
+    # scaled by the steps) would end after it; what is left waits for the next sitting (result
+    # files are per unit). 0: no limit
     c.stop_by_s = 0.0
     return c

@@ -19,9 +19,11 @@
 #
 #     python experiments/downstream_evidence.py --config configs/evidence_run.py:full
 #
-# Resumable: each (task, seed, budget) leaves RESULTS/<task>/seed<s>_steps<B>.json, which a later
-# sitting reads back instead of rerunning; the pretraining and fine-tuning checkpoints under the
-# scratch folder resume a run killed midway.
+# Resumable: each (task, seed, budget, label fraction) leaves RESULTS/<task>/seed<s>_steps<B>_<f>pct.json
+# (both models of the fraction: the pair stays on one machine, which the file records), which a
+# later sitting reads back instead of rerunning; the pretraining and fine-tuning checkpoints under
+# the scratch folder resume a run killed midway. A fraction stops climbing once both its models
+# have converged.
 
 # %%
 import functools
@@ -33,6 +35,7 @@ from pathlib import Path
 
 from largead_jax.ablation import converged_budget, format_table, table_cells
 from largead_jax.common.cli import config_from_file, notebook_config
+from largead_jax.common.machine import machine
 from largead_jax.main import enable_compilation_cache, run
 
 ROOT = Path(__file__).resolve().parents[1] if "__file__" in globals() else Path.cwd().parent
@@ -66,38 +69,68 @@ def pretrained(task: str, seed: int) -> Path:
 T0 = time.perf_counter()
 
 
-def fits(task: str, seed: int, steps: int) -> bool:
-    """Whether a rung may start under C.stop_by_s: its estimate is the wall time of the seed's
-    largest smaller rung on disk, scaled by the steps (none on disk: only the limit itself)."""
+def fractions(task: str) -> list:
+    """The label fractions (%) to fine-tune at: C.fractions, or the task's job's."""
+    return [float(f) for f in C.fractions.split(",") if f] if C.fractions else \
+        [float(f) for f in getattr(job_config(task, 0), task).fractions]
+
+
+def result_file(task: str, seed: int, steps: int, frac: float) -> Path:
+    return RESULTS / task / f"seed{seed}_steps{steps}_{frac:g}pct.json"
+
+
+def on_disk(task: str, seed: int, steps: int, frac: float) -> tuple[dict, int]:
+    """(the result of one fine-tuning unit, or {}; how many fractions its file holds). Files of the
+    first sitting, seed<s>_steps<B>.json, hold every fraction of a rung: read as each fraction's."""
+    one = result_file(task, seed, steps, frac)
+    if one.exists():
+        return json.loads(one.read_text()), 1
+    rung = RESULTS / task / f"seed{seed}_steps{steps}.json"
+    if rung.exists():
+        res = json.loads(rung.read_text())
+        models = res.get("models", {})
+        mine = {k: v for k, v in models.items() if k.endswith(f"@{frac:g}%")}
+        if mine:
+            return {**res, "models": mine}, len({k.partition("@")[2] for k in models})
+    return {}, 0
+
+
+def fits(task: str, seed: int, steps: int, frac: float) -> bool:
+    """Whether a unit may start under C.stop_by_s: its estimate is the wall time of the same
+    fraction's largest smaller budget on disk, scaled by the steps (per fraction where that file
+    held several); none on disk: only the limit itself."""
     if not C.stop_by_s:
         return True
-    below = [b for b in BUDGETS if b < steps and (RESULTS / task / f"seed{seed}_steps{b}.json").exists()]
     est = 0.0
-    if below:
-        prev = json.loads((RESULTS / task / f"seed{seed}_steps{below[-1]}.json").read_text())
-        est = float(prev.get("wall_s", 0.0)) * steps / below[-1]
+    for b in [b for b in BUDGETS if b < steps][::-1]:
+        prev, n = on_disk(task, seed, b, frac)
+        if prev:
+            est = float(prev.get("wall_s", 0.0)) / n * steps / b
+            break
     left = C.stop_by_s - (time.perf_counter() - T0)
     if est < left:
         return True
-    print(f"{task} seed {seed}: the {steps}-step rung (estimated {est:.0f} s) does not fit in the {max(left, 0):.0f} s "
-          "left before stop_by_s; left for the next sitting", flush=True)
+    print(f"{task} seed {seed}: the {steps}-step fine-tuning at {frac:g}% (estimated {est:.0f} s) does not fit in "
+          f"the {max(left, 0):.0f} s left before stop_by_s; left for the next sitting", flush=True)
     return False
 
 
-def finetuned(task: str, seed: int, steps: int) -> dict:
-    """The job's eval.json at a fine-tuning budget, read back when an earlier sitting left it."""
-    out = RESULTS / task / f"seed{seed}_steps{steps}.json"
-    if out.exists():
-        return json.loads(out.read_text())
-    if not C.run or not fits(task, seed, steps):
-        return {}
+def finetuned(task: str, seed: int, steps: int, frac: float) -> dict:
+    """The job's eval.json of both models at one label fraction and budget (one unit: the pair
+    of pretrained and random init stays on one machine), read back when an earlier sitting left it."""
+    res, _ = on_disk(task, seed, steps, frac)
+    if res or not C.run or not fits(task, seed, steps, frac):
+        return res
     ckpt = pretrained(task, seed)
     c = job_config(task, seed)
+    getattr(c, task).fractions = (frac,)
     c.downstream.update(checkpoint=str(ckpt), compare_random=True)
     c.finetune.update(steps=steps, checkpoint_every=steps, log_every=max(1, steps // 10))
     t0, c0 = time.perf_counter(), time.process_time()
-    res = run(c, SCRATCH / task / f"seed{seed}_steps{steps}")["eval"]
-    res = {**res, "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "steps": steps}
+    res = run(c, SCRATCH / task / f"seed{seed}_steps{steps}_{frac:g}pct")["eval"]
+    res = {**res, "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "steps": steps,
+           "machine": machine()}
+    out = result_file(task, seed, steps, frac)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1, default=str))
     return res
@@ -109,15 +142,24 @@ def primary(res: dict, task: str) -> dict:
 
 
 def ladder(task: str, seed: int) -> dict:
-    """steps -> result, up the budgets until every model and fraction has converged."""
-    done = {}
+    """steps -> {"models": model@fraction -> scores, "cpu_s"}: up the budgets, breadth first
+    (every fraction at one budget before the next budget), each fraction until both its models
+    have converged."""
+    done, climbing = {}, fractions(task)
     for steps in BUDGETS:
-        res = finetuned(task, seed, steps)
-        if not res:
-            break
-        done[steps] = res
-        keys = primary(res, task)
-        if all(converged_budget({b: primary(r, task)[k] for b, r in done.items()}, C.within)[1] for k in keys):
+        for frac in list(climbing):
+            res = finetuned(task, seed, steps, frac)
+            if not res:
+                climbing.remove(frac)   # not run (stop_by_s, or run=False): no higher budget either
+                continue
+            rung = done.setdefault(steps, {"models": {}, "cpu_s": 0.0})
+            rung["models"].update(res["models"])
+            rung["cpu_s"] += float(res.get("cpu_s", 0.0)) / max(1, on_disk(task, seed, steps, frac)[1])
+            keys = list(res["models"])
+            if all(converged_budget({b: primary(r, task)[k] for b, r in done.items() if k in r["models"]},
+                                    C.within)[1] for k in keys):
+                climbing.remove(frac)
+        if not climbing:
             break
     return done
 
@@ -135,8 +177,9 @@ if __name__ == "__main__":
             cpu += sum(r.get("cpu_s", 0.0) for r in runs.values())
             if not runs:
                 continue
-            for key in primary(next(iter(runs.values())), task):
-                steps, ok = converged_budget({b: primary(r, task)[key] for b, r in runs.items()}, C.within)
+            for key in dict.fromkeys(k for r in runs.values() for k in r["models"]):
+                steps, ok = converged_budget({b: primary(r, task)[key] for b, r in runs.items() if key in r["models"]},
+                                             C.within)
                 chosen.setdefault(key, {})[seed] = (steps, ok)
                 model, _, frac = key.partition("@")
                 for metric in METRICS[task]:

@@ -8,9 +8,9 @@ from pathlib import Path
 ROOT = Path(__file__).parents[1]
 
 
-def _res(pre, rnd):
-    return {"models": {"pretrained@25%": {"mAP": pre / 100, "NDS": pre / 200},
-                       "random_init@25%": {"mAP": rnd / 100, "NDS": rnd / 200}}}
+def _res(pre, rnd, frac=25):
+    return {"models": {f"pretrained@{frac}%": {"mAP": pre / 100, "NDS": pre / 200},
+                       f"random_init@{frac}%": {"mAP": rnd / 100, "NDS": rnd / 200}}}
 
 
 def test_evidence_tables_use_each_runs_converged_budget_paired_by_seed(tmp_path):
@@ -41,14 +41,56 @@ def test_evidence_tables_use_each_runs_converged_budget_paired_by_seed(tmp_path)
 def test_a_rung_that_cannot_finish_before_stop_by_is_not_started(tmp_path):
     res = tmp_path / "results" / "detection"
     res.mkdir(parents=True)
-    # the first rung took 1000 s and has not converged: the next (4 steps) would take ~2000 s
-    (res / "seed0_steps2.json").write_text(json.dumps({**_res(20.0, 10.0), "wall_s": 1000.0}))
+    # the first rung (both fractions of the smoke job, 2000 s) has not converged: the next unit
+    # (4 steps, one fraction) would take ~2000 s
+    both = {**_res(20.0, 10.0, 25)["models"], **_res(20.0, 10.0, 50)["models"]}
+    (res / "seed0_steps2.json").write_text(json.dumps({"models": both, "wall_s": 2000.0}))
     args = [sys.executable, str(ROOT / "experiments" / "downstream_evidence.py"), "--config.tasks=detection",
             "--config.seeds=0", "--config.budgets=2,4", "--config.stop_by_s=600", f"--config.results={tmp_path / 'results'}",
             f"--config.scratch={tmp_path / 'scratch'}"]
     r = subprocess.run(args, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "the 4-step rung (estimated 2000 s) does not fit" in r.stdout
+    assert "the 4-step fine-tuning at 25% (estimated 2000 s) does not fit" in r.stdout
     assert not (tmp_path / "scratch").exists() and not (res / "seed0_steps4.json").exists()  # nothing ran
     out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]
     assert out["chosen_budget"]["pretrained@25%"] == {"0": {"steps": 2, "converged": False}}
+
+
+
+def test_a_fraction_whose_models_converged_stops_climbing_and_the_others_go_on(tmp_path):
+    # the smoke detection job fine-tunes at 25 and 50%: at 25% both models converged at 2 steps
+    # (4 beats 2 by < 1 point), at 50% random init gained 6 points from 2 to 4 steps
+    res = tmp_path / "results" / "detection"
+    res.mkdir(parents=True)
+    for steps, (a, b) in {2: ((20.0, 10.0), (20.0, 10.0)), 4: ((20.5, 10.4), (20.2, 16.0))}.items():
+        (res / f"seed0_steps{steps}_25pct.json").write_text(json.dumps({**_res(*a, 25), "wall_s": 10.0}))
+        (res / f"seed0_steps{steps}_50pct.json").write_text(json.dumps({**_res(*b, 50), "wall_s": 10.0}))
+    args = [sys.executable, str(ROOT / "experiments" / "downstream_evidence.py"), "--config.tasks=detection",
+            "--config.seeds=0", "--config.budgets=2,4,8", "--config.stop_by_s=1", f"--config.results={tmp_path / 'results'}",
+            f"--config.scratch={tmp_path / 'scratch'}"]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    # only 50% asks for the 8-step unit (estimated 10 s * 8 / 4), and stop_by_s keeps it from running
+    assert "the 8-step fine-tuning at 50% (estimated 20 s) does not fit" in r.stdout
+    assert "at 25%" not in r.stdout and not (tmp_path / "scratch").exists()
+    out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]["chosen_budget"]
+    assert out["pretrained@25%"]["0"] == out["random_init@25%"]["0"] == {"steps": 2, "converged": True}
+    assert out["pretrained@50%"]["0"] == {"steps": 2, "converged": True}
+    assert out["random_init@50%"]["0"] == {"steps": 4, "converged": False}
+
+
+def test_a_first_sitting_rung_file_is_read_as_each_fractions_unit(tmp_path):
+    res = tmp_path / "results" / "detection"
+    res.mkdir(parents=True)
+    both = {"models": {**_res(20.0, 10.0, 25)["models"], **_res(30.0, 12.0, 50)["models"]}}
+    (res / "seed0_steps2.json").write_text(json.dumps(both))
+    (res / "seed0_steps4_50pct.json").write_text(json.dumps(_res(30.5, 12.5, 50)))
+    args = [sys.executable, str(ROOT / "experiments" / "downstream_evidence.py"), "--config.run=False",
+            "--config.tasks=detection", "--config.seeds=0", "--config.budgets=2,4", f"--config.results={tmp_path / 'results'}",
+            f"--config.scratch={tmp_path / 'scratch'}"]
+    r = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]
+    assert out["chosen_budget"]["pretrained@25%"]["0"] == {"steps": 2, "converged": False}
+    assert out["chosen_budget"]["random_init@50%"]["0"] == {"steps": 2, "converged": True}
+    assert abs(out["cells"]["pretrained"]["mAP @ 50%"]["mean"] - 30.0) < 1e-9
