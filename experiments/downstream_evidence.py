@@ -37,6 +37,7 @@ from largead_jax.ablation import converged_budget, format_table, table_cells
 from largead_jax.common.cli import config_from_file, notebook_config
 from largead_jax.common.machine import machine
 from largead_jax.main import enable_compilation_cache, run
+from largead_jax.viz.curves import plot_ladder
 
 ROOT = Path(__file__).resolve().parents[1] if "__file__" in globals() else Path.cwd().parent
 C = notebook_config(str(ROOT / "configs" / "evidence_run.py"))
@@ -169,8 +170,10 @@ if __name__ == "__main__":
     enable_compilation_cache()
     os.environ.setdefault("LARGEAD_PROGRESS_INTERVAL", "60")
     summary, md = {"setting": C.setting, "budgets": BUDGETS, "within": C.within, "tasks": {}}, []
+    RESULTS.mkdir(parents=True, exist_ok=True)
     for task in TASKS:
         per_seed, chosen = {}, {}   # model -> column -> {seed: value}; "model@frac" -> {seed: (steps, converged)}
+        scores = {}                 # "model@frac" -> {seed: {steps: primary score}}
         cpu = 0.0
         for seed in SEEDS:
             runs = ladder(task, seed)
@@ -178,8 +181,8 @@ if __name__ == "__main__":
             if not runs:
                 continue
             for key in dict.fromkeys(k for r in runs.values() for k in r["models"]):
-                steps, ok = converged_budget({b: primary(r, task)[key] for b, r in runs.items() if key in r["models"]},
-                                             C.within)
+                scores.setdefault(key, {})[seed] = {b: primary(r, task)[key] for b, r in runs.items() if key in r["models"]}
+                steps, ok = converged_budget(scores[key][seed], C.within)
                 chosen.setdefault(key, {})[seed] = (steps, ok)
                 model, _, frac = key.partition("@")
                 for metric in METRICS[task]:
@@ -195,8 +198,11 @@ if __name__ == "__main__":
         md.append(f"### {task}\n\n" + format_table(cells, columns, {"random_init": "random init"},
                                                    "random init" if "random_init" in per_seed else None)
                   + "\n\nChosen fine-tuning budgets:\n\n" + "\n".join(f"- {ln}" for ln in lines) + "\n")
+        if scores:
+            plot_ladder(scores, chosen, RESULTS / f"{task}_ladder.png", f"{task}: {METRICS[task][0]} per fine-tuning budget",
+                        METRICS[task][0])
+            md[-1] += f"\n![{task}: score per fine-tuning budget]({task}_ladder.png)\n"
         print(md[-1])
-    RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "summary.json").write_text(json.dumps(summary, indent=1))
     (RESULTS / "evidence.md").write_text("\n".join(md))
     print(f"tables in {RESULTS / 'evidence.md'}")

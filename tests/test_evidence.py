@@ -36,6 +36,9 @@ def test_evidence_tables_use_each_runs_converged_budget_paired_by_seed(tmp_path)
     assert abs(out["cells"]["random_init"]["NDS @ 25%"]["mean"] - 6.75) < 1e-9  # read at the same budgets
     assert "(not converged)" in (tmp_path / "results" / "evidence.md").read_text()
     assert not (tmp_path / "scratch").exists()  # nothing ran
+    png = (tmp_path / "results" / "detection_ladder.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    assert "(detection_ladder.png)" in (tmp_path / "results" / "evidence.md").read_text()
 
 
 def test_a_rung_that_cannot_finish_before_stop_by_is_not_started(tmp_path):

@@ -164,3 +164,38 @@ def plot_orderings(checks: list[dict], path, title: str, names: dict | None = No
     ax.set_xlabel("higher row - lower row, mIoU (here: dot, 95% interval; x: the paper)")
     ax.set_title(title, fontsize=9)
     return _save(fig, path, 110)
+
+
+def plot_ladder(scores: dict, chosen: dict, path, title: str, metric: str) -> Path:
+    """The downstream evidence's fine-tuning ladders: one panel per label fraction, the score
+    (%) against the fine-tuning budget, a line per model and seed (scores: "model@fraction" ->
+    seed -> {steps: score}); each run's chosen budget (chosen: "model@fraction" -> seed ->
+    (steps, converged)) ringed, filled when the stopping rule says converged."""
+    plt = _pyplot()
+    fracs = sorted({k.partition("@")[2] for k in scores}, key=lambda f: float(f.rstrip("%")))
+    models = list(dict.fromkeys(k.partition("@")[0] for k in scores))
+    if not fracs:
+        raise ValueError("no fine-tuning results to plot")
+    fig, axes = plt.subplots(1, len(fracs), figsize=(4.2 * len(fracs), 3.8), sharey=True, squeeze=False)
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    styles = ("-", "--", ":", "-.")
+    for ax, frac in zip(axes[0], fracs):
+        for mi, model in enumerate(models):
+            for si, (seed, pts) in enumerate(sorted(scores.get(f"{model}@{frac}", {}).items())):
+                steps = sorted(pts)
+                c = colours[mi % len(colours)]
+                ax.plot(steps, [pts[s] for s in steps], styles[si % len(styles)], marker="o", ms=3, color=c,
+                        label=f"{model.replace('_', ' ')} seed {seed}")
+                pick = chosen.get(f"{model}@{frac}", {}).get(seed)
+                if pick and pick[0] in pts:
+                    ax.plot([pick[0]], [pts[pick[0]]], "o", ms=10, mec=c, mfc=c if pick[1] else "none", alpha=0.6)
+        ax.set_xscale("log")
+        ticks = sorted({s for k, v in scores.items() if k.endswith(f"@{frac}") for p in v.values() for s in p})
+        ax.set_xticks(ticks, [str(t) for t in ticks])
+        ax.minorticks_off()
+        ax.set_title(f"{frac} of the labels")
+        ax.set_xlabel("fine-tuning steps")
+    axes[0][0].set_ylabel(f"{metric} (%)")
+    axes[0][-1].legend(fontsize=7)
+    fig.suptitle(title + " (ringed: the budget chosen; filled: converged by the rule)", fontsize=9)
+    return _save(fig, path, 110)
