@@ -13,6 +13,15 @@ def _res(pre, rnd, frac=25):
                        f"random_init@{frac}%": {"mAP": rnd / 100, "NDS": rnd / 200}}}
 
 
+def _notebook(tmp_path, *args) -> str:
+    """Run the notebook on the result files under tmp_path/results (detection); its stdout."""
+    cmd = [sys.executable, str(ROOT / "experiments" / "downstream_evidence.py"), "--config.tasks=detection",
+           f"--config.results={tmp_path / 'results'}", f"--config.scratch={tmp_path / 'scratch'}", *args]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    return r.stdout
+
+
 def test_evidence_tables_use_each_runs_converged_budget_paired_by_seed(tmp_path):
     res = tmp_path / "results" / "detection"
     res.mkdir(parents=True)
@@ -21,11 +30,7 @@ def test_evidence_tables_use_each_runs_converged_budget_paired_by_seed(tmp_path)
         (res / f"seed0_steps{steps}.json").write_text(json.dumps(_res(pre, rnd)))
     # seed 1: only the first rung was run: both reported there, not converged
     (res / "seed1_steps2.json").write_text(json.dumps(_res(30.0, 12.0)))
-    args = [sys.executable, str(ROOT / "experiments" / "downstream_evidence.py"), "--config.run=False",
-            "--config.tasks=detection", "--config.budgets=2,4,8,16", f"--config.results={tmp_path / 'results'}",
-            f"--config.scratch={tmp_path / 'scratch'}"]
-    r = subprocess.run(args, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    _notebook(tmp_path, "--config.run=False", "--config.budgets=2,4,8,16")
     out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]
     assert out["chosen_budget"]["pretrained@25%"] == {"0": {"steps": 2, "converged": True},
                                                        "1": {"steps": 2, "converged": False}}
@@ -48,16 +53,11 @@ def test_a_rung_that_cannot_finish_before_stop_by_is_not_started(tmp_path):
     # (4 steps, one fraction) would take ~2000 s
     both = {**_res(20.0, 10.0, 25)["models"], **_res(20.0, 10.0, 50)["models"]}
     (res / "seed0_steps2.json").write_text(json.dumps({"models": both, "wall_s": 2000.0}))
-    args = [sys.executable, str(ROOT / "experiments" / "downstream_evidence.py"), "--config.tasks=detection",
-            "--config.seeds=0", "--config.budgets=2,4", "--config.stop_by_s=600", f"--config.results={tmp_path / 'results'}",
-            f"--config.scratch={tmp_path / 'scratch'}"]
-    r = subprocess.run(args, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "the 4-step fine-tuning at 25% (estimated 2000 s) does not fit" in r.stdout
+    log = _notebook(tmp_path, "--config.seeds=0", "--config.budgets=2,4", "--config.stop_by_s=600")
+    assert "the 4-step fine-tuning at 25% (estimated 2000 s) does not fit" in log
     assert not (tmp_path / "scratch").exists() and not (res / "seed0_steps4.json").exists()  # nothing ran
     out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]
     assert out["chosen_budget"]["pretrained@25%"] == {"0": {"steps": 2, "converged": False}}
-
 
 
 def test_a_fraction_whose_models_converged_stops_climbing_and_the_others_go_on(tmp_path):
@@ -68,14 +68,10 @@ def test_a_fraction_whose_models_converged_stops_climbing_and_the_others_go_on(t
     for steps, (a, b) in {2: ((20.0, 10.0), (20.0, 10.0)), 4: ((20.5, 10.4), (20.2, 16.0))}.items():
         (res / f"seed0_steps{steps}_25pct.json").write_text(json.dumps({**_res(*a, 25), "wall_s": 10.0}))
         (res / f"seed0_steps{steps}_50pct.json").write_text(json.dumps({**_res(*b, 50), "wall_s": 10.0}))
-    args = [sys.executable, str(ROOT / "experiments" / "downstream_evidence.py"), "--config.tasks=detection",
-            "--config.seeds=0", "--config.budgets=2,4,8", "--config.stop_by_s=1", f"--config.results={tmp_path / 'results'}",
-            f"--config.scratch={tmp_path / 'scratch'}"]
-    r = subprocess.run(args, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    log = _notebook(tmp_path, "--config.seeds=0", "--config.budgets=2,4,8", "--config.stop_by_s=1")
     # only 50% asks for the 8-step unit (estimated 10 s * 8 / 4), and stop_by_s keeps it from running
-    assert "the 8-step fine-tuning at 50% (estimated 20 s) does not fit" in r.stdout
-    assert "at 25%" not in r.stdout and not (tmp_path / "scratch").exists()
+    assert "the 8-step fine-tuning at 50% (estimated 20 s) does not fit" in log
+    assert "at 25%" not in log and not (tmp_path / "scratch").exists()
     out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]["chosen_budget"]
     assert out["pretrained@25%"]["0"] == out["random_init@25%"]["0"] == {"steps": 2, "converged": True}
     assert out["pretrained@50%"]["0"] == {"steps": 2, "converged": True}
@@ -88,11 +84,7 @@ def test_a_first_sitting_rung_file_is_read_as_each_fractions_unit(tmp_path):
     both = {"models": {**_res(20.0, 10.0, 25)["models"], **_res(30.0, 12.0, 50)["models"]}}
     (res / "seed0_steps2.json").write_text(json.dumps(both))
     (res / "seed0_steps4_50pct.json").write_text(json.dumps(_res(30.5, 12.5, 50)))
-    args = [sys.executable, str(ROOT / "experiments" / "downstream_evidence.py"), "--config.run=False",
-            "--config.tasks=detection", "--config.seeds=0", "--config.budgets=2,4", f"--config.results={tmp_path / 'results'}",
-            f"--config.scratch={tmp_path / 'scratch'}"]
-    r = subprocess.run(args, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    _notebook(tmp_path, "--config.run=False", "--config.seeds=0", "--config.budgets=2,4")
     out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]
     assert out["chosen_budget"]["pretrained@25%"]["0"] == {"steps": 2, "converged": False}
     assert out["chosen_budget"]["random_init@50%"]["0"] == {"steps": 2, "converged": True}
