@@ -188,6 +188,11 @@ if __name__ == "__main__":
                 for metric in METRICS[task]:
                     per_seed.setdefault(model, {}).setdefault(f"{metric} @ {frac}", {})[seed] = \
                         100 * float(runs[steps]["models"][key][metric])
+        if not per_seed:
+            summary["tasks"][task] = {"cells": {}, "chosen_budget": {}, "cpu_s_fine_tuning": 0.0}
+            md.append(f"### {task}\n\nNo fine-tuning of this task has finished yet.\n")
+            print(md[-1])
+            continue
         cells = table_cells(per_seed, "random_init" if "random_init" in per_seed else None)
         columns = sorted({c for cols in per_seed.values() for c in cols},
                          key=lambda c: (float(c.split("@ ")[1].rstrip("%")), c))

@@ -84,8 +84,12 @@ def test_a_first_sitting_rung_file_is_read_as_each_fractions_unit(tmp_path):
     both = {"models": {**_res(20.0, 10.0, 25)["models"], **_res(30.0, 12.0, 50)["models"]}}
     (res / "seed0_steps2.json").write_text(json.dumps(both))
     (res / "seed0_steps4_50pct.json").write_text(json.dumps(_res(30.5, 12.5, 50)))
-    _notebook(tmp_path, "--config.run=False", "--config.seeds=0", "--config.budgets=2,4")
+    _notebook(tmp_path, "--config.run=False", "--config.seeds=0", "--config.budgets=2,4",
+              "--config.tasks=detection,panoptic")
     out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]
     assert out["chosen_budget"]["pretrained@25%"]["0"] == {"steps": 2, "converged": False}
     assert out["chosen_budget"]["random_init@50%"]["0"] == {"steps": 2, "converged": True}
     assert abs(out["cells"]["pretrained"]["mAP @ 50%"]["mean"] - 30.0) < 1e-9
+    # a task with no result file yet gets a sentence, not an empty table
+    assert "### panoptic\n\nNo fine-tuning of this task has finished yet." in \
+        (tmp_path / "results" / "evidence.md").read_text()
