@@ -23,7 +23,8 @@
 # (both models of the fraction: the pair stays on one machine, which the file records), which a
 # later sitting reads back instead of rerunning; the pretraining and fine-tuning checkpoints under
 # the scratch folder resume a run killed midway. A fraction stops climbing once both its models
-# have converged.
+# have converged. Each pretraining a sitting runs is recorded in RESULTS/<task>/pretraining.json
+# (seed, final loss, time, machine), which also feeds the next sitting's time estimates.
 
 # %%
 import functools
@@ -35,7 +36,7 @@ from pathlib import Path
 
 from largead_jax.ablation import converged_budget, format_table, table_cells
 from largead_jax.common.cli import config_from_file, notebook_config
-from largead_jax.common.machine import machine
+from largead_jax.common.machine import describe, machine
 from largead_jax.main import enable_compilation_cache, run
 from largead_jax.viz.curves import plot_ladder
 
@@ -57,13 +58,32 @@ def job_config(task: str, seed: int):
     return c
 
 
+def pretrain_record(task: str) -> Path:
+    """Every pretraining a sitting ran for the task (seed, wall and CPU time, final loss, machine):
+    what the tables' seeds are, and what the next sitting's stop_by_s estimate reads."""
+    return RESULTS / task / "pretraining.json"
+
+
+def pretrain_dir(task: str, seed: int) -> Path:
+    return SCRATCH / task / f"pretrain_seed{seed}"
+
+
 @functools.cache  # once per sitting: a finished pretraining re-run would still load, compile and draw
 def pretrained(task: str, seed: int) -> Path:
     """The checkpoints of the task's pretraining with `seed` (pretrained here, or resumed)."""
-    work = SCRATCH / task / f"pretrain_seed{seed}"
+    work = pretrain_dir(task, seed)
+    resumed = work.exists()
     c = job_config(task, seed)
     c.job = "pretrain"
-    run(c, work)
+    t0, c0 = time.perf_counter(), time.process_time()
+    last = run(c, work)["pretrain"]
+    rec = {"seed": seed, "steps": last.get("step"), "loss": last.get("loss"), "resumed": resumed,
+           "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "machine": machine()}
+    path = pretrain_record(task)
+    runs = json.loads(path.read_text())["runs"] if path.exists() else []
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps({"runs": runs + [rec]}, indent=1, default=str))
+    (work / "finished").write_text("")  # this scratch holds the whole pretraining: no estimate for it
     return work / "checkpoints"
 
 
@@ -96,19 +116,38 @@ def on_disk(task: str, seed: int, steps: int, frac: float) -> tuple[dict, int]:
     return {}, 0
 
 
-def fits(task: str, seed: int, steps: int, frac: float) -> bool:
-    """Whether a unit may start under C.stop_by_s: its estimate is the wall time of the same
-    fraction's largest smaller budget on disk, scaled by the steps (per fraction where that file
-    held several); none on disk: only the limit itself."""
-    if not C.stop_by_s:
-        return True
+def estimate_s(task: str, seed: int, steps: int, frac: float) -> float:
+    """A unit's expected wall time: the same fraction's largest smaller budget of this seed on disk,
+    scaled by the steps (per fraction where that file held several); else the same unit of another
+    seed; 0 if neither. Plus the seed's pretraining where this scratch lacks it: the longest
+    pretraining on record that started from nothing."""
     est = 0.0
     for b in [b for b in BUDGETS if b < steps][::-1]:
         prev, n = on_disk(task, seed, b, frac)
         if prev:
             est = float(prev.get("wall_s", 0.0)) / n * steps / b
             break
-    left = C.stop_by_s - (time.perf_counter() - T0)
+    else:
+        others = [on_disk(task, s, steps, frac) for s in seeds_on_disk(task) if s != seed]
+        est = max([float(r.get("wall_s", 0.0)) / n for r, n in others if r], default=0.0)
+    if not (pretrain_dir(task, seed) / "finished").exists():
+        path = pretrain_record(task)
+        runs = json.loads(path.read_text())["runs"] if path.exists() else []
+        est += max([float(r["wall_s"]) for r in runs if not r.get("resumed")], default=0.0)
+    return est
+
+
+def seeds_on_disk(task: str) -> list:
+    """The seeds with any result file of the task (for another seed's estimate)."""
+    names = [p.name for p in (RESULTS / task).glob("seed*_steps*.json")]
+    return sorted({int(n[4:n.index("_")]) for n in names})
+
+
+def fits(task: str, seed: int, steps: int, frac: float) -> bool:
+    """Whether a unit (with the seed's pretraining, where not yet here) may start under C.stop_by_s."""
+    if not C.stop_by_s:
+        return True
+    est, left = estimate_s(task, seed, steps, frac), C.stop_by_s - (time.perf_counter() - T0)
     if est < left:
         return True
     print(f"{task} seed {seed}: the {steps}-step fine-tuning at {frac:g}% (estimated {est:.0f} s) does not fit in "
@@ -116,12 +155,13 @@ def fits(task: str, seed: int, steps: int, frac: float) -> bool:
     return False
 
 
-def finetuned(task: str, seed: int, steps: int, frac: float) -> dict:
+def finetuned(task: str, seed: int, steps: int, frac: float) -> tuple[dict, int]:
     """The job's eval.json of both models at one label fraction and budget (one unit: the pair
-    of pretrained and random init stays on one machine), read back when an earlier sitting left it."""
-    res, _ = on_disk(task, seed, steps, frac)
+    of pretrained and random init stays on one machine), read back when an earlier sitting left it;
+    with how many fractions its file holds."""
+    res, n = on_disk(task, seed, steps, frac)
     if res or not C.run or not fits(task, seed, steps, frac):
-        return res
+        return res, n
     ckpt = pretrained(task, seed)
     c = job_config(task, seed)
     getattr(c, task).fractions = (frac,)
@@ -134,7 +174,7 @@ def finetuned(task: str, seed: int, steps: int, frac: float) -> dict:
     out = result_file(task, seed, steps, frac)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1, default=str))
-    return res
+    return res, 1
 
 
 def primary(res: dict, task: str) -> dict:
@@ -149,13 +189,13 @@ def ladder(task: str, seed: int) -> dict:
     done, climbing = {}, fractions(task)
     for steps in BUDGETS:
         for frac in list(climbing):
-            res = finetuned(task, seed, steps, frac)
+            res, n = finetuned(task, seed, steps, frac)
             if not res:
                 climbing.remove(frac)   # not run (stop_by_s, or run=False): no higher budget either
                 continue
             rung = done.setdefault(steps, {"models": {}, "cpu_s": 0.0})
             rung["models"].update(res["models"])
-            rung["cpu_s"] += float(res.get("cpu_s", 0.0)) / max(1, on_disk(task, seed, steps, frac)[1])
+            rung["cpu_s"] += float(res.get("cpu_s", 0.0)) / n
             keys = list(res["models"])
             if all(converged_budget({b: primary(r, task)[k] for b, r in done.items() if k in r["models"]},
                                     C.within)[1] for k in keys):
@@ -200,13 +240,18 @@ if __name__ == "__main__":
         summary["tasks"][task] = {"cells": cells, "chosen_budget": budgets, "cpu_s_fine_tuning": cpu}
         lines = [f"{k}: " + ", ".join(f"seed {s} {b} steps{'' if ok else ' (not converged)'}"
                                       for s, (b, ok) in sorted(v.items())) for k, v in sorted(chosen.items())]
+        pre = json.loads(pretrain_record(task).read_text())["runs"] if pretrain_record(task).exists() else []
+        pre_lines = [f"seed {r['seed']}: {r['steps']} steps, final loss {float(r['loss']):.4f}, "
+                     f"{r['wall_s'] / 60:.1f} min{' (resumed)' if r.get('resumed') else ''} on {describe(r['machine'])}"
+                     for r in pre]
         md.append(f"### {task}\n\n" + format_table(cells, columns, {"random_init": "random init"},
                                                    "random init" if "random_init" in per_seed else None)
-                  + "\n\nChosen fine-tuning budgets:\n\n" + "\n".join(f"- {ln}" for ln in lines) + "\n")
-        if scores:
-            plot_ladder(scores, chosen, RESULTS / f"{task}_ladder.png", f"{task}: {METRICS[task][0]} per fine-tuning budget",
-                        METRICS[task][0])
-            md[-1] += f"\n![{task}: score per fine-tuning budget]({task}_ladder.png)\n"
+                  + "\n\nChosen fine-tuning budgets:\n\n" + "\n".join(f"- {ln}" for ln in lines) + "\n"
+                  + ("\nPretrainings run by the sittings (`pretraining.json`):\n\n" + "\n".join(f"- {ln}" for ln in pre_lines) + "\n"
+                     if pre_lines else ""))
+        plot_ladder(scores, chosen, RESULTS / f"{task}_ladder.png", f"{task}: {METRICS[task][0]} per fine-tuning budget",
+                    METRICS[task][0])
+        md[-1] += f"\n![{task}: score per fine-tuning budget]({task}_ladder.png)\n"
         print(md[-1])
     (RESULTS / "summary.json").write_text(json.dumps(summary, indent=1))
     (RESULTS / "evidence.md").write_text("\n".join(md))

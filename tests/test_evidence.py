@@ -93,3 +93,23 @@ def test_a_first_sitting_rung_file_is_read_as_each_fractions_unit(tmp_path):
     # a task with no result file yet gets a sentence, not an empty table
     assert "### panoptic\n\nNo fine-tuning of this task has finished yet." in \
         (tmp_path / "results" / "evidence.md").read_text()
+
+
+def test_a_seeds_first_unit_is_estimated_from_another_seed_and_the_recorded_pretraining(tmp_path):
+    # seed 0 ran the 2-step units (300 s each) after a 500 s pretraining from nothing; this
+    # scratch holds no pretraining, so seed 1's first unit needs one: 300 + 500 s
+    res = tmp_path / "results" / "detection"
+    res.mkdir(parents=True)
+    for frac in (25, 50):
+        (res / f"seed0_steps2_{frac}pct.json").write_text(json.dumps({**_res(20.0, 10.0, frac), "wall_s": 300.0}))
+    machine = {"cpu": "Test CPU", "isa": "AVX2", "isa_cap": "", "backend": "cpu", "jax": "0", "jaxlib": "0"}
+    runs = [{"seed": 0, "steps": 200, "loss": 8.5, "resumed": False, "wall_s": 500.0, "cpu_s": 900.0, "machine": machine},
+            {"seed": 0, "steps": 200, "loss": 8.5, "resumed": True, "wall_s": 5000.0, "cpu_s": 9.0, "machine": machine}]
+    (res / "pretraining.json").write_text(json.dumps({"runs": runs}))
+    log = _notebook(tmp_path, "--config.seeds=0,1", "--config.budgets=2,4", "--config.stop_by_s=700")
+    # a resumed record is not a pretraining's length; seed 0's next unit: 300 * 4 / 2 + 500
+    assert "detection seed 0: the 4-step fine-tuning at 25% (estimated 1100 s) does not fit" in log
+    assert "detection seed 1: the 2-step fine-tuning at 25% (estimated 800 s) does not fit" in log
+    assert not (tmp_path / "scratch").exists()  # neither seed pretrained
+    md = (tmp_path / "results" / "evidence.md").read_text()
+    assert "- seed 0: 200 steps, final loss 8.5000, 8.3 min on Test CPU (AVX2;" in md
