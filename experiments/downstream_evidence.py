@@ -64,6 +64,10 @@ def pretrain_record(task: str) -> Path:
     return RESULTS / task / "pretraining.json"
 
 
+def pretrainings(task: str) -> list:
+    return json.loads(pretrain_record(task).read_text())["runs"] if pretrain_record(task).exists() else []
+
+
 def pretrain_dir(task: str, seed: int) -> Path:
     return SCRATCH / task / f"pretrain_seed{seed}"
 
@@ -79,10 +83,9 @@ def pretrained(task: str, seed: int) -> Path:
     last = run(c, work)["pretrain"]
     rec = {"seed": seed, "steps": last.get("step"), "loss": last.get("loss"), "resumed": resumed,
            "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "machine": machine()}
-    path = pretrain_record(task)
-    runs = json.loads(path.read_text())["runs"] if path.exists() else []
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps({"runs": runs + [rec]}, indent=1, default=str))
+    runs = pretrainings(task)
+    pretrain_record(task).parent.mkdir(parents=True, exist_ok=True)
+    pretrain_record(task).write_text(json.dumps({"runs": runs + [rec]}, indent=1, default=str))
     (work / "finished").write_text("")  # this scratch holds the whole pretraining: no estimate for it
     return work / "checkpoints"
 
@@ -131,9 +134,7 @@ def estimate_s(task: str, seed: int, steps: int, frac: float) -> float:
         others = [on_disk(task, s, steps, frac) for s in seeds_on_disk(task) if s != seed]
         est = max([float(r.get("wall_s", 0.0)) / n for r, n in others if r], default=0.0)
     if not (pretrain_dir(task, seed) / "finished").exists():
-        path = pretrain_record(task)
-        runs = json.loads(path.read_text())["runs"] if path.exists() else []
-        est += max([float(r["wall_s"]) for r in runs if not r.get("resumed")], default=0.0)
+        est += max([float(r["wall_s"]) for r in pretrainings(task) if not r.get("resumed")], default=0.0)
     return est
 
 
@@ -240,10 +241,9 @@ if __name__ == "__main__":
         summary["tasks"][task] = {"cells": cells, "chosen_budget": budgets, "cpu_s_fine_tuning": cpu}
         lines = [f"{k}: " + ", ".join(f"seed {s} {b} steps{'' if ok else ' (not converged)'}"
                                       for s, (b, ok) in sorted(v.items())) for k, v in sorted(chosen.items())]
-        pre = json.loads(pretrain_record(task).read_text())["runs"] if pretrain_record(task).exists() else []
         pre_lines = [f"seed {r['seed']}: {r['steps']} steps, final loss {float(r['loss']):.4f}, "
                      f"{r['wall_s'] / 60:.1f} min{' (resumed)' if r.get('resumed') else ''} on {describe(r['machine'])}"
-                     for r in pre]
+                     for r in pretrainings(task)]
         md.append(f"### {task}\n\n" + format_table(cells, columns, {"random_init": "random init"},
                                                    "random init" if "random_init" in per_seed else None)
                   + "\n\nChosen fine-tuning budgets:\n\n" + "\n".join(f"- {ln}" for ln in lines) + "\n"
