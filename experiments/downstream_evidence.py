@@ -15,7 +15,9 @@
 # model (seed s too) at each label fraction with a ladder of step budgets, until the stopping rule
 # of configs/evidence_run.py says each has converged. The tables give each model at its chosen
 # budget, and the pretrained model's difference to random init paired by seed (so the spread is
-# the pretraining's and the fine-tuning's together, not one checkpoint's).
+# the pretraining's and the fine-tuning's together, not one checkpoint's). A seed whose ladder
+# still climbs (neither converged nor at the last budget) stays out of that table: its top rung so
+# far is no end point; a second table compares every seed at each budget it has run.
 #
 #     python experiments/downstream_evidence.py --config configs/evidence_run.py:full
 #
@@ -215,38 +217,56 @@ if __name__ == "__main__":
     for task in TASKS:
         per_seed, chosen = {}, {}   # model -> column -> {seed: value}; "model@frac" -> {seed: (steps, converged)}
         scores = {}                 # "model@frac" -> {seed: {steps: primary score}}
+        by_budget = {}              # steps -> model -> column -> {seed: value}: every rung run
         cpu = 0.0
         for seed in SEEDS:
             runs = ladder(task, seed)
             cpu += sum(r.get("cpu_s", 0.0) for r in runs.values())
-            if not runs:
-                continue
+            for b, r in runs.items():
+                for key, res in r["models"].items():
+                    model, _, frac = key.partition("@")
+                    for metric in METRICS[task]:
+                        by_budget.setdefault(b, {}).setdefault(model, {}).setdefault(f"{metric} @ {frac}", {})[seed] = \
+                            100 * float(res[metric])
             for key in dict.fromkeys(k for r in runs.values() for k in r["models"]):
                 scores.setdefault(key, {})[seed] = {b: primary(r, task)[key] for b, r in runs.items() if key in r["models"]}
                 steps, ok = converged_budget(scores[key][seed], C.within)
                 chosen.setdefault(key, {})[seed] = (steps, ok)
+                if not (ok or steps == BUDGETS[-1]):
+                    continue  # its ladder still climbs: its top rung so far is no end point to pool with finished seeds
                 model, _, frac = key.partition("@")
                 for metric in METRICS[task]:
-                    per_seed.setdefault(model, {}).setdefault(f"{metric} @ {frac}", {})[seed] = \
-                        100 * float(runs[steps]["models"][key][metric])
-        if not per_seed:
+                    col = f"{metric} @ {frac}"
+                    per_seed.setdefault(model, {}).setdefault(col, {})[seed] = by_budget[steps][model][col][seed]
+        if not scores:
             summary["tasks"][task] = {"cells": {}, "chosen_budget": {}, "cpu_s_fine_tuning": 0.0}
             md.append(f"### {task}\n\nNo fine-tuning of this task has finished yet.\n")
             print(md[-1])
             continue
+        names = {"random_init": "random init"}
         cells = table_cells(per_seed, "random_init" if "random_init" in per_seed else None)
-        columns = sorted({c for cols in per_seed.values() for c in cols},
+        per_budget = {str(b): table_cells(m, "random_init" if "random_init" in m else None)
+                      for b, m in sorted(by_budget.items())}
+        columns = sorted({c for m in by_budget.values() for cols in m.values() for c in cols},
                          key=lambda c: (float(c.split("@ ")[1].rstrip("%")), c))
         budgets = {k: {str(s): {"steps": b, "converged": ok} for s, (b, ok) in v.items()} for k, v in chosen.items()}
-        summary["tasks"][task] = {"cells": cells, "chosen_budget": budgets, "cpu_s_fine_tuning": cpu}
-        lines = [f"{k}: " + ", ".join(f"seed {s} {b} steps{'' if ok else ' (not converged)'}"
+        summary["tasks"][task] = {"cells": cells, "cells_per_budget": per_budget, "chosen_budget": budgets,
+                                  "cpu_s_fine_tuning": cpu}
+        state = {True: "", False: " (not converged)", None: " so far (still climbing: not in the table above)"}
+        lines = [f"{k}: " + ", ".join(f"seed {s} {b} steps{state[ok or (False if b == BUDGETS[-1] else None)]}"
                                       for s, (b, ok) in sorted(v.items())) for k, v in sorted(chosen.items())]
+        rows = {f"{names.get(m, m)}, {b} steps": cols for b, cb in per_budget.items() for m, cols in cb.items()}
+        table = (format_table(cells, columns, names, "random init" if "random_init" in per_seed else None)
+                 if per_seed else "No seed's ladder has finished yet (every fraction converged, or at the last "
+                                  "budget): the table per budget is below.")
         pre_lines = [f"seed {r['seed']}: {r['steps']} steps, final loss {float(r['loss']):.4f}, "
                      f"{r['wall_s'] / 60:.1f} min{' (resumed)' if r.get('resumed') else ''} on {describe(r['machine'])}"
                      for r in pretrainings(task)]
-        md.append(f"### {task}\n\n" + format_table(cells, columns, {"random_init": "random init"},
-                                                   "random init" if "random_init" in per_seed else None)
+        md.append(f"### {task}\n\nEach model at its chosen budget, over the seeds whose ladder has finished:\n\n" + table
                   + "\n\nChosen fine-tuning budgets:\n\n" + "\n".join(f"- {ln}" for ln in lines) + "\n"
+                  + "\nPer budget, over every seed that has run it (like for like while ladders climb):\n\n"
+                  + format_table(rows, columns, {}, "random init at the same budget"
+                                 if any("random_init" in m for m in by_budget.values()) else None) + "\n"
                   + ("\nPretrainings run by the sittings (`pretraining.json`):\n\n" + "\n".join(f"- {ln}" for ln in pre_lines) + "\n"
                      if pre_lines else ""))
         plot_ladder(scores, chosen, RESULTS / f"{task}_ladder.png", f"{task}: {METRICS[task][0]} per fine-tuning budget",

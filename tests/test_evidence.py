@@ -28,18 +28,30 @@ def test_evidence_tables_use_each_runs_converged_budget_paired_by_seed(tmp_path)
     # seed 0: pretrained converges at 2 steps (+0.5 at 4); random init gains 5 to 4 steps, then 0.2: 4
     for steps, (pre, rnd) in {2: (20.0, 10.0), 4: (20.5, 15.0), 8: (21.0, 15.2)}.items():
         (res / f"seed0_steps{steps}.json").write_text(json.dumps(_res(pre, rnd)))
-    # seed 1: only the first rung was run: both reported there, not converged
+    # seed 1: only the first rung was run, and its ladder still climbs; seed 2: all four rungs,
+    # none converged: reported at the last
     (res / "seed1_steps2.json").write_text(json.dumps(_res(30.0, 12.0)))
-    _notebook(tmp_path, "--config.run=False", "--config.budgets=2,4,8,16")
+    for steps, (pre, rnd) in {2: (10.0, 5.0), 4: (14.0, 9.0), 8: (18.0, 13.0), 16: (22.0, 17.0)}.items():
+        (res / f"seed2_steps{steps}.json").write_text(json.dumps(_res(pre, rnd)))
+    _notebook(tmp_path, "--config.run=False", "--config.budgets=2,4,8,16", "--config.seeds=0,1,2")
     out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]
     assert out["chosen_budget"]["pretrained@25%"] == {"0": {"steps": 2, "converged": True},
-                                                       "1": {"steps": 2, "converged": False}}
+                                                       "1": {"steps": 2, "converged": False},
+                                                       "2": {"steps": 16, "converged": False}}
     assert out["chosen_budget"]["random_init@25%"]["0"] == {"steps": 4, "converged": True}
+    # the table pools the finished ladders only (seeds 0 and 2), each at its own budget
     pre, rnd = out["cells"]["pretrained"]["mAP @ 25%"], out["cells"]["random_init"]["mAP @ 25%"]
-    assert abs(pre["mean"] - 25.0) < 1e-9 and abs(rnd["mean"] - 13.5) < 1e-9
-    assert abs(pre["diff"]["mean"] - 11.5) < 1e-9 and pre["diff"]["n"] == 2  # (20 - 15 + 30 - 12) / 2
-    assert abs(out["cells"]["random_init"]["NDS @ 25%"]["mean"] - 6.75) < 1e-9  # read at the same budgets
-    assert "(not converged)" in (tmp_path / "results" / "evidence.md").read_text()
+    assert abs(pre["mean"] - 21.0) < 1e-9 and abs(rnd["mean"] - 16.0) < 1e-9  # (20 + 22) / 2, (15 + 17) / 2
+    assert abs(pre["diff"]["mean"] - 5.0) < 1e-9 and pre["diff"]["n"] == 2   # (20 - 15 + 22 - 17) / 2
+    assert abs(out["cells"]["random_init"]["NDS @ 25%"]["mean"] - 8.0) < 1e-9  # read at the same budgets
+    # per budget, like for like, every seed that ran it: at 2 steps seeds 0, 1 and 2
+    at2 = out["cells_per_budget"]["2"]["pretrained"]["mAP @ 25%"]
+    assert abs(at2["mean"] - 20.0) < 1e-9 and at2["n"] == 3
+    assert abs(at2["diff"]["mean"] - 11.0) < 1e-9  # (10 + 18 + 5) / 3
+    assert out["cells_per_budget"]["16"]["pretrained"]["mAP @ 25%"]["n"] == 1
+    md = (tmp_path / "results" / "evidence.md").read_text()
+    assert "seed 1 2 steps so far (still climbing: not in the table above)" in md
+    assert "seed 2 16 steps (not converged)\n" in md and "| random init, 2 steps |" in md  # pooled, no "climbing"
     assert not (tmp_path / "scratch").exists()  # nothing ran
     png = (tmp_path / "results" / "detection_ladder.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
