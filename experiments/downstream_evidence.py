@@ -185,6 +185,11 @@ def primary(res: dict, task: str) -> dict:
     return {k: 100 * float(r[METRICS[task][0]]) for k, r in res.get("models", {}).items()}
 
 
+def finished(steps: int, converged: bool) -> bool:
+    """Whether a model's ladder at one fraction and seed has ended: converged by the rule, or at the last budget."""
+    return converged or steps == BUDGETS[-1]
+
+
 def ladder(task: str, seed: int) -> dict:
     """steps -> {"models": model@fraction -> scores, "cpu_s"}: up the budgets, breadth first
     (every fraction at one budget before the next budget), each fraction until both its models
@@ -232,7 +237,7 @@ if __name__ == "__main__":
                 scores.setdefault(key, {})[seed] = {b: primary(r, task)[key] for b, r in runs.items() if key in r["models"]}
                 steps, ok = converged_budget(scores[key][seed], C.within)
                 chosen.setdefault(key, {})[seed] = (steps, ok)
-                if not (ok or steps == BUDGETS[-1]):
+                if not finished(steps, ok):
                     continue  # its ladder still climbs: its top rung so far is no end point to pool with finished seeds
                 model, _, frac = key.partition("@")
                 for metric in METRICS[task]:
@@ -252,8 +257,9 @@ if __name__ == "__main__":
         budgets = {k: {str(s): {"steps": b, "converged": ok} for s, (b, ok) in v.items()} for k, v in chosen.items()}
         summary["tasks"][task] = {"cells": cells, "cells_per_budget": per_budget, "chosen_budget": budgets,
                                   "cpu_s_fine_tuning": cpu}
-        state = {True: "", False: " (not converged)", None: " so far (still climbing: not in the table above)"}
-        lines = [f"{k}: " + ", ".join(f"seed {s} {b} steps{state[ok or (False if b == BUDGETS[-1] else None)]}"
+        state = {(True, True): "", (False, True): " (not converged)",
+                 (False, False): " so far (still climbing: not in the table above)"}
+        lines = [f"{k}: " + ", ".join(f"seed {s} {b} steps{state[ok, finished(b, ok)]}"
                                       for s, (b, ok) in sorted(v.items())) for k, v in sorted(chosen.items())]
         rows = {f"{names.get(m, m)}, {b} steps": cols for b, cb in per_budget.items() for m, cols in cb.items()}
         table = (format_table(cells, columns, names, "random init" if "random_init" in per_seed else None)
