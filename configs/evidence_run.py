@@ -35,4 +35,9 @@ def get_config(arg: str = "smoke") -> ConfigDict:
     # scaled by the steps) would end after it; what is left waits for the next sitting (result
     # files are per unit). 0: no limit
     c.stop_by_s = 0.0
+    # True (with stop_by_s): a unit that does not fit starts anyway while split_min_s are left,
+    # and every unit still running at stop_by_s stops after its current step with a checkpoint
+    # there; the next sitting resumes it (the 800- and 1600-step units outlast a sitting)
+    c.split_units = False
+    c.split_min_s = 900.0
     return c

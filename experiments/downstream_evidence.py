@@ -24,8 +24,10 @@
 # Resumable: each (task, seed, budget, label fraction) leaves RESULTS/<task>/seed<s>_steps<B>_<f>pct.json
 # (both models of the fraction: the pair stays on one machine, which the file records), which a
 # later sitting reads back instead of rerunning; the pretraining and fine-tuning checkpoints under
-# the scratch folder resume a run killed midway. A fraction stops climbing once both its models
-# have converged. Each pretraining a sitting runs is recorded in RESULTS/<task>/pretraining.json
+# the scratch folder resume a run killed midway. With `split_units`, a unit longer than the time
+# left starts anyway and is stopped at `stop_by_s` with a checkpoint of the step it is at; the next
+# sitting resumes it there (its result file sums the sittings' times). A fraction stops climbing
+# once both its models have converged. Each pretraining a sitting runs is recorded in RESULTS/<task>/pretraining.json
 # (seed, final loss, time, machine), which also feeds the next sitting's time estimates.
 
 # %%
@@ -33,6 +35,7 @@ import functools
 import json
 import os
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -40,6 +43,7 @@ from largead_jax.ablation import converged_budget, format_table, table_cells
 from largead_jax.common.cli import config_from_file, notebook_config
 from largead_jax.common.machine import describe, machine
 from largead_jax.main import enable_compilation_cache, run
+from largead_jax.train.stop_request import StopRequested, request_stop
 from largead_jax.viz.curves import plot_ladder
 
 ROOT = Path(__file__).resolve().parents[1] if "__file__" in globals() else Path.cwd().parent
@@ -82,14 +86,24 @@ def pretrained(task: str, seed: int) -> Path:
     c = job_config(task, seed)
     c.job = "pretrain"
     t0, c0 = time.perf_counter(), time.process_time()
-    last = run(c, work)["pretrain"]
-    rec = {"seed": seed, "steps": last.get("step"), "loss": last.get("loss"), "resumed": resumed,
-           "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "machine": machine()}
+    try:
+        last = run(c, work)["pretrain"]
+    except StopRequested as e:  # the sitting's deadline: kept as such, resumed by the next sitting
+        record_pretraining(task, {"seed": seed, "steps": e.step, "stopped": True, "resumed": resumed,
+                                  "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                                  "machine": machine()})
+        raise
+    record_pretraining(task, {"seed": seed, "steps": last.get("step"), "loss": last.get("loss"), "resumed": resumed,
+                              "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
+                              "machine": machine()})
+    (work / "finished").write_text("")  # this scratch holds the whole pretraining: no estimate for it
+    return work / "checkpoints"
+
+
+def record_pretraining(task: str, rec: dict) -> None:
     runs = pretrainings(task)
     pretrain_record(task).parent.mkdir(parents=True, exist_ok=True)
     pretrain_record(task).write_text(json.dumps({"runs": runs + [rec]}, indent=1, default=str))
-    (work / "finished").write_text("")  # this scratch holds the whole pretraining: no estimate for it
-    return work / "checkpoints"
 
 
 T0 = time.perf_counter()
@@ -136,7 +150,8 @@ def estimate_s(task: str, seed: int, steps: int, frac: float) -> float:
         others = [on_disk(task, s, steps, frac) for s in seeds_on_disk(task) if s != seed]
         est = max([float(r.get("wall_s", 0.0)) / n for r, n in others if r], default=0.0)
     if not (pretrain_dir(task, seed) / "finished").exists():
-        est += max([float(r["wall_s"]) for r in pretrainings(task) if not r.get("resumed")], default=0.0)
+        est += max([float(r["wall_s"]) for r in pretrainings(task) if not r.get("resumed") and not r.get("stopped")],
+                   default=0.0)
     return est
 
 
@@ -153,9 +168,22 @@ def fits(task: str, seed: int, steps: int, frac: float) -> bool:
     est, left = estimate_s(task, seed, steps, frac), C.stop_by_s - (time.perf_counter() - T0)
     if est < left:
         return True
+    if C.split_units and left >= C.split_min_s:
+        print(f"{task} seed {seed}: the {steps}-step fine-tuning at {frac:g}% (estimated {est:.0f} s) starts with "
+              f"{left:.0f} s left before stop_by_s, where it stops with a checkpoint for the next sitting", flush=True)
+        return True
     print(f"{task} seed {seed}: the {steps}-step fine-tuning at {frac:g}% (estimated {est:.0f} s) does not fit in "
           f"the {max(left, 0):.0f} s left before stop_by_s; left for the next sitting", flush=True)
     return False
+
+
+def sittings_file(unit: Path) -> Path:
+    """The times of a unit's earlier sittings that stop_by_s stopped: its result file sums them."""
+    return unit / "stopped_sittings.json"
+
+
+def earlier_sittings(unit: Path) -> list:
+    return json.loads(sittings_file(unit).read_text()) if sittings_file(unit).exists() else []
 
 
 def finetuned(task: str, seed: int, steps: int, frac: float) -> tuple[dict, int]:
@@ -165,15 +193,28 @@ def finetuned(task: str, seed: int, steps: int, frac: float) -> tuple[dict, int]
     res, n = on_disk(task, seed, steps, frac)
     if res or not C.run or not fits(task, seed, steps, frac):
         return res, n
-    ckpt = pretrained(task, seed)
+    try:
+        ckpt = pretrained(task, seed)
+    except StopRequested:
+        return {}, 0
     c = job_config(task, seed)
     getattr(c, task).fractions = (frac,)
     c.downstream.update(checkpoint=str(ckpt), compare_random=True)
     c.finetune.update(steps=steps, checkpoint_every=steps, log_every=max(1, steps // 10))
+    unit = SCRATCH / task / f"seed{seed}_steps{steps}_{frac:g}pct"
+    before = earlier_sittings(unit)
     t0, c0 = time.perf_counter(), time.process_time()
-    res = run(c, SCRATCH / task / f"seed{seed}_steps{steps}_{frac:g}pct")["eval"]
-    res = {**res, "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "steps": steps,
-           "machine": machine()}
+    try:
+        res = run(c, unit)["eval"]
+    except StopRequested as e:
+        now = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "machine": machine()}
+        unit.mkdir(parents=True, exist_ok=True)
+        sittings_file(unit).write_text(json.dumps(before + [now], indent=1, default=str))
+        print(f"{task} seed {seed}, {steps} steps at {frac:g}%: {e}", flush=True)
+        return {}, 0
+    sit = before + [{"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "machine": machine()}]
+    res = {**res, "wall_s": sum(x["wall_s"] for x in sit), "cpu_s": sum(x["cpu_s"] for x in sit), "steps": steps,
+           "machine": machine(), **({"sittings": sit} if len(sit) > 1 else {})}
     out = result_file(task, seed, steps, frac)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps(res, indent=1, default=str))
@@ -217,6 +258,10 @@ def ladder(task: str, seed: int) -> dict:
 if __name__ == "__main__":
     enable_compilation_cache()
     os.environ.setdefault("LARGEAD_PROGRESS_INTERVAL", "60")
+    if C.split_units and C.stop_by_s:  # the deadline: every training loop stops at its next step, checkpointed
+        timer = threading.Timer(max(0.0, C.stop_by_s - (time.perf_counter() - T0)), request_stop)
+        timer.daemon = True   # a sitting that ends first does not wait for it
+        timer.start()
     summary, md = {"setting": C.setting, "budgets": BUDGETS, "within": C.within, "tasks": {}}, []
     RESULTS.mkdir(parents=True, exist_ok=True)
     for task in TASKS:
@@ -265,8 +310,9 @@ if __name__ == "__main__":
         table = (format_table(cells, columns, names, "random init" if "random_init" in per_seed else None)
                  if per_seed else "No seed's ladder has finished yet (every fraction converged, or at the last "
                                   "budget): the table per budget is below.")
-        pre_lines = [f"seed {r['seed']}: {r['steps']} steps, final loss {float(r['loss']):.4f}, "
-                     f"{r['wall_s'] / 60:.1f} min{' (resumed)' if r.get('resumed') else ''} on {describe(r['machine'])}"
+        pre_lines = [f"seed {r['seed']}: " + (f"stopped by stop_by_s after step {r['steps']}, " if r.get("stopped") else
+                                              f"{r['steps']} steps, final loss {float(r['loss']):.4f}, ")
+                     + f"{r['wall_s'] / 60:.1f} min{' (resumed)' if r.get('resumed') else ''} on {describe(r['machine'])}"
                      for r in pretrainings(task)]
         md.append(f"### {task}\n\nEach model at its chosen budget, over the seeds whose ladder has finished:\n\n" + table
                   + "\n\nChosen fine-tuning budgets:\n\n" + "\n".join(f"- {ln}" for ln in lines) + "\n"

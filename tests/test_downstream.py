@@ -67,6 +67,20 @@ def test_finetune_resumes_exactly(tiny_prepared, tmp_path):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
     lines = [json.loads(s) for s in (tmp_path / "b" / "finetune" / "m" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in lines] == [1, 2, 3, 4] and all(np.isfinite(r["loss"]) for r in lines)
+    # a stop request (a sitting's deadline) between checkpoints: the loop saves the step it is at
+    # (1, off the every-2 schedule) and raises; the resumed run loses no step
+    from largead_jax.train import stop_request
+
+    stop_request.request_stop()
+    try:
+        with pytest.raises(stop_request.StopRequested, match="after step 1 of 4"):
+            finetune(*args, tmp_path / "c", "m", progress=False)
+    finally:
+        stop_request.clear()
+    assert sorted(p.name for p in (tmp_path / "c" / "finetune" / "m" / "checkpoints").iterdir()) == ["1"]
+    _, stopped = finetune(*args, tmp_path / "c", "m", progress=False)
+    for x, y in zip(jax.tree_util.tree_leaves(full), jax.tree_util.tree_leaves(stopped)):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=1e-6, atol=1e-7)
     # the same config on other data (here: two prepared items swapped): refused, not taken as done
     import shutil
 

@@ -116,12 +116,31 @@ def test_a_seeds_first_unit_is_estimated_from_another_seed_and_the_recorded_pret
         (res / f"seed0_steps2_{frac}pct.json").write_text(json.dumps({**_res(20.0, 10.0, frac), "wall_s": 300.0}))
     machine = {"cpu": "Test CPU", "isa": "AVX2", "isa_cap": "", "backend": "cpu", "jax": "0", "jaxlib": "0"}
     runs = [{"seed": 0, "steps": 200, "loss": 8.5, "resumed": False, "wall_s": 500.0, "cpu_s": 900.0, "machine": machine},
-            {"seed": 0, "steps": 200, "loss": 8.5, "resumed": True, "wall_s": 5000.0, "cpu_s": 9.0, "machine": machine}]
+            {"seed": 0, "steps": 200, "loss": 8.5, "resumed": True, "wall_s": 5000.0, "cpu_s": 9.0, "machine": machine},
+            {"seed": 1, "steps": 40, "stopped": True, "resumed": False, "wall_s": 9000.0, "cpu_s": 9.0,
+             "machine": machine}]
     (res / "pretraining.json").write_text(json.dumps({"runs": runs}))
     log = _notebook(tmp_path, "--config.seeds=0,1", "--config.budgets=2,4", "--config.stop_by_s=700")
-    # a resumed record is not a pretraining's length; seed 0's next unit: 300 * 4 / 2 + 500
+    # neither a resumed nor a stopped record is a pretraining's length; seed 0's next unit: 300 * 4 / 2 + 500
     assert "detection seed 0: the 4-step fine-tuning at 25% (estimated 1100 s) does not fit" in log
     assert "detection seed 1: the 2-step fine-tuning at 25% (estimated 800 s) does not fit" in log
     assert not (tmp_path / "scratch").exists()  # neither seed pretrained
     md = (tmp_path / "results" / "evidence.md").read_text()
     assert "- seed 0: 200 steps, final loss 8.5000, 8.3 min on Test CPU (AVX2;" in md
+    assert "- seed 1: stopped by stop_by_s after step 40, 150.0 min on Test CPU (AVX2;" in md
+
+
+def test_split_units_stop_at_stop_by_with_a_checkpoint_and_record_the_stopped_pretraining(tmp_path):
+    # stop_by_s has passed before anything runs and split_min_s lets the first unit start anyway:
+    # the seed's pretraining (6 smoke steps, checkpoints every 3) stops after its first step,
+    # checkpointed there, recorded as stopped; no unit finishes
+    log = _notebook(tmp_path, "--config.tasks=panoptic", "--config.seeds=0", "--config.budgets=2",
+                    "--config.fractions=25", "--config.split_units=True", "--config.stop_by_s=1e-6",
+                    "--config.split_min_s=-1e9")
+    assert "panoptic seed 0: the 2-step fine-tuning at 25% (estimated 0 s) starts with" in log
+    ckpts = tmp_path / "scratch" / "panoptic" / "pretrain_seed0" / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) == ["1"]
+    runs = json.loads((tmp_path / "results" / "panoptic" / "pretraining.json").read_text())["runs"]
+    assert [(r["seed"], r["steps"], r["stopped"], r["resumed"]) for r in runs] == [(0, 1, True, False)]
+    assert not list((tmp_path / "results" / "panoptic").glob("seed0_steps*.json"))
+    assert not (tmp_path / "scratch" / "panoptic" / "pretrain_seed0" / "finished").exists()

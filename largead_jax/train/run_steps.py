@@ -5,7 +5,8 @@ distillation.
 (or refuses one of another config, or starts over with `restart`), runs the job's jitted step on
 the batches of the steps left, stops at the first non-finite loss before anything of that step is
 saved, logs to OUT/metrics.jsonl (and TensorBoard), and checkpoints every `checkpoint_every`
-steps and at the last. Batches are a function of (seed, step), so a resumed run continues exactly
+steps and at the last, and at the step a stop request (train/stop_request.py) arrives in, before
+it raises StopRequested. Batches are a function of (seed, step), so a resumed run continues exactly
 where it stopped.
 """
 from __future__ import annotations
@@ -23,6 +24,7 @@ from ..common.fingerprint import fingerprint
 from ..common.progress import progress as progress_bar
 from .checkpoint import Checkpointer
 from .metric_log import MetricLog, read_metrics
+from .stop_request import StopRequested, stop_requested
 
 
 @dataclasses.dataclass(frozen=True)
@@ -95,8 +97,13 @@ def run_steps(state, out: Path, spec: LoopSpec, parts: dict, batches: Callable[[
                     t_prev, wait, last = now, 0.0, rec
                     bar.set_postfix(**post)
                 bar.update()
-                if done % int(spec.checkpoint_every) == 0 or done == total:
+                stop = stop_requested() and done < end
+                if done % int(spec.checkpoint_every) == 0 or done == total or stop:
                     ckpt.save(done, state, {"step": done, **(meta or {}), "fingerprint": fingerprint(parts),
                                             "config": parts}, force=True)
+                if stop:
+                    bar.close()
+                    raise StopRequested(f"{spec.what} stopped on request after step {done} of {total}; "
+                                        f"its checkpoint there ({out / 'checkpoints'}) resumes it", done)
         bar.close()
     return state, last
