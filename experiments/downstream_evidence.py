@@ -74,6 +74,11 @@ def pretrainings(task: str) -> list:
     return json.loads(pretrain_record(task).read_text())["runs"] if pretrain_record(task).exists() else []
 
 
+def spent(t0: float, c0: float) -> dict:
+    """Wall and CPU seconds since (perf_counter, process_time) t0, c0, with the machine that spent them."""
+    return {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "machine": machine()}
+
+
 def pretrain_dir(task: str, seed: int) -> Path:
     return SCRATCH / task / f"pretrain_seed{seed}"
 
@@ -90,12 +95,10 @@ def pretrained(task: str, seed: int) -> Path:
         last = run(c, work)["pretrain"]
     except StopRequested as e:  # the sitting's deadline: kept as such, resumed by the next sitting
         record_pretraining(task, {"seed": seed, "steps": e.step, "stopped": True, "resumed": resumed,
-                                  "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
-                                  "machine": machine()})
+                                  **spent(t0, c0)})
         raise
     record_pretraining(task, {"seed": seed, "steps": last.get("step"), "loss": last.get("loss"), "resumed": resumed,
-                              "wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0,
-                              "machine": machine()})
+                              **spent(t0, c0)})
     (work / "finished").write_text("")  # this scratch holds the whole pretraining: no estimate for it
     return work / "checkpoints"
 
@@ -207,12 +210,11 @@ def finetuned(task: str, seed: int, steps: int, frac: float) -> tuple[dict, int]
     try:
         res = run(c, unit)["eval"]
     except StopRequested as e:
-        now = {"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "machine": machine()}
         unit.mkdir(parents=True, exist_ok=True)
-        sittings_file(unit).write_text(json.dumps(before + [now], indent=1, default=str))
+        sittings_file(unit).write_text(json.dumps(before + [spent(t0, c0)], indent=1, default=str))
         print(f"{task} seed {seed}, {steps} steps at {frac:g}%: {e}", flush=True)
         return {}, 0
-    sit = before + [{"wall_s": time.perf_counter() - t0, "cpu_s": time.process_time() - c0, "machine": machine()}]
+    sit = before + [spent(t0, c0)]
     res = {**res, "wall_s": sum(x["wall_s"] for x in sit), "cpu_s": sum(x["cpu_s"] for x in sit), "steps": steps,
            "machine": machine(), **({"sittings": sit} if len(sit) > 1 else {})}
     out = result_file(task, seed, steps, frac)

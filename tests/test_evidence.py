@@ -144,3 +144,18 @@ def test_split_units_stop_at_stop_by_with_a_checkpoint_and_record_the_stopped_pr
     assert [(r["seed"], r["steps"], r["stopped"], r["resumed"]) for r in runs] == [(0, 1, True, False)]
     assert not list((tmp_path / "results" / "panoptic").glob("seed0_steps*.json"))
     assert not (tmp_path / "scratch" / "panoptic" / "pretrain_seed0" / "finished").exists()
+    # the next sitting (no deadline) resumes the pretraining and finishes the unit; an earlier sitting of
+    # the fine-tuning, as a stopped one leaves it in the unit's scratch, is summed into the result file
+    earlier = {"wall_s": 1000.0, "cpu_s": 1500.0, "machine": {"cpu": "Earlier CPU"}}
+    unit = tmp_path / "scratch" / "panoptic" / "seed0_steps2_25pct"
+    unit.mkdir(parents=True)
+    (unit / "stopped_sittings.json").write_text(json.dumps([earlier]))
+    _notebook(tmp_path, "--config.tasks=panoptic", "--config.seeds=0", "--config.budgets=2",
+              "--config.fractions=25", "--config.split_units=True")
+    runs = json.loads((tmp_path / "results" / "panoptic" / "pretraining.json").read_text())["runs"]
+    assert [(r["steps"], r.get("stopped", False), r["resumed"]) for r in runs] == [(1, True, False), (6, False, True)]
+    res = json.loads((tmp_path / "results" / "panoptic" / "seed0_steps2_25pct.json").read_text())
+    assert res["sittings"][0] == earlier and len(res["sittings"]) == 2
+    assert res["wall_s"] == 1000.0 + res["sittings"][1]["wall_s"] > 1000.0
+    assert res["cpu_s"] == 1500.0 + res["sittings"][1]["cpu_s"] > 1500.0
+    assert {"pretrained@25%", "random_init@25%"} <= set(res["models"])
