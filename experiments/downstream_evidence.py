@@ -90,6 +90,9 @@ def pretrained(task: str, seed: int) -> Path:
     resumed = work.exists()
     c = job_config(task, seed)
     c.job = "pretrain"
+    # the tables fine-tune; the main job's linear probe of three backbones would cost minutes per
+    # seed and sitting (a finished pretraining is run again each sitting: its checkpoint checks)
+    c.probe.enabled = False
     t0, c0 = time.perf_counter(), time.process_time()
     try:
         last = run(c, work)["pretrain"]

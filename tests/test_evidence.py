@@ -130,7 +130,7 @@ def test_a_seeds_first_unit_is_estimated_from_another_seed_and_the_recorded_pret
     assert "- seed 1: stopped by stop_by_s after step 40, 150.0 min on Test CPU (AVX2;" in md
 
 
-def test_split_units_stop_at_stop_by_with_a_checkpoint_and_record_the_stopped_pretraining(tmp_path):
+def test_split_units_stop_at_stop_by_with_a_checkpoint_and_the_next_sitting_resumes_and_sums_them(tmp_path):
     # stop_by_s has passed before anything runs and split_min_s lets the first unit start anyway:
     # the seed's pretraining (6 smoke steps, checkpoints every 3) stops after its first step,
     # checkpointed there, recorded as stopped; no unit finishes
@@ -159,3 +159,14 @@ def test_split_units_stop_at_stop_by_with_a_checkpoint_and_record_the_stopped_pr
     assert res["wall_s"] == 1000.0 + res["sittings"][1]["wall_s"] > 1000.0
     assert res["cpu_s"] == 1500.0 + res["sittings"][1]["cpu_s"] > 1500.0
     assert {"pretrained@25%", "random_init@25%"} <= set(res["models"])
+    # a unit that a sitting's deadline stops in its fine-tuning leaves its checkpoint and the sitting's
+    # time in its scratch, and no result file
+    _notebook(tmp_path, "--config.tasks=panoptic", "--config.seeds=0", "--config.budgets=2,4",
+              "--config.fractions=25", "--config.split_units=True", "--config.stop_by_s=1e-6",
+              "--config.split_min_s=-1e9")
+    unit = tmp_path / "scratch" / "panoptic" / "seed0_steps4_25pct"
+    sittings = json.loads((unit / "stopped_sittings.json").read_text())
+    assert len(sittings) == 1 and sittings[0]["wall_s"] > 0
+    ckpts = unit / "finetune" / "panoptic_pretrained_25" / "checkpoints"
+    assert sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) == ["1"]
+    assert not (tmp_path / "results" / "panoptic" / "seed0_steps4_25pct.json").exists()
