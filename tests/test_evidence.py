@@ -134,9 +134,9 @@ def test_split_units_stop_at_stop_by_with_a_checkpoint_and_the_next_sitting_resu
     # stop_by_s has passed before anything runs and split_min_s lets the first unit start anyway:
     # the seed's pretraining (6 smoke steps, checkpoints every 3) stops after its first step,
     # checkpointed there, recorded as stopped; no unit finishes
-    log = _notebook(tmp_path, "--config.tasks=panoptic", "--config.seeds=0", "--config.budgets=2",
-                    "--config.fractions=25", "--config.split_units=True", "--config.stop_by_s=1e-6",
-                    "--config.split_min_s=-1e9")
+    split = ("--config.tasks=panoptic", "--config.seeds=0", "--config.fractions=25", "--config.split_units=True")
+    passed = ("--config.stop_by_s=1e-6", "--config.split_min_s=-1e9")   # the deadline, before anything runs
+    log = _notebook(tmp_path, *split, *passed, "--config.budgets=2")
     assert "panoptic seed 0: the 2-step fine-tuning at 25% (estimated 0 s) starts with" in log
     ckpts = tmp_path / "scratch" / "panoptic" / "pretrain_seed0" / "checkpoints"
     assert sorted(p.name for p in ckpts.iterdir() if p.name.isdigit()) == ["1"]
@@ -150,8 +150,7 @@ def test_split_units_stop_at_stop_by_with_a_checkpoint_and_the_next_sitting_resu
     unit = tmp_path / "scratch" / "panoptic" / "seed0_steps2_25pct"
     unit.mkdir(parents=True)
     (unit / "stopped_sittings.json").write_text(json.dumps([earlier]))
-    _notebook(tmp_path, "--config.tasks=panoptic", "--config.seeds=0", "--config.budgets=2",
-              "--config.fractions=25", "--config.split_units=True")
+    _notebook(tmp_path, *split, "--config.budgets=2")
     runs = json.loads((tmp_path / "results" / "panoptic" / "pretraining.json").read_text())["runs"]
     assert [(r["steps"], r.get("stopped", False), r["resumed"]) for r in runs] == [(1, True, False), (6, False, True)]
     res = json.loads((tmp_path / "results" / "panoptic" / "seed0_steps2_25pct.json").read_text())
@@ -161,9 +160,7 @@ def test_split_units_stop_at_stop_by_with_a_checkpoint_and_the_next_sitting_resu
     assert {"pretrained@25%", "random_init@25%"} <= set(res["models"])
     # a unit that a sitting's deadline stops in its fine-tuning leaves its checkpoint and the sitting's
     # time in its scratch, and no result file
-    _notebook(tmp_path, "--config.tasks=panoptic", "--config.seeds=0", "--config.budgets=2,4",
-              "--config.fractions=25", "--config.split_units=True", "--config.stop_by_s=1e-6",
-              "--config.split_min_s=-1e9")
+    _notebook(tmp_path, *split, *passed, "--config.budgets=2,4")
     unit = tmp_path / "scratch" / "panoptic" / "seed0_steps4_25pct"
     sittings = json.loads((unit / "stopped_sittings.json").read_text())
     assert len(sittings) == 1 and sittings[0]["wall_s"] > 0
