@@ -7,7 +7,9 @@ temporal segments the prepared pair shares that are still in both frames after t
   the points the chosen camera sees;
 - the best centre for that pair: the same crop at the loader's centre and at `--candidates` other
   camera-visible points, the best one kept (what a rule placing the centre well could reach);
-- larger caps with the loader's centre, and the share of the scan's points each cap keeps.
+- larger caps with the loader's centre, and the share of the scan's points each cap keeps;
+- the loader's other crop, `crop="random"`: each frame thinned to `cap` points drawn at random
+  (no region: both frames keep the whole place, sparser).
 
     python experiments/measure_pair_crops.py --scratch /tmp/largead_ablation_full [--steps 16]
 
@@ -44,16 +46,20 @@ def _world(frame, idx):
     return pose[:3, :3] @ frame.points[idx, :3].astype(np.float64) + pose[:3, 3]
 
 
-def kept_fraction(frames, ids, centre, cap) -> float:
+def kept_fraction(frames, ids, centre, cap, rng=None) -> float:
     """Shared segments of the pair left in both frames after cropping each frame to `cap` points
-    around the world point `centre`, over those of the prepared pair (nan if it shares none)."""
+    around the world point `centre` (None: thinned at random with `rng`), over those of the
+    prepared pair (nan if it shares none)."""
     ids = [np.asarray(i) for i in ids]
     shared = np.intersect1d(ids[0][ids[0] >= 0], ids[1][ids[1] >= 0])
     if not len(shared):
         return float("nan")
     kept = []
     for f, i in zip(frames, ids):
-        keep = crop_indices(f.points, cap, None, "spatial", centre=_local(f, centre))
+        if centre is None:
+            keep = crop_indices(f.points, cap, rng, "random")
+        else:
+            keep = crop_indices(f.points, cap, None, "spatial", centre=_local(f, centre))
         k = i if keep is None else i[keep]
         kept.append(k[k >= 0])
     return len(np.intersect1d(np.intersect1d(kept[0], kept[1]), shared)) / len(shared)
@@ -75,6 +81,8 @@ def measure(loader, steps: int, caps, candidates: int, seed: int) -> list[dict]:
             row[f"loader_{cap}"] = kept_fraction(frames, [ids, pids], centre, cap)
             row[f"best_{cap}"] = max([row[f"loader_{cap}"]] + [kept_fraction(frames, [ids, pids], _world(f0, i), cap)
                                                               for i in cand])
+            row[f"thinned_{cap}"] = kept_fraction(frames, [ids, pids], None, cap,
+                                                  np.random.default_rng([seed, step, cap]))
             row[f"points_{cap}"] = float(np.mean([min(1.0, cap / f.num_points) for f in frames]))
         rows.append(row)
     return rows
@@ -101,13 +109,13 @@ def main(argv=None):
     print(f"{len(rows)} pairs of source N (row b, seed {a.seed}); scans of {mean_pts(rows):.0f} points; "
           f"prepared pairs share {np.mean([r['prepared_shared'] for r in rows]):.1f} segments")
     print("| cap (points) | share of the scan's points | shared fraction, loader's centre | best of "
-          f"{a.candidates} camera-visible centres |")
-    print("|---|---|---|---|")
+          f"{a.candidates} camera-visible centres | thinned at random |")
+    print("|---|---|---|---|---|")
     summary = {}
     for cap in caps:
-        summary[cap] = {k: mean(f"{k}_{cap}") for k in ("points", "loader", "best")}
+        summary[cap] = {k: mean(f"{k}_{cap}") for k in ("points", "loader", "best", "thinned")}
         s = summary[cap]
-        print(f"| {cap} | {s['points']:.2f} | {s['loader']:.3f} | {s['best']:.3f} |")
+        print(f"| {cap} | {s['points']:.2f} | {s['loader']:.3f} | {s['best']:.3f} | {s['thinned']:.3f} |")
     if a.out:
         Path(a.out).write_text(json.dumps({"rows": rows, "summary": {str(k): v for k, v in summary.items()}}, indent=1))
 

@@ -23,7 +23,7 @@ def two_sources(tmp_path_factory):
     return c, root
 
 
-def _ablation_like(two_sources, sources="N", kind="sam", stc=True, p2s=True, points=12000):
+def _ablation_like(two_sources, sources="N", kind="sam", stc=True, p2s=True, points=12000, crop="spatial"):
     """The embedded ablation's per-scan settings (configs/ablation.py, full setting)."""
     c, _ = two_sources
     c = c.copy_and_resolve_references()
@@ -31,7 +31,7 @@ def _ablation_like(two_sources, sources="N", kind="sam", stc=True, p2s=True, poi
         c.data.sources[k].share = float(k in sources)
     c.model.buckets = (16384, 32768, 65536)
     c.pretrain.update(batch_size=2 * len(sources), cameras_per_scan=1, image_hw=(192, 320), superpixel_kind=kind,
-                      max_points_per_scan=points, crop="spatial", temporal_pairs=True, mixing="fixed")
+                      max_points_per_scan=points, crop=crop, temporal_pairs=True, mixing="fixed")
     c.loss.vfm.enabled = True
     c.loss.tmp.enabled, c.loss.p2s.enabled = stc, p2s
     return c
@@ -70,6 +70,12 @@ def test_the_frames_of_a_pair_see_one_place(two_sources):
     full = PretrainLoader(_ablation_like(two_sources, points=0), c.data.dataset_dir)
     st = [full.batch(s)[1] for s in range(4)]
     assert all(x["pairs/shared_fraction"] == 1.0 for x in st)  # uncropped: every shared segment is kept
+    # the loader's other crop, each frame thinned at random to the same 12,000 points: the issue's
+    # mean shared fraction >= 0.7, which no 12,000-point region reaches (docs/results/ablation.md)
+    thin = PretrainLoader(_ablation_like(two_sources, crop="random"), c.data.dataset_dir)
+    st = [thin.batch(s)[1] for s in range(16)]
+    assert np.mean([x["pairs/shared_fraction"] for x in st]) >= 0.7
+    assert np.mean([x["pairs/shared_fraction"] for x in stats]) < 0.7  # the spatial crop's, for contrast
 
 
 def test_rows_of_a_table_see_the_same_points(two_sources):
@@ -117,6 +123,15 @@ def test_kept_fraction_of_a_planted_pair_by_hand():
     ids[1][ids[1] >= 10] = -1  # world x >= 100 is beyond frame t's last segment
     assert m.kept_fraction(frames, ids, np.zeros(3), 30) == 0.3
     assert m.kept_fraction(frames, ids, np.zeros(3), 0) == 1.0  # no cap: nothing cropped
+    # thinned at random (centre None): 9 of 100 points dropped per frame cannot empty a
+    # 10-point segment, so every shared segment stays
+    assert m.kept_fraction(frames, ids, None, 91, np.random.default_rng(0)) == 1.0
+    # one-point segments, both frames at one pose: each frame keeps 50 at random on its own, so a
+    # segment stays in both with probability 1/4 (a shared selection or a region would keep 1/2)
+    same = [SimpleNamespace(points=pts, pose=np.eye(4))] * 2
+    one = [np.arange(100, dtype=np.int32)] * 2
+    got = [m.kept_fraction(same, one, None, 50, np.random.default_rng(s)) for s in range(20)]
+    assert abs(np.mean(got) - 0.25) < 0.03 and m.kept_fraction(same, one, np.zeros(3), 50) == 0.5
 
 
 def test_the_crop_measure_reproduces_the_loaders_shared_fraction(two_sources):
