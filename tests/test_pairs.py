@@ -123,9 +123,9 @@ def test_kept_fraction_of_a_planted_pair_by_hand():
     ids[1][ids[1] >= 10] = -1  # world x >= 100 is beyond frame t's last segment
     assert m.kept_fraction(frames, ids, np.zeros(3), 30) == 0.3
     assert m.kept_fraction(frames, ids, np.zeros(3), 0) == 1.0  # no cap: nothing cropped
-    # thinned at random (centre None): 9 of 100 points dropped per frame cannot empty a
-    # 10-point segment, so every shared segment stays
-    assert m.kept_fraction(frames, ids, None, 91, np.random.default_rng(0)) == 1.0
+    # thinned at random (centre None): 4 of 100 points dropped per frame cannot empty a segment
+    # (the smallest, frame t+n's segment 0, has 5 points), so every shared segment stays
+    assert all(m.kept_fraction(frames, ids, None, 96, np.random.default_rng(s)) == 1.0 for s in range(5))
     # one-point segments, both frames at one pose: each frame keeps 50 at random on its own, so a
     # segment stays in both with probability 1/4 (a shared selection or a region would keep 1/2)
     same = [SimpleNamespace(points=pts, pose=np.eye(4))] * 2
