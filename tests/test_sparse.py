@@ -6,10 +6,10 @@ import pytest
 from largead_jax.models.minkunet import MinkUNet
 from largead_jax.models.sparse_layers import MaskedBatchNorm
 from largead_jax.sparse.batch import CapacityError, build_batch
-from largead_jax.sparse.kernel_map import OFFSETS_2, OFFSETS_3, strided_map, submanifold_map
+from largead_jax.sparse.kernel_map import OFFSETS_2, OFFSETS_3, blocks_from_pairs, strided_map, submanifold_map
 from largead_jax.sparse import native
 from largead_jax.sparse.ops import sparse_conv, sparse_conv_reference
-from largead_jax.sparse.voxelize import grid_coords, pack, unique_voxels, unpack
+from largead_jax.sparse.voxelize import grid_coords, key_step, pack, unique_voxels, unpack
 
 G = 8  # dense grid side
 
@@ -80,6 +80,33 @@ def test_submanifold_pairs_match_brute_force():
     # every block holds one offset; padding points at the zero row / dump row
     pad = km.in_idx == len(c)
     assert (km.out_idx[pad] == len(c)).all()
+
+    # a voxel whose neighbour would leave the key range is refused, as packing that neighbour is
+    with pytest.raises(ValueError, match="key range"):
+        submanifold_map(np.array([[0, 32766, 0, 0]]), block=16)
+
+
+def test_key_steps_are_the_packed_offsets():
+    rng = np.random.default_rng(4)
+    c = np.concatenate([rng.integers(0, 4096, (50, 1)), rng.integers(1, 32766, (50, 3))], 1)
+    d = OFFSETS_3
+    np.testing.assert_array_equal(pack(c)[:, None] + key_step(d)[None], pack((c[:, None] + np.pad(d, ((0, 0), (1, 0))))
+                                                                             .reshape(-1, 4)).reshape(50, 27))
+
+
+def test_blocks_group_pairs_by_offset_then_output_row_whatever_their_order():
+    # (in, out, offset) pairs, 3 offsets, blocks of 2; expected by hand: offset 0 holds outputs 1, 4, 5
+    # (two blocks), offset 1 none, offset 2 output 0; padding reads row n_in = 9, writes row n_out = 7
+    pairs = [(3, 5, 0), (8, 0, 2), (2, 1, 0), (6, 4, 0)]
+    want_in = [[2, 6], [3, 9], [8, 9], [9, 9]]
+    want_out = [[1, 4], [5, 7], [0, 7], [7, 7]]
+    for order in ([0, 1, 2, 3], [2, 3, 0, 1], [1, 0, 3, 2]):   # shuffled, and sorted: one result
+        i, o, k = (np.array([pairs[j][f] for j in order]) for f in range(3))
+        km = blocks_from_pairs(i, o, k, 3, 2, 9, 7, num_blocks=4)
+        np.testing.assert_array_equal(km.in_idx, want_in)
+        np.testing.assert_array_equal(km.out_idx, want_out)
+        np.testing.assert_array_equal(km.offset, [0, 0, 2, -1])
+        assert km.pairs == 4
 
 
 # channel counts reach every register tiling of the native kernel: 16-column panels (3), 64 (64),

@@ -23,7 +23,7 @@ import jax
 import numpy as np
 
 from ..common.errors import ExpectedError
-from .voxelize import pack
+from .voxelize import key_step, pack
 
 OFFSETS_3 = np.array(list(itertools.product((-1, 0, 1), repeat=3)), np.int64)   # 27, centre = 13
 OFFSETS_2 = np.array(list(itertools.product((0, 1), repeat=3)), np.int64)       # 8 (stride-2 cells)
@@ -71,8 +71,10 @@ class CapacityError(ExpectedError, ValueError):
 
 def blocks_from_pairs(in_idx, out_idx, offset, num_offsets, block, n_in, n_out, num_blocks=None) -> KernelMap:
     """Group pairs by offset into blocks of `block`, padded; optionally pad to `num_blocks`."""
-    order = np.lexsort((out_idx, offset))  # by offset, then output row (scatter locality)
-    in_idx, out_idx, offset = in_idx[order], out_idx[order], offset[order]
+    # submanifold_pairs gives that order, and conv_pairs on sorted voxels: the sort would be the identity
+    if not _sorted_by(offset, out_idx):
+        order = np.lexsort((out_idx, offset))  # by offset, then output row (scatter locality)
+        in_idx, out_idx, offset = in_idx[order], out_idx[order], offset[order]
     counts = np.bincount(offset, minlength=num_offsets)
     nb_per = -(-counts // block)
     total = int(nb_per.sum())
@@ -94,6 +96,13 @@ def blocks_from_pairs(in_idx, out_idx, offset, num_offsets, block, n_in, n_out, 
     return KernelMap(bi, bo, boff, int(len(offset)))
 
 
+def _sorted_by(major, minor) -> bool:
+    """Whether the pairs are in (major, minor) order already (ties in input order, as lexsort keeps them)."""
+    major, minor = np.asarray(major), np.asarray(minor)
+    dm = np.diff(major.astype(np.int64))
+    return bool(((dm > 0) | ((dm == 0) & (np.diff(minor.astype(np.int64)) >= 0))).all())
+
+
 def neighbour_table(in_idx, out_idx, offset, num_offsets: int, n_in: int, n_out: int) -> np.ndarray:
     """(n_out, K) int32: table[o, k] = the input row of output o at offset k, n_in (the zero row
     the conv appends) where there is none. The accelerator formulation of a conv (table.py) is
@@ -104,18 +113,25 @@ def neighbour_table(in_idx, out_idx, offset, num_offsets: int, n_in: int, n_out:
 
 
 def submanifold_pairs(coords4: np.ndarray):
-    """(in, out, offset) pairs of a 3x3x3 submanifold conv on voxels `coords4` (V, 4)."""
+    """(in, out, offset) pairs of a 3x3x3 submanifold conv on voxels `coords4` (V, 4), in
+    (offset, out) order, the order the blocks keep.
+
+    Neighbour keys are each voxel's key plus the offset's key step (key_step): equal to packing
+    the neighbour's coordinates, as no field leaves its bits (checked once on the bounding box,
+    as packing every neighbour would). Queries go offset by offset: each offset's keys keep the
+    voxels' order, sorted when the voxels are (they are, from np.unique), so searchsorted walks
+    the sorted keys forward instead of jumping."""
     c = np.asarray(coords4, np.int64) + np.array([0, 1, 1, 1])  # keep neighbour keys >= 0
     keys = pack(c)
+    if len(c):
+        pack(np.stack([c.min(0) - [0, 1, 1, 1], c.max(0) + [0, 1, 1, 1]]))  # the neighbours' key range
     order = np.argsort(keys, kind="stable")
     sk = keys[order]
-    nbr = np.repeat(c[:, None, :], 27, axis=1)
-    nbr[..., 1:] += OFFSETS_3[None]
-    nk = pack(nbr.reshape(-1, 4)).reshape(len(c), 27)
+    nk = key_step(OFFSETS_3)[:, None] + keys[None, :]                        # (27, V)
     pos = np.minimum(np.searchsorted(sk, nk), len(sk) - 1)
     found = sk[pos] == nk
-    out_row, k = np.nonzero(found)
-    return order[pos[out_row, k]], out_row, k
+    k, out_row = np.nonzero(found)
+    return order[pos[k, out_row]], out_row, k
 
 
 CENTRE = 13
@@ -159,17 +175,26 @@ def conv_pairs(coords4, kernel, stride, padding, out_shape):
     coordinates' columns 1..3: output o reads input p = o * stride - padding + k for kernel index
     k (cross-correlation, as a dense conv), and every output inside `out_shape` that reads at
     least one active input is active. Returns (output coords (V', 4) sorted, pairs (in, out, k)
-    with k the row-major index over the kernel's three axes)."""
+    with k the row-major index over the kernel's three axes, in (k, in) order: (k, out) order too
+    when the voxels are sorted, as one tap maps sorted inputs to sorted outputs).
+
+    The rule is separable: a tap reaches an output iff it does on each axis, so each axis is
+    solved on its own (V x kernel) and only the boolean product spans the whole kernel."""
     from .voxelize import unpack
 
     c = np.asarray(coords4, np.int64)
-    kernel, stride, padding = (np.broadcast_to(np.asarray(v, np.int64), (3,)) for v in (kernel, stride, padding))
-    taps = np.array(list(itertools.product(*(range(int(k)) for k in kernel))), np.int64)   # (K, 3)
-    num = c[:, None, 1:] + padding - taps[None]                                            # o * stride
-    o = num // stride
-    ok = ((num % stride) == 0).all(-1) & (o >= 0).all(-1) & (o < np.asarray(out_shape, np.int64)).all(-1)
-    i, k = np.nonzero(ok)
-    oc = np.concatenate([c[i, :1], o[i, k]], axis=1)
+    kernel, stride, padding, shape = (np.broadcast_to(np.asarray(v, np.int64), (3,))
+                                      for v in (kernel, stride, padding, out_shape))
+    oa, oka = [], []
+    for a in range(3):
+        num = c[None, :, 1 + a] + padding[a] - np.arange(kernel[a])[:, None]   # (k_a, V): o * stride
+        o = num // stride[a]
+        oa.append(o)
+        oka.append((num % stride[a] == 0) & (o >= 0) & (o < shape[a]))
+    ok = oka[0][:, None, None] & oka[1][None, :, None] & oka[2][None, None, :]  # (k0, k1, k2, V)
+    k, i = np.nonzero(ok.reshape(int(np.prod(kernel)), len(c)))
+    t0, t1, t2 = np.unravel_index(k, tuple(int(v) for v in kernel))
+    oc = np.stack([c[i, 0], oa[0][t0, i], oa[1][t1, i], oa[2][t2, i]], axis=1)
     uniq, inv = np.unique(pack(oc), return_inverse=True)
     return unpack(uniq), (i, inv.reshape(-1), k)
 

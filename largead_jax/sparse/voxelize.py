@@ -55,6 +55,13 @@ def pack(coords4: np.ndarray) -> np.ndarray:
     return (c[:, 0] << (3 * _BITS)) | (c[:, 1] << (2 * _BITS)) | (c[:, 2] << _BITS) | c[:, 3]
 
 
+def key_step(offsets3) -> np.ndarray:
+    """(K,) key change of moving a voxel by each (K, 3) offset of columns 1..3: pack(c + d) equals
+    pack(c) + key_step(d) while c and c + d are both in the key range (no field borrows or carries)."""
+    d = np.asarray(offsets3, np.int64)
+    return (d[:, 0] << (2 * _BITS)) + (d[:, 1] << _BITS) + d[:, 2]
+
+
 def unpack(keys: np.ndarray) -> np.ndarray:
     k = np.asarray(keys, np.int64)
     return np.stack([k >> (3 * _BITS), (k >> (2 * _BITS)) & _MAXC, (k >> _BITS) & _MAXC, k & _MAXC], axis=1)
