@@ -88,6 +88,7 @@ def pretrained(task: str, seed: int) -> Path:
     """The checkpoints of the task's pretraining with `seed` (pretrained here, or resumed)."""
     work = pretrain_dir(task, seed)
     resumed = work.exists()
+    checked = (work / "finished").exists()  # finished by an earlier sitting: loaded and checked, nothing trained
     c = job_config(task, seed)
     c.job = "pretrain"
     # the tables fine-tune; the main job's linear probe of three backbones would cost minutes per
@@ -101,7 +102,7 @@ def pretrained(task: str, seed: int) -> Path:
                                   **spent(t0, c0)})
         raise
     record_pretraining(task, {"seed": seed, "steps": last.get("step"), "loss": last.get("loss"), "resumed": resumed,
-                              **spent(t0, c0)})
+                              "checked": checked, **spent(t0, c0)})
     (work / "finished").write_text("")  # this scratch holds the whole pretraining: no estimate for it
     return work / "checkpoints"
 
@@ -110,6 +111,36 @@ def record_pretraining(task: str, rec: dict) -> None:
     runs = pretrainings(task)
     pretrain_record(task).parent.mkdir(parents=True, exist_ok=True)
     pretrain_record(task).write_text(json.dumps({"runs": runs + [rec]}, indent=1, default=str))
+
+
+def is_check(runs: list, i: int) -> bool:
+    """Whether runs[i] is a sitting's check of a pretraining an earlier sitting had finished (its
+    checkpoint loaded, nothing trained). Records before the "checked" field: a resumed run whose
+    seed's previous record finished with the same steps."""
+    r = runs[i]
+    if "checked" in r:
+        return bool(r["checked"])
+    before = [p for p in runs[:i] if p["seed"] == r["seed"]]
+    return bool(r.get("resumed")) and bool(before) and not before[-1].get("stopped") \
+        and before[-1].get("steps") == r.get("steps")
+
+
+def pretraining_lines(runs: list) -> list:
+    """One line per pretraining that trained (from nothing, or resumed after a stop); the later
+    sittings' checks of a finished one are counted on its line, with their time."""
+    lines, checks, latest = [], {}, {}   # line index -> check wall times; seed -> its latest line
+    for i, r in enumerate(runs):
+        if is_check(runs, i) and r["seed"] in latest:
+            checks.setdefault(latest[r["seed"]], []).append(float(r["wall_s"]))
+            continue
+        latest[r["seed"]] = len(lines)
+        lines.append(f"seed {r['seed']}: " + (f"stopped by stop_by_s after step {r['steps']}, " if r.get("stopped") else
+                                             f"{r['steps']} steps, final loss {float(r['loss']):.4f}, ")
+                     + f"{r['wall_s'] / 60:.1f} min{' (resumed)' if r.get('resumed') else ''} on {describe(r['machine'])}")
+    for j, walls in checks.items():
+        lines[j] += (f"; checked by {len(walls)} later sitting{'s' * (len(walls) > 1)} "
+                     f"({sum(walls) / 60:.1f} min: loaded, nothing trained)")
+    return lines
 
 
 T0 = time.perf_counter()
@@ -315,10 +346,7 @@ if __name__ == "__main__":
         table = (format_table(cells, columns, names, "random init" if "random_init" in per_seed else None)
                  if per_seed else "No seed's ladder has finished yet (every fraction converged, or at the last "
                                   "budget): the table per budget is below.")
-        pre_lines = [f"seed {r['seed']}: " + (f"stopped by stop_by_s after step {r['steps']}, " if r.get("stopped") else
-                                              f"{r['steps']} steps, final loss {float(r['loss']):.4f}, ")
-                     + f"{r['wall_s'] / 60:.1f} min{' (resumed)' if r.get('resumed') else ''} on {describe(r['machine'])}"
-                     for r in pretrainings(task)]
+        pre_lines = pretraining_lines(pretrainings(task))
         md.append(f"### {task}\n\nEach model at its chosen budget, over the seeds whose ladder has finished:\n\n" + table
                   + "\n\nChosen fine-tuning budgets:\n\n" + "\n".join(f"- {ln}" for ln in lines) + "\n"
                   + "\nPer budget, over every seed that has run it (like for like while ladders climb):\n\n"

@@ -33,7 +33,20 @@ def test_evidence_tables_use_each_runs_converged_budget_paired_by_seed(tmp_path)
     (res / "seed1_steps2.json").write_text(json.dumps(_res(30.0, 12.0)))
     for steps, (pre, rnd) in {2: (10.0, 5.0), 4: (14.0, 9.0), 8: (18.0, 13.0), 16: (22.0, 17.0)}.items():
         (res / f"seed2_steps{steps}.json").write_text(json.dumps(_res(pre, rnd)))
+    # pretrainings as sittings record them: records older than the "checked" field (a resumed run after
+    # a finished one of its seed with the same steps is a check), a real resumption after a stop
+    def run(seed, steps, wall, **kw):
+        return {"seed": seed, "steps": steps, "loss": 8.0 - seed, "wall_s": wall, "resumed": True, "machine": {}, **kw}
+    runs = [run(0, 200, 600.0, resumed=False), run(0, 200, 30.0), run(1, 50, 100.0, resumed=False, stopped=True),
+            run(1, 200, 500.0), run(1, 200, 12.0, checked=True), run(0, 200, 18.0), run(0, 400, 900.0)]
+    (res / "pretraining.json").write_text(json.dumps({"runs": runs}))
     _notebook(tmp_path, "--config.run=False", "--config.budgets=2,4,8,16", "--config.seeds=0,1,2")
+    md = (tmp_path / "results" / "evidence.md").read_text()
+    assert ("- seed 0: 200 steps, final loss 8.0000, 10.0 min on not recorded; checked by 2 later sittings "
+            "(0.8 min: loaded, nothing trained)\n- seed 1: stopped by stop_by_s after step 50, 1.7 min on not recorded\n"
+            "- seed 1: 200 steps, final loss 7.0000, 8.3 min (resumed) on not recorded; checked by 1 later sitting "
+            "(0.2 min: loaded, nothing trained)\n- seed 0: 400 steps, final loss 8.0000, 15.0 min (resumed) on not "
+            "recorded\n") in md
     out = json.loads((tmp_path / "results" / "summary.json").read_text())["tasks"]["detection"]
     assert out["chosen_budget"]["pretrained@25%"] == {"0": {"steps": 2, "converged": True},
                                                        "1": {"steps": 2, "converged": False},
@@ -161,6 +174,10 @@ def test_split_units_stop_at_stop_by_with_a_checkpoint_and_the_next_sitting_resu
     # a unit that a sitting's deadline stops in its fine-tuning leaves its checkpoint and the sitting's
     # time in its scratch, and no result file
     _notebook(tmp_path, *split, *passed, "--config.budgets=2,4")
+    runs = json.loads((tmp_path / "results" / "panoptic" / "pretraining.json").read_text())["runs"]
+    assert [r["checked"] for r in runs[1:]] == [False, True]  # this sitting found the pretraining finished
+    md = (tmp_path / "results" / "evidence.md").read_text()
+    assert "6 steps, final loss " in md and " (resumed) on " in md and "; checked by 1 later sitting (" in md
     unit = tmp_path / "scratch" / "panoptic" / "seed0_steps4_25pct"
     sittings = json.loads((unit / "stopped_sittings.json").read_text())
     assert len(sittings) == 1 and sittings[0]["wall_s"] > 0
