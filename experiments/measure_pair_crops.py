@@ -8,8 +8,11 @@ temporal segments the prepared pair shares that are still in both frames after t
 - the best centre for that pair: the same crop at the loader's centre and at `--candidates` other
   camera-visible points, the best one kept (what a rule placing the centre well could reach);
 - larger caps with the loader's centre, and the share of the scan's points each cap keeps;
-- the loader's other crop, `crop="random"`: each frame thinned to `cap` points drawn at random
-  (no region: both frames keep the whole place, sparser).
+- the loader's other crops: `crop="random"`, each frame thinned to `cap` points drawn at random
+  (no region: both frames keep the whole place, sparser); `crop="outer"`, the `cap` points
+  farthest from frame t's sensor (world frame) in each frame: the region outside a disk;
+- for the loader's crops, the share of the points the chosen camera sees that the crop keeps
+  (what L_vfm keeps to pool), both frames averaged.
 
     python experiments/measure_pair_crops.py --scratch /tmp/largead_ablation_full [--steps 16]
 
@@ -46,23 +49,37 @@ def _world(frame, idx):
     return pose[:3, :3] @ frame.points[idx, :3].astype(np.float64) + pose[:3, 3]
 
 
-def kept_fraction(frames, ids, centre, cap, rng=None) -> float:
+def _keep(frame, centre, cap, rng, mode):
+    """Indices frame keeps (None: all) when cropped to `cap` points: around / outside the world
+    point `centre` (mode "spatial" / "outer"), or thinned at random with `rng` (centre None)."""
+    if centre is None:
+        return crop_indices(frame.points, cap, rng, "random")
+    return crop_indices(frame.points, cap, None, mode, centre=_local(frame, centre))
+
+
+def kept_fraction(frames, ids, centre, cap, rng=None, mode="spatial") -> float:
     """Shared segments of the pair left in both frames after cropping each frame to `cap` points
-    around the world point `centre` (None: thinned at random with `rng`), over those of the
-    prepared pair (nan if it shares none)."""
+    (_keep), over those of the prepared pair (nan if it shares none)."""
     ids = [np.asarray(i) for i in ids]
     shared = np.intersect1d(ids[0][ids[0] >= 0], ids[1][ids[1] >= 0])
     if not len(shared):
         return float("nan")
     kept = []
     for f, i in zip(frames, ids):
-        if centre is None:
-            keep = crop_indices(f.points, cap, rng, "random")
-        else:
-            keep = crop_indices(f.points, cap, None, "spatial", centre=_local(f, centre))
+        keep = _keep(f, centre, cap, rng, mode)
         k = i if keep is None else i[keep]
         kept.append(k[k >= 0])
     return len(np.intersect1d(np.intersect1d(kept[0], kept[1]), shared)) / len(shared)
+
+
+def visible_kept(frames, seen, centre, cap, rng=None, mode="spatial") -> float:
+    """Share of each frame's camera-visible points (`seen`: indices per frame) the crop keeps,
+    averaged over the frames."""
+    out = []
+    for f, v in zip(frames, seen):
+        keep = _keep(f, centre, cap, rng, mode)
+        out.append(1.0 if keep is None else len(np.intersect1d(keep, v)) / max(len(v), 1))
+    return float(np.mean(out))
 
 
 def measure(loader, steps: int, caps, candidates: int, seed: int) -> list[dict]:
@@ -71,9 +88,10 @@ def measure(loader, steps: int, caps, candidates: int, seed: int) -> list[dict]:
     for step in range(steps):
         _, (ids, pids), frames, cams, centre = loader.draw(step, entry, 0)  # N's first pair, as the loader draws it
         f0 = frames[0]
-        seen = np.unique(np.concatenate([project_points(f0.points, c.K, c.T_cam_lidar, c.hw)[0]
-                                         for c in map(f0.camera, cams)]))
-        cand = np.random.default_rng([seed, step]).choice(seen, size=min(candidates, len(seen)), replace=False)
+        seen = [np.unique(np.concatenate([project_points(f.points, c.K, c.T_cam_lidar, c.hw)[0]
+                                          for c in map(f.camera, cams)])) for f in frames]
+        cand = np.random.default_rng([seed, step]).choice(seen[0], size=min(candidates, len(seen[0])), replace=False)
+        sensor = np.asarray(f0.pose, np.float64)[:3, 3]  # the outer crop's centre (the loader's)
         row = {"step": step, "points": [int(f.num_points) for f in frames],
                "prepared_shared": int(len(np.intersect1d(np.asarray(ids)[np.asarray(ids) >= 0],
                                                          np.asarray(pids)[np.asarray(pids) >= 0])))}
@@ -83,6 +101,10 @@ def measure(loader, steps: int, caps, candidates: int, seed: int) -> list[dict]:
                                                               for i in cand])
             row[f"thinned_{cap}"] = kept_fraction(frames, [ids, pids], None, cap,
                                                   np.random.default_rng([seed, step, cap]))
+            row[f"outer_{cap}"] = kept_fraction(frames, [ids, pids], sensor, cap, mode="outer")
+            row[f"visible_loader_{cap}"] = visible_kept(frames, seen, centre, cap)
+            row[f"visible_thinned_{cap}"] = visible_kept(frames, seen, None, cap, np.random.default_rng([seed, step, cap]))
+            row[f"visible_outer_{cap}"] = visible_kept(frames, seen, sensor, cap, mode="outer")
             row[f"points_{cap}"] = float(np.mean([min(1.0, cap / f.num_points) for f in frames]))
         rows.append(row)
     return rows
@@ -108,14 +130,17 @@ def main(argv=None):
 
     print(f"{len(rows)} pairs of source N (row b, seed {a.seed}); scans of {mean_pts(rows):.0f} points; "
           f"prepared pairs share {np.mean([r['prepared_shared'] for r in rows]):.1f} segments")
-    print("| cap (points) | share of the scan's points | shared fraction, loader's centre | best of "
-          f"{a.candidates} camera-visible centres | thinned at random |")
-    print("|---|---|---|---|---|")
+    print("shared fraction (camera-visible points kept):")
+    print("| cap (points) | share of the scan's points | loader's centre | best of "
+          f"{a.candidates} camera-visible centres | thinned at random | outer (outside a disk at the sensor) |")
+    print("|---|---|---|---|---|---|")
+    keys = ("points", "loader", "best", "thinned", "outer", "visible_loader", "visible_thinned", "visible_outer")
     summary = {}
     for cap in caps:
-        summary[cap] = {k: mean(f"{k}_{cap}") for k in ("points", "loader", "best", "thinned")}
+        summary[cap] = {k: mean(f"{k}_{cap}") for k in keys}
         s = summary[cap]
-        print(f"| {cap} | {s['points']:.2f} | {s['loader']:.3f} | {s['best']:.3f} | {s['thinned']:.3f} |")
+        print(f"| {cap} | {s['points']:.2f} | {s['loader']:.3f} ({s['visible_loader']:.2f}) | {s['best']:.3f} | "
+              f"{s['thinned']:.3f} ({s['visible_thinned']:.2f}) | {s['outer']:.3f} ({s['visible_outer']:.2f}) |")
     if a.out:
         Path(a.out).write_text(json.dumps({"rows": rows, "summary": {str(k): v for k, v in summary.items()}}, indent=1))
 

@@ -166,7 +166,7 @@ def base_config() -> mlc.ConfigDict:
         max_temporal_segments=256,        # per temporal pair; more are dropped and counted
         temporal_points_per_scan=2048,    # L_tmp / L_p2s per-point terms on a sample of segmented points
         max_points_per_scan=0,            # > 0: crop each scan to this many points (counted in metrics)
-        crop="random",                    # "random" subsample or "spatial" region (train/augment.py)
+        crop="random",                    # "random" subsample, "spatial" or "outer" region (train/augment.py)
         temporal_pairs=False,             # scans in pairs (t, t+n) even with no temporal loss on
         num_shards=1, num_devices=0,      # data parallelism: shards of the batch over devices (0 = all)
         augment=mlc.ConfigDict(dict(rotate=True, flip=True, scale=(0.95, 1.05), image_flip=True)),

@@ -76,6 +76,12 @@ def test_the_frames_of_a_pair_see_one_place(two_sources):
     st = [thin.batch(s)[1] for s in range(16)]
     assert np.mean([x["pairs/shared_fraction"] for x in st]) >= 0.7
     assert np.mean([x["pairs/shared_fraction"] for x in stats]) < 0.7  # the spatial crop's, for contrast
+    # a region that does reach it: the 12,000 points outside a disk at frame t's sensor (both frames)
+    outer = PretrainLoader(_ablation_like(two_sources, crop="outer"), c.data.dataset_dir)
+    for (_, _, p0), (_, _, p1) in zip(*[iter(_scans(outer, range(4)))] * 2):
+        assert len(p0) == len(p1) == 12000
+    st = [outer.batch(s)[1] for s in range(16)]
+    assert np.mean([x["pairs/shared_fraction"] for x in st]) >= 0.7
 
 
 def test_rows_of_a_table_see_the_same_points(two_sources):
@@ -122,6 +128,16 @@ def test_kept_fraction_of_a_planted_pair_by_hand():
     ids = [(x // 10).astype(np.int32), ((x + 5) // 10).astype(np.int32)]  # frame t+n: world x = x + 5
     ids[1][ids[1] >= 10] = -1  # world x >= 100 is beyond frame t's last segment
     assert m.kept_fraction(frames, ids, np.zeros(3), 30) == 0.3
+    # outside a disk at the world origin: world x 70..99 of frame t (segments 7-9), world x 75..104 of
+    # frame t+n (segments 7-9, and points beyond frame t's last segment): 3 of 10 again; at 85 points
+    # frame t keeps x 15..99 (segments 1-9), frame t+n world x 20..104 (segments 2-9): 8 of 10
+    assert m.kept_fraction(frames, ids, np.zeros(3), 30, mode="outer") == 0.3
+    assert m.kept_fraction(frames, ids, np.zeros(3), 85, mode="outer") == 0.8
+    assert m.kept_fraction(frames, ids, np.zeros(3), 85) == 0.9  # the disk: x 0..84 and world 5..89 (0-8)
+    # camera-visible points x 0..49 (both frames): the disk keeps 30 of them in each, the outer crop none
+    seen = [np.arange(50)] * 2
+    assert m.visible_kept(frames, seen, np.zeros(3), 30) == 0.6
+    assert m.visible_kept(frames, seen, np.zeros(3), 30, mode="outer") == 0.0
     assert m.kept_fraction(frames, ids, np.zeros(3), 0) == 1.0  # no cap: nothing cropped
     # thinned at random (centre None): 4 of 100 points dropped per frame cannot empty a segment
     # (the smallest, frame t+n's segment 0, has 5 points), so every shared segment stays

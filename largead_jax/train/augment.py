@@ -2,14 +2,19 @@
 
 Augmentation: a random rotation about z, a flip of y, a global scaling (the usual MinkUNet /
 SLidR recipe). Cropping keeps at most `cap` points, so a batch fits its capacity; the number of
-points removed is returned so the caller can count it. Two crops:
+points removed is returned so the caller can count it. Three crops:
 - "random": a uniform random subsample. Cheap, but it thins the scan: a network trained on it
   sees about a third of the neighbours per voxel that a full scan has at evaluation (its batch
   statistics do not transfer);
 - "spatial": the `cap` points nearest (in the ground plane) to a centre: a given one (the
   pretraining loader places one centre in the world frame for both frames of a temporal pair),
   else a random point drawn among `candidates` (e.g. the points that a camera sees) when there
-  are any: a contiguous region at the scan's own density.
+  are any: a contiguous region at the scan's own density;
+- "outer": the `cap` points farthest (in the ground plane) from a centre, by default the sensor
+  (the pretraining loader puts it at frame t's sensor, in the world frame, for both frames of a
+  pair): the region outside a disk, at the scan's own density. It drops the dense rings near the
+  sensor, mostly ground, and keeps the objects around them, so the two frames of a temporal pair
+  keep most of the segments they share (measured in experiments/measure_pair_crops.py).
 """
 from __future__ import annotations
 
@@ -34,24 +39,27 @@ def augment_from_config(points, rng, aug):
     return augment_points(points, rng, aug.rotate, aug.flip, tuple(aug.scale) if aug.scale else None)
 
 
-CROPS = ("random", "spatial")
+CROPS = ("random", "spatial", "outer")
 
 
 def crop_indices(points: np.ndarray, cap: int, rng, mode: str = "random", candidates=None,
                  centre=None) -> np.ndarray | None:
     """Sorted indices of the points to keep when a scan exceeds cap > 0 points, else None.
-    centre: the spatial crop's (x, y), in the coordinates of `points` (default: drawn)."""
+    centre: the spatial / outer crop's (x, y), in the coordinates of `points` (default: drawn /
+    the origin, i.e. the sensor)."""
     n = len(points)
     if not cap or n <= cap:
         return None
     if mode == "random":
         return np.sort(rng.choice(n, cap, replace=False))
-    if mode == "spatial":
-        if centre is None:
+    if mode in ("spatial", "outer"):
+        if centre is None and mode == "outer":
+            centre = np.zeros(2)
+        elif centre is None:
             pool = np.flatnonzero(candidates) if candidates is not None and np.any(candidates) else np.arange(n)
             centre = points[pool[rng.integers(len(pool))], :2]
         d = ((points[:, :2] - centre) ** 2).sum(1)
-        return np.sort(np.argpartition(d, cap - 1)[:cap])
+        return np.sort(np.argpartition(d if mode == "spatial" else -d, cap - 1)[:cap])
     raise ValueError(f"unknown crop {mode!r}; choose from {CROPS}")
 
 

@@ -106,12 +106,14 @@ class PretrainLoader:
         return [names[i] for i in pick]
 
     def _crop_centre(self, frame, cam_names, rng):
-        """The spatial crop's centre, in the world frame (one place for both frames of a pair):
-        a point that a chosen camera sees (whatever the superpixels cover); None if the scans
-        are not spatially cropped."""
+        """The crop's centre, in the world frame (one place for both frames of a pair): for the
+        spatial crop a point that a chosen camera sees (whatever the superpixels cover), for the
+        outer crop frame t's sensor; None if the scans are thinned or not cropped."""
         cap = int(self.cfg.max_points_per_scan)
-        if self.cfg.crop != "spatial" or not cap:
+        if self.cfg.crop not in ("spatial", "outer") or not cap:
             return None
+        if self.cfg.crop == "outer":
+            return np.asarray(frame.pose, np.float64)[:3, 3].copy()
         seen = [project_points(frame.points, c.K, c.T_cam_lidar, c.hw)[0] for c in map(frame.camera, cam_names)]
         pool = np.unique(np.concatenate(seen)) if seen else np.zeros(0, np.int64)
         p = frame.points[pool[rng.integers(len(pool))] if len(pool) else rng.integers(frame.num_points), :3]
