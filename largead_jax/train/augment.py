@@ -40,6 +40,7 @@ def augment_from_config(points, rng, aug):
 
 
 CROPS = ("random", "spatial", "outer")
+REGION_CROPS = ("spatial", "outer")  # crops that keep a region around / outside a centre
 
 
 def crop_indices(points: np.ndarray, cap: int, rng, mode: str = "random", candidates=None,
@@ -52,7 +53,7 @@ def crop_indices(points: np.ndarray, cap: int, rng, mode: str = "random", candid
         return None
     if mode == "random":
         return np.sort(rng.choice(n, cap, replace=False))
-    if mode in ("spatial", "outer"):
+    if mode in REGION_CROPS:
         if centre is None and mode == "outer":
             centre = np.zeros(2)
         elif centre is None:

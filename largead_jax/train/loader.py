@@ -26,7 +26,7 @@ from ..prepared.feature_stats import FeatureNorm
 from .batch import stack
 from ..superpixels.kinds import resize_ids
 from ..superpixels.superpoints import superpoints
-from .augment import augment_from_config, crop
+from .augment import REGION_CROPS, augment_from_config, crop
 from .shapes import batch_shape_problems
 from .objective import Objective
 from .scans import collate, resolved_maps
@@ -110,7 +110,7 @@ class PretrainLoader:
         spatial crop a point that a chosen camera sees (whatever the superpixels cover), for the
         outer crop frame t's sensor; None if the scans are thinned or not cropped."""
         cap = int(self.cfg.max_points_per_scan)
-        if self.cfg.crop not in ("spatial", "outer") or not cap:
+        if self.cfg.crop not in REGION_CROPS or not cap:
             return None
         if self.cfg.crop == "outer":
             return np.asarray(frame.pose, np.float64)[:3, 3].copy()
